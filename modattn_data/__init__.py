@@ -1,0 +1,10 @@
+"""modattn_data: simulated scene, scripted experts, recorder, calibration and labelling for ModAttn."""
+
+import os as _os
+
+# MuJoCo renders offscreen on the CPU through EGL when there is no display.
+if not _os.environ.get("DISPLAY"):
+    _os.environ.setdefault("MUJOCO_GL", "egl")
+    _os.environ.setdefault("PYOPENGL_PLATFORM", _os.environ["MUJOCO_GL"])
+
+__version__ = "0.1.0"

@@ -1,0 +1,478 @@
+"""`modattn-data record`: scripted demonstrations in the simulated scene, as a LeRobot dataset.
+
+How it stays safe and parallel:
+
+* Every successful episode is written as its own small, finalised LeRobot dataset (a *part*) in
+  `<root>.parts/`, under a temporary name that is renamed once complete. An interrupted run loses at
+  most the episode in progress; `--resume` records only the missing episodes.
+* Episode `i` depends only on `(seed, i)`: its task, target, instruction and layout seeds are
+  derived from them, so `--workers K` gives the same episodes whatever K.
+* When all parts exist they are merged, in episode order, with LeRobot's `merge_datasets` into
+  `<root>`; the parts are then removed.
+
+Failed expert attempts are discarded (the episode buffer is cleared) and counted; the episode is
+retried on a fresh layout.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import signal
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from modattn_data.cli import CLIError
+from modattn_data.config import parse_config
+from modattn_data.instructions import SPLITS, generate
+from modattn_data.objects import OBJECT_NAMES
+from modattn_data.robots import ROBOTS, robot_info
+from modattn_data.tasks import TASK_NAMES
+
+logger = logging.getLogger(__name__)
+
+RECORDING_META = "modattn_recording.json"
+EPISODES_META = "modattn_episodes.jsonl"
+ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
+MAX_ATTEMPTS = 20
+
+
+@dataclass
+class RecordConfig:
+    """Record scripted demonstrations as a LeRobot v3.0 dataset."""
+
+    # Robot short name (panda, ur5e, kinova3; also iiwa, sawyer, jaco, untested).
+    robot: str = "panda"
+    # Task type: pick, push, putdown, or all (episodes cycle through the three).
+    task: str = "all"
+    # Number of successful episodes the dataset should hold.
+    episodes: int = 10
+    # Dataset directory (the LeRobot dataset root).
+    root: str = ""
+    # LeRobot repo id stored in the dataset; default modattn/<robot>_<task>.
+    repo_id: str | None = None
+    # Base seed: episode i depends only on (seed, i).
+    seed: int = 0
+    # Square camera image size in pixels.
+    camera_size: int = 224
+    # Cameras to record (the fixed `workspace` camera; robosuite names like `frontview` also work).
+    cameras: list[str] = field(default_factory=lambda: ["workspace"])
+    # Parallel recording processes.
+    workers: int = 1
+    # Continue an existing (or interrupted) dataset to `episodes` episodes.
+    resume: bool = False
+    # Which instruction phrasings to draw from: train, eval (held-out phrasings) or all.
+    instructions: str = "train"
+    # Disable the progress bar.
+    quiet: bool = False
+
+    def validate(self) -> None:
+        try:
+            robot_info(self.robot)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        self.robot = robot_info(self.robot).name
+        if self.task not in (*TASK_NAMES, "all"):
+            raise CLIError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
+        if self.episodes < 1:
+            raise CLIError(f"--episodes must be >= 1, got {self.episodes}")
+        if not self.root:
+            raise CLIError("--root is required: the directory the dataset is written to")
+        if not 16 <= self.camera_size <= 1024:
+            raise CLIError(f"--camera-size must be between 16 and 1024 pixels, got {self.camera_size}")
+        if self.camera_size % 2:
+            raise CLIError(f"--camera-size must be even (video encoding needs it), got {self.camera_size}")
+        if self.workers < 1:
+            raise CLIError(f"--workers must be >= 1, got {self.workers}")
+        if self.instructions not in SPLITS:
+            raise CLIError(f"--instructions must be one of {', '.join(SPLITS)}, got {self.instructions!r}")
+        if not self.cameras:
+            raise CLIError("at least one camera is needed (--cameras workspace)")
+        if self.repo_id is None:
+            self.repo_id = f"modattn/{self.robot}_{self.task}"
+        root = Path(self.root).expanduser().resolve()
+        parent = root if root.exists() else root.parent
+        while not parent.exists():
+            parent = parent.parent
+        if not os.access(parent, os.W_OK):
+            raise CLIError(f"cannot write to {parent} (for --root {self.root}); choose a writable directory")
+        if root.exists() and not root.is_dir():
+            raise CLIError(f"--root {self.root} exists and is not a directory")
+        self.root = str(root)
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return TASK_NAMES if self.task == "all" else (self.task,)
+
+
+@dataclass
+class EpisodeSpec:
+    """What episode `index` is, derived from (seed, index) alone."""
+
+    index: int
+    task: str
+    target: str
+    instruction: str
+
+    @classmethod
+    def make(cls, cfg: RecordConfig, index: int) -> "EpisodeSpec":
+        rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, index]))
+        task = cfg.tasks[index % len(cfg.tasks)]
+        target = OBJECT_NAMES[int(rng.integers(len(OBJECT_NAMES)))]
+        return cls(index, task, target, generate(task, target, rng, split=cfg.instructions))
+
+    def layout_seed(self, cfg: RecordConfig, attempt: int) -> int:
+        return int(np.random.SeedSequence([cfg.seed, self.index, attempt]).generate_state(1)[0])
+
+
+def dataset_features(robot: str, camera_size: int, cameras: list[str], joint_names: list[str]) -> dict:
+    feats = {
+        f"observation.images.{cam}": {
+            "dtype": "video",
+            "shape": (camera_size, camera_size, 3),
+            "names": ["height", "width", "channels"],
+        }
+        for cam in cameras
+    }
+    feats.update(
+        {
+            "observation.state": {"dtype": "float32", "shape": (len(joint_names) + 1,), "names": joint_names + ["gripper"]},
+            "action": {"dtype": "float32", "shape": (7,), "names": ACTION_NAMES},
+            "sim.ee_pos": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+            "sim.object_pos": {
+                "dtype": "float32",
+                "shape": (3 * len(OBJECT_NAMES),),
+                "names": [f"{o}_{a}" for o in OBJECT_NAMES for a in "xyz"],
+            },
+            "sim.target_pos": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+            "sim.target_index": {"dtype": "int64", "shape": (1,), "names": ["target_index"]},
+            "sim.task_index": {"dtype": "int64", "shape": (1,), "names": ["task_index"]},
+        }
+    )
+    return feats
+
+
+# ----------------------------------------------------------------------------------------------
+# One episode -> one part dataset
+# ----------------------------------------------------------------------------------------------
+class EpisodeRecorder:
+    """Owns one scene and writes episodes as part datasets; one per process."""
+
+    def __init__(self, cfg: RecordConfig):
+        from modattn_data.scene import make_env
+
+        self.cfg = cfg
+        self.env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras))
+        self.env.reset()
+        self.joint_names = self.env.arm_joint_names()
+        self.features = dataset_features(cfg.robot, cfg.camera_size, cfg.cameras, self.joint_names)
+
+    def recording_meta(self) -> dict:
+        env, cfg = self.env, self.cfg
+        robot = env.robots[0]
+        grip_site = robot.gripper["right"].important_sites["grip_site"]
+        return {
+            "robot": cfg.robot,
+            "robosuite_robot": robot_info(cfg.robot).robosuite_name,
+            "gripper": type(robot.gripper["right"]).__name__,
+            "grip_site": grip_site,
+            "cameras": list(cfg.cameras),
+            "camera_size": [cfg.camera_size, cfg.camera_size],
+            "fps": int(env.control_freq),
+            "tasks": list(cfg.tasks),
+            "objects": list(OBJECT_NAMES),
+            "instructions": cfg.instructions,
+            "seed": cfg.seed,
+            "action": "absolute grip-site goal [x, y, z, roll, pitch, yaw (extrinsic xyz, rad), gripper (-1 open, +1 closed)] in the robot base frame",
+            "frame": "robot base (robot0_base body), metres",
+        }
+
+    def record(self, index: int, part_dir: Path) -> dict:
+        """Record episode `index` into `part_dir` (atomically); returns its metadata."""
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        from modattn_data.episode import run_expert_episode
+
+        cfg, env = self.cfg, self.env
+        spec = EpisodeSpec.make(cfg, index)
+        tmp = part_dir.with_name(part_dir.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        ds = LeRobotDataset.create(
+            repo_id=cfg.repo_id,
+            fps=int(env.control_freq),
+            features=self.features,
+            root=tmp,
+            robot_type=cfg.robot,
+            use_videos=True,
+            video_backend="pyav",
+        )
+        target_index = OBJECT_NAMES.index(spec.target)
+        task_index = TASK_NAMES.index(spec.task)
+
+        def on_step(obs: dict, goal: np.ndarray) -> None:
+            objects = env.world_to_base(env.object_pos_world())
+            frame = {
+                f"observation.images.{cam}": obs[f"{cam}_image"] for cam in cfg.cameras
+            }
+            frame.update(
+                {
+                    "observation.state": np.concatenate([env.arm_qpos(), [env.gripper_opening()]]).astype(np.float32),
+                    "action": goal.astype(np.float32),
+                    "sim.ee_pos": env.world_to_base(env.grip_site_pos_world()).astype(np.float32),
+                    "sim.object_pos": objects.reshape(-1).astype(np.float32),
+                    "sim.target_pos": objects[target_index].astype(np.float32),
+                    "sim.target_index": np.array([target_index], dtype=np.int64),
+                    "sim.task_index": np.array([task_index], dtype=np.int64),
+                    "task": spec.instruction,
+                }
+            )
+            ds.add_frame(frame)
+
+        failed = 0
+        for attempt in range(MAX_ATTEMPTS):
+            seed = spec.layout_seed(cfg, attempt)
+            result = run_expert_episode(env, spec.task, spec.target, seed, on_step=on_step)
+            if result.success:
+                break
+            failed += 1
+            logger.debug("episode %d attempt %d failed (%s)", index, attempt, result.final_state)
+            ds.clear_episode_buffer()
+        else:
+            ds.finalize()
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise RuntimeError(
+                f"the {spec.task} expert failed {MAX_ATTEMPTS} times in a row on episode {index} "
+                f"({cfg.robot}, target {spec.target}); this robot may not suit the scene"
+            )
+        ds.save_episode()
+        ds.finalize()
+        meta = {
+            "episode_index": index,
+            "robot": cfg.robot,
+            "task": spec.task,
+            "target": spec.target,
+            "target_index": target_index,
+            "instruction": spec.instruction,
+            "seed": cfg.seed,
+            "layout_seed": seed,
+            "attempt": attempt,
+            "failed_attempts": failed,
+            "layout": result.layout,
+            "expert_success": True,
+            "num_frames": result.num_frames,
+            "plan": result.plan_info,
+        }
+        (tmp / "meta" / EPISODES_META).write_text(json.dumps(meta) + "\n")
+        (tmp / "meta" / RECORDING_META).write_text(json.dumps(self.recording_meta(), indent=2) + "\n")
+        os.replace(tmp, part_dir)
+        return meta
+
+    def close(self) -> None:
+        self.env.close()
+
+
+_WORKER: EpisodeRecorder | None = None
+
+
+def _worker_init(cfg: RecordConfig) -> None:
+    global _WORKER
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    logging.basicConfig(level=logging.WARNING)
+    _WORKER = EpisodeRecorder(cfg)
+
+
+def _worker_record(index: int, part_dir: str) -> dict:
+    assert _WORKER is not None
+    return _WORKER.record(index, Path(part_dir))
+
+
+# ----------------------------------------------------------------------------------------------
+# The whole recording
+# ----------------------------------------------------------------------------------------------
+def parts_dir_for(root: Path) -> Path:
+    return root.with_name(root.name + ".parts")
+
+
+def _part_name(index: int) -> str:
+    return f"episode_{index:06d}"
+
+
+def _existing_episodes(root: Path) -> int:
+    info = root / "meta" / "info.json"
+    if not info.exists():
+        return 0
+    return int(json.loads(info.read_text())["total_episodes"])
+
+
+def _check_compatible(cfg: RecordConfig, meta_path: Path, features: dict) -> None:
+    """Refuse to extend a dataset recorded with another robot, fps, cameras or features."""
+    if not meta_path.exists():
+        raise CLIError(f"{meta_path.parent.parent} is not a modattn recording ({meta_path.name} missing); choose another --root")
+    old = json.loads(meta_path.read_text())
+    problems = []
+    for key, new in (
+        ("robot", cfg.robot),
+        ("cameras", list(cfg.cameras)),
+        ("camera_size", [cfg.camera_size, cfg.camera_size]),
+        ("tasks", list(cfg.tasks)),
+        ("seed", cfg.seed),
+        ("instructions", cfg.instructions),
+    ):
+        if old.get(key) != new:
+            problems.append(f"{key}: dataset has {old.get(key)!r}, this run asks for {new!r}")
+    info_path = meta_path.parent / "info.json"
+    if info_path.exists():
+        info = json.loads(info_path.read_text())
+        if info.get("fps") != 20:
+            problems.append(f"fps: dataset has {info.get('fps')}, the recorder writes 20")
+        old_feats = {k: (v["dtype"], tuple(v["shape"])) for k, v in info["features"].items() if k in features}
+        new_feats = {k: (v["dtype"], tuple(v["shape"])) for k, v in features.items()}
+        if old_feats != new_feats:
+            problems.append(f"features differ: dataset has {sorted(old_feats)}, this run writes {sorted(new_feats)}")
+    if problems:
+        raise CLIError(
+            f"cannot resume {meta_path.parent.parent}: it was recorded with other settings ("
+            + "; ".join(problems)
+            + "). Use the same options as the first run, or another --root."
+        )
+
+
+def merge_parts(cfg: RecordConfig, root: Path, part_dirs: list[Path]) -> None:
+    """Merge `root` (if it holds episodes) and the part datasets into `root`, in order."""
+    from lerobot.datasets.dataset_tools import merge_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    sources = ([root] if _existing_episodes(root) else []) + part_dirs
+    merging = root.with_name(root.name + ".merging")
+    shutil.rmtree(merging, ignore_errors=True)
+    datasets = [LeRobotDataset(cfg.repo_id, root=p, video_backend="pyav") for p in sources]
+    if len(datasets) == 1:
+        shutil.copytree(sources[0], merging)
+    else:
+        merge_datasets(datasets, output_repo_id=cfg.repo_id, output_dir=merging)
+    episodes = []
+    for p in sources:
+        episodes += [json.loads(line) for line in (p / "meta" / EPISODES_META).read_text().splitlines() if line]
+    for new_index, ep in enumerate(episodes):
+        ep["episode_index"] = new_index
+    (merging / "meta" / EPISODES_META).write_text("".join(json.dumps(e) + "\n" for e in episodes))
+    shutil.copy(sources[-1] / "meta" / RECORDING_META, merging / "meta" / RECORDING_META)
+    old = root.with_name(root.name + ".old")
+    if root.exists():
+        os.replace(root, old)
+    os.replace(merging, root)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def record(cfg: RecordConfig) -> Path:
+    """Record `cfg.episodes` successful episodes into `cfg.root`; returns the dataset root."""
+    cfg.validate()
+    root = Path(cfg.root)
+    parts = parts_dir_for(root)
+    have = _existing_episodes(root)
+    dataset_exists = (root / "meta" / "info.json").exists()
+    if (dataset_exists or parts.exists()) and not cfg.resume:
+        what = f"a dataset with {have} episodes" if dataset_exists else "an interrupted recording"
+        raise CLIError(
+            f"{root} already holds {what}; pass --resume to continue it to {cfg.episodes} episodes, "
+            "or choose another --root"
+        )
+    if root.exists() and not dataset_exists and any(root.iterdir()):
+        raise CLIError(f"{root} exists, is not empty and is not a LeRobot dataset; choose another --root")
+    if have > cfg.episodes:
+        raise CLIError(f"{root} already holds {have} episodes, more than --episodes {cfg.episodes}")
+
+    # Probe the scene once: features and compatibility.
+    probe = EpisodeRecorder(cfg)
+    features, rec_meta = probe.features, probe.recording_meta()
+    if dataset_exists:
+        _check_compatible(cfg, root / "meta" / RECORDING_META, features)
+    parts.mkdir(parents=True, exist_ok=True)
+    for tmp in parts.glob("*.tmp"):
+        shutil.rmtree(tmp, ignore_errors=True)
+    for done in sorted(parts.glob("episode_*")):
+        _check_compatible(cfg, done / "meta" / RECORDING_META, features)
+    todo = [i for i in range(have, cfg.episodes) if not (parts / _part_name(i)).exists()]
+    logger.info(
+        "recording %s/%s: %d episodes wanted, %d in the dataset, %d finished parts, %d to record",
+        cfg.robot, cfg.task, cfg.episodes, have, cfg.episodes - have - len(todo), len(todo),
+    )
+
+    bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(todo), unit="ep", disable=cfg.quiet,
+               desc=f"record {cfg.robot}/{cfg.task}", dynamic_ncols=True)
+    stats = {"frames": 0, "failed": 0, "done": 0, "t0": time.time()}
+
+    def account(meta: dict) -> None:
+        stats["frames"] += meta["num_frames"]
+        stats["failed"] += meta["failed_attempts"]
+        stats["done"] += 1
+        rate = stats["done"] / (stats["done"] + stats["failed"])
+        fps = stats["frames"] / max(time.time() - stats["t0"], 1e-9)
+        bar.set_postfix(success=f"{100 * rate:.0f}%", failed=stats["failed"], fps=f"{fps:.1f}")
+        bar.update(1)
+
+    try:
+        if cfg.workers == 1 or len(todo) <= 1:
+            for i in todo:
+                account(probe.record(i, parts / _part_name(i)))
+        else:
+            probe.close()
+            probe = None
+            ctx = get_context("spawn")
+            with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init, initargs=(cfg,)) as pool:
+                pending = {pool.submit(_worker_record, i, str(parts / _part_name(i))) for i in todo}
+                try:
+                    while pending:
+                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                        for fut in finished:
+                            account(fut.result())
+                except BaseException:
+                    for fut in pending:
+                        fut.cancel()
+                    raise
+    except KeyboardInterrupt:
+        bar.close()
+        n = len(list(parts.glob("episode_*")))
+        logger.warning("interrupted: %d finished episodes are kept in %s; rerun with --resume to continue", have + n, parts)
+        raise
+    finally:
+        bar.close()
+        if probe is not None:
+            probe.close()
+
+    part_dirs = [parts / _part_name(i) for i in range(have, cfg.episodes)]
+    if part_dirs:
+        t = time.time()
+        merge_parts(cfg, root, part_dirs)
+        logger.info("merged %d episode parts into %s in %.1fs", len(part_dirs), root, time.time() - t)
+    shutil.rmtree(parts, ignore_errors=True)
+    elapsed = time.time() - stats["t0"]
+    logger.info(
+        "%s: %d episodes (%d recorded now, %d failed attempts discarded), %d frames in %.0fs",
+        root, cfg.episodes, stats["done"], stats["failed"], stats["frames"], elapsed,
+    )
+    del rec_meta
+    return root
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = parse_config(RecordConfig, argv, prog="modattn-data record")
+    try:
+        root = record(cfg)
+    except KeyboardInterrupt:
+        return 130
+    print(f"dataset written to {root}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
