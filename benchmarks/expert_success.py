@@ -38,7 +38,7 @@ def main(argv=None) -> int:
                 seed = args.seed * 100_000 + ep
                 rng = np.random.default_rng(seed)
                 target = OBJECT_NAMES[int(rng.integers(len(OBJECT_NAMES)))]
-                result = run_expert_episode(env, task, target, seed, render=False)
+                result = run_expert_episode(env, task, target, seed)
                 ok += result.success
                 if not result.success:
                     fails.append((seed, target, {k: round(float(v), 3) for k, v in result.final_state.items()}))

@@ -43,19 +43,13 @@ def run_expert_episode(
     task: str,
     target: str,
     seed: int,
-    render: bool = True,
     on_step: Callable[[dict, np.ndarray], None] | None = None,
     max_extra_steps: int = 0,
 ) -> EpisodeResult:
     obs = reset_episode(env, seed)
-    # Let the objects settle on the table with the arm holding still.
-    hold = None
-    expert = None
+    # Let the objects settle on the table while the arm holds its pose (not recorded).
+    hold = make_expert(task, env, target).hold_action()
     for _ in range(SETTLE_STEPS):
-        if expert is None:
-            expert = make_expert(task, env, target, np.random.default_rng(seed))
-            hold = expert.to_controller(expert.goal())
-            expert._t = 0
         obs, _, _, _ = env.step(hold)
     expert = make_expert(task, env, target, np.random.default_rng(seed))
     monitor = TaskMonitor(task, target).start(env)

@@ -157,8 +157,8 @@ class ScriptedExpert:
     def grasp_z(self) -> float:
         info = OBJECT_INFO[self.target]
         bottom = self.object_pos(self.target)[2] - self.env.object_bottom_offset(self.target)
-        return float(max(bottom + min(info.grasp_height, 2 * self.env.object_half_extents(self.target)[2] - 0.015),
-                         self.table_z + 0.012))
+        height = min(info.grasp_height, self.env.object_height(self.target) - 0.015)
+        return float(max(bottom + height, self.table_z + 0.012))
 
     # -- plan -> goals -----------------------------------------------------------------------------
     def make_plan(self) -> Plan:
@@ -189,6 +189,12 @@ class ScriptedExpert:
             goals.extend([(wp.pos.copy(), wp.yaw, wp.gripper)] * wp.hold)
             prev = wp
         return goals
+
+    def hold_action(self) -> np.ndarray:
+        """Controller action that keeps the arm where it is, gripper open."""
+        start = self._start()
+        rpy = rotation_to_rpy(down_rotation(start.yaw, self.finger_axis_site))
+        return self.to_controller(np.concatenate([start.pos, rpy, [OPEN]]))
 
     @property
     def num_steps(self) -> int:
@@ -272,7 +278,6 @@ class PushExpert(ScriptedExpert):
         c = self.object_pos(self.target)[:2]
         r = self.env.footprint_radius(self.target)
         best, best_score = None, -np.inf
-        base_xy_dist = np.linalg.norm(c)
         for ang in np.linspace(-np.pi, np.pi, 16, endpoint=False):
             d = np.array([np.cos(ang), np.sin(ang)])
             end = c + d * self.distance
@@ -286,10 +291,13 @@ class PushExpert(ScriptedExpert):
             # Stay inside a comfortable reach band and away from the robot's own base.
             if not (0.3 < reach < 0.68 and 0.3 < np.linalg.norm(start) < 0.7):
                 score -= 1.0
+            # The arm reaches over the object when pushing towards the robot: its wrist would hit
+            # tall objects. Push away from the base or sideways.
+            if d @ (c / np.linalg.norm(c)) < -0.25:
+                score -= 0.5
             score -= 0.002 * abs(ang)  # deterministic tie-break
             if score > best_score:
                 best, best_score = d, score
-        del base_xy_dist
         return best
 
     def make_plan(self) -> Plan:
@@ -307,9 +315,10 @@ class PushExpert(ScriptedExpert):
         end = start + d * (self.distance + 0.02)
         wps = [
             Waypoint(above, yaw, CLOSED, speed=0.4, hold=3, name="above"),
-            Waypoint(start, yaw, CLOSED, speed=0.2, hold=2, name="lower"),
-            Waypoint(end, yaw, CLOSED, speed=0.08, hold=2, name="push"),
-            Waypoint(end + np.array([0.0, 0.0, 0.12]), yaw, CLOSED, speed=0.2, hold=3, name="retreat"),
+            Waypoint(start, yaw, CLOSED, speed=0.2, hold=6, name="lower"),
+            Waypoint(end, yaw, CLOSED, speed=0.06, hold=2, name="push"),
+            Waypoint(end - d * 0.03, yaw, CLOSED, speed=0.08, name="back off"),
+            Waypoint(end - d * 0.03 + np.array([0.0, 0.0, 0.12]), yaw, CLOSED, speed=0.2, hold=3, name="retreat"),
         ]
         return Plan(wps, {"push_direction": d2.tolist()})
 

@@ -23,8 +23,8 @@ OBJECT_INFO = {
     "cube": ObjectInfo("cube", "red cube", 0.02, 1.5707963),
     "coke": ObjectInfo("coke", "Coke can (red)", 0.05, None),
     "pepsi": ObjectInfo("pepsi", "Pepsi can (blue)", 0.05, None),
-    "milk": ObjectInfo("milk", "white milk carton", 0.085, 1.5707963),
-    "bottle": ObjectInfo("bottle", "green glass bottle", 0.07, None),
+    "milk": ObjectInfo("milk", "white milk carton", 0.10, 1.5707963),
+    "bottle": ObjectInfo("bottle", "green glass bottle", 0.10, None),
     "bread": ObjectInfo("bread", "loaf of bread (yellow-brown)", 0.035, 3.1415926),
 }
 

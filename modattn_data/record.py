@@ -351,6 +351,9 @@ def merge_parts(cfg: RecordConfig, root: Path, part_dirs: list[Path]) -> None:
     from lerobot.datasets.dataset_tools import merge_datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    # merge_datasets re-opens the result with the default video backend; its probe of torchcodec
+    # (unloadable without system FFmpeg) would print a traceback. pyav is what we use anyway.
+    logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
     sources = ([root] if _existing_episodes(root) else []) + part_dirs
     merging = root.with_name(root.name + ".merging")
     shutil.rmtree(merging, ignore_errors=True)

@@ -73,7 +73,7 @@ class ModAttnTableEnv(ManipulationEnv):
         self.objects = make_objects()
         self.layout_rng = np.random.default_rng(0)
         self.layout: list[ObjectPlacement] = []
-        self._object_geom_cache: dict[str, tuple[np.ndarray, float]] = {}
+        self._object_geom_cache: dict[str, tuple[np.ndarray, float, float]] = {}
         kwargs.setdefault("control_freq", CONTROL_FREQ)
         kwargs.setdefault("horizon", 10_000)
         kwargs.setdefault("ignore_done", True)
@@ -158,7 +158,11 @@ class ModAttnTableEnv(ManipulationEnv):
         """Height of the body origin above the object's lowest point when upright."""
         return float(self._object_geometry()[name][1])
 
-    def _object_geometry(self) -> dict[str, tuple[np.ndarray, float]]:
+    def object_height(self, name: str) -> float:
+        """Height of the upright object, bottom to top."""
+        return float(self._object_geometry()[name][2])
+
+    def _object_geometry(self) -> dict[str, tuple[np.ndarray, float, float]]:
         if self._object_geom_cache:
             return self._object_geom_cache
         m, d = self.sim.model, self.sim.data
@@ -179,7 +183,7 @@ class ModAttnTableEnv(ManipulationEnv):
                 h = np.abs(rot_g) @ half
                 lo, hi = np.minimum(lo, c - h), np.maximum(hi, c + h)
             half_ext = np.maximum(np.abs(lo), np.abs(hi))
-            self._object_geom_cache[name] = (half_ext, float(-lo[2]))
+            self._object_geom_cache[name] = (half_ext, float(-lo[2]), float(hi[2] - lo[2]))
         return self._object_geom_cache
 
     def reward(self, action=None):
@@ -254,7 +258,10 @@ class ModAttnTableEnv(ManipulationEnv):
 def osc_absolute_controller_config(robosuite_name: str) -> dict:
     """robosuite's default controller for the robot, switched to absolute base-frame pose goals."""
     cfg = load_composite_controller_config(controller="BASIC", robot=robosuite_name)
-    arm = cfg["body_parts"]["right"] if "right" in cfg["body_parts"] else cfg["body_parts"]["arms"]["right"]
+    # A single fixed-base arm: drop the composite config's parts it does not have (left, torso, head,
+    # base, legs), which robosuite would otherwise warn about one by one.
+    cfg["body_parts"] = {"right": cfg["body_parts"]["right"]}
+    arm = cfg["body_parts"]["right"]
     arm.update(
         type="OSC_POSE",
         input_type="absolute",

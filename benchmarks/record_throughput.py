@@ -1,0 +1,81 @@
+"""Frames/s of `modattn-data record` against a bare robosuite loop on the same scene, in one run.
+
+    python benchmarks/record_throughput.py --robot panda --episodes 6 --camera-size 224
+
+* bare:      the same episodes (same seeds, tasks, targets), `env.step` + camera rendering only;
+* record:    `record()` with one worker (adds frame buffering, video encoding, parquet, merging);
+* record x2: `record()` with `--workers 2`.
+
+Overhead = 1 - record / bare. The figures go to docs/ with this command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from modattn_data.episode import run_expert_episode
+from modattn_data.record import RecordConfig, EpisodeSpec, record
+from modattn_data.scene import make_env
+
+
+def bare_loop(cfg: RecordConfig) -> tuple[int, float]:
+    env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras))
+    env.reset()
+    t0 = time.perf_counter()
+    frames = 0
+    for i in range(cfg.episodes):
+        spec = EpisodeSpec.make(cfg, i)
+        for attempt in range(20):
+            res = run_expert_episode(env, spec.task, spec.target, spec.layout_seed(cfg, attempt))
+            frames += res.num_frames if res.success else 0
+            if res.success:
+                break
+    dt = time.perf_counter() - t0
+    env.close()
+    return frames, dt
+
+
+def timed_record(cfg: RecordConfig) -> tuple[int, float]:
+    t0 = time.perf_counter()
+    root = record(cfg)
+    dt = time.perf_counter() - t0
+    info = json.loads((root / "meta" / "info.json").read_text())
+    return int(info["total_frames"]), dt
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--robot", default="panda")
+    p.add_argument("--task", default="all")
+    p.add_argument("--episodes", type=int, default=6)
+    p.add_argument("--camera-size", type=int, default=224)
+    p.add_argument("--workdir", default=None)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="modattn_bench_"))
+    base = dict(robot=args.robot, task=args.task, episodes=args.episodes, camera_size=args.camera_size, quiet=True)
+
+    frames, dt = bare_loop(RecordConfig(root=str(work / "unused"), **base))
+    rows = {"bare": (frames, dt)}
+    rows["record"] = timed_record(RecordConfig(root=str(work / "w1"), workers=1, **base))
+    rows["record x2"] = timed_record(RecordConfig(root=str(work / "w2"), workers=2, **base))
+    shutil.rmtree(work, ignore_errors=True)
+
+    fps = {k: f / t for k, (f, t) in rows.items()}
+    print(f"{args.robot}, {args.episodes} episodes, {args.camera_size}x{args.camera_size} camera")
+    for k, (f, t) in rows.items():
+        print(f"  {k:10s} {f:6d} frames {t:7.1f} s {fps[k]:7.1f} frames/s")
+    print(f"  recorder overhead vs bare loop: {100 * (1 - fps['record'] / fps['bare']):.1f}%")
+    print(f"  speed-up with 2 workers: {fps['record x2'] / fps['record']:.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,150 @@
+"""`make demo`: the whole path on the built-in simulated scene, small enough for 2 CPU cores.
+
+record (Panda, all three tasks) -> calibrate (the simulated camera) -> label -> lerobot-train
+(ModAttn, small preset) -> evaluate in the scene, each through the real command a user would type;
+their output goes to <out>/logs/. Ends with a summary a person can read, also written to
+<out>/summary.md. Re-running continues where it stopped (each step is skipped when its result is
+already there); `make clean-demo` starts over.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+logger = logging.getLogger("modattn.demo")
+
+ROBOT = "panda"
+REPO_ID = "modattn/demo_panda"
+
+
+class Step:
+    def __init__(self, out: Path):
+        self.logs = out / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.times: dict[str, float] = {}
+
+    def run(self, name: str, cmd: list[str], done: Path | None = None) -> None:
+        if done is not None and done.exists():
+            logger.info("[%s] already done (%s), skipping", name, done)
+            self.times[name] = 0.0
+            return
+        log = self.logs / f"{name}.log"
+        logger.info("[%s] %s", name, " ".join(shlex.quote(c) for c in cmd))
+        t0 = time.time()
+        with open(log, "w") as fh:
+            proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=os.environ.copy())
+        self.times[name] = time.time() - t0
+        if proc.returncode != 0:
+            tail = "".join(open(log).readlines()[-25:])
+            raise SystemExit(f"demo step '{name}' failed (exit {proc.returncode}); last lines of {log}:\n{tail}")
+        logger.info("[%s] done in %.0fs (log: %s)", name, self.times[name], log)
+
+
+def bin_path(name: str) -> str:
+    here = Path(sys.executable).parent
+    return str(here / name) if (here / name).exists() else name
+
+
+def label_check(labeled: Path) -> dict:
+    """How far the labels are from the simulator's truth (the labeler never reads sim.*)."""
+    import pandas as pd
+
+    df = pd.concat(pd.read_parquet(p) for p in sorted((labeled / "data").rglob("*.parquet")))
+    ee = np.stack(df["label.ee_pos"]) - np.stack(df["sim.ee_pos"])
+    vis = np.stack(df["label.target_visible"]).reshape(-1)
+    return {
+        "frames": int(len(df)),
+        "fk_err_max_mm": float(1000 * np.abs(np.linalg.norm(ee, axis=1)).max()),
+        "target_visible": float(vis.mean()),
+    }
+
+
+def training_curve(train_dir: Path) -> dict:
+    """First and last logged training loss, from lerobot-train's log."""
+    import re
+
+    text = (train_dir.parent / "logs" / "train.log").read_text() if (train_dir.parent / "logs" / "train.log").exists() else ""
+    losses = [float(m) for m in re.findall(r"\bloss:([0-9.]+)", text)]
+    return {"first_loss": losses[0] if losses else None, "last_loss": losses[-1] if losses else None, "logged": len(losses)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="demo_out")
+    p.add_argument("--episodes", type=int, default=24)
+    p.add_argument("--camera-size", type=int, default=96)
+    p.add_argument("--steps", type=int, default=800, help="lerobot-train steps")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--eval-episodes", type=int, default=6)
+    p.add_argument("--workers", type=int, default=2)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    step = Step(out)
+    data = out / "data" / f"{ROBOT}_all"
+    labeled = out / "data" / f"{ROBOT}_all_labeled"
+    calib = out / f"calib_{ROBOT}_workspace_{args.camera_size}.json"
+    train = out / "train"
+    ckpt = train / "checkpoints" / "last" / "pretrained_model"
+    t_start = time.time()
+    mdata = bin_path("modattn-data")
+
+    step.run("record", [mdata, "record", "--robot", ROBOT, "--task", "all", "--episodes", str(args.episodes),
+                        "--root", str(data), "--repo-id", REPO_ID, "--camera-size", str(args.camera_size),
+                        "--workers", str(args.workers), "--quiet"], done=data / "meta" / "info.json")
+    step.run("calibrate", [mdata, "calibrate", "--sim", "--robot", ROBOT, "--camera", "workspace",
+                           "--camera-size", str(args.camera_size), "--out", str(calib)], done=calib)
+    step.run("label", [mdata, "label", "--root", str(data), "--calib", str(calib), "--out", str(labeled),
+                       "--preview", "4"], done=labeled / "meta" / "modattn_hierarchy.json")
+    step.run("train", [bin_path("lerobot-train"), "--policy.type=modattn", "--policy.preset=small",
+                       f"--dataset.repo_id={REPO_ID}", f"--dataset.root={labeled}",
+                       "--dataset.video_backend=pyav", f"--output_dir={train}", f"--steps={args.steps}",
+                       f"--batch_size={args.batch_size}", f"--save_freq={args.steps}", "--log_freq=50",
+                       "--num_workers=1", "--policy.device=cpu", "--wandb.enable=false",
+                       "--policy.push_to_hub=false", f"--job_name=demo_{ROBOT}"], done=ckpt / "config.json")
+    step.run("eval", [mdata, "eval", "--policy", str(ckpt), "--robot", ROBOT, "--episodes", str(args.eval_episodes),
+                      "--out", str(out / "eval"), "--quiet"], done=out / "eval" / "results.json")
+
+    info = json.loads((data / "meta" / "info.json").read_text())
+    checks = label_check(labeled)
+    curve = training_curve(train)
+    ev = json.loads((out / "eval" / "results.json").read_text())["summary"]
+    fmt = lambda v, unit="": "n/a" if v is None else f"{v:.2f}{unit}"  # noqa: E731
+    lines = [
+        "# modattn demo summary",
+        "",
+        f"- recorded: {info['total_episodes']} Panda episodes (pick, push, putdown), {info['total_frames']} frames "
+        f"at {args.camera_size}x{args.camera_size}, in {data}",
+        f"- labelled: {checks['frames']} frames; FK end-effector vs simulator truth: max error "
+        f"{checks['fk_err_max_mm']:.3f} mm; target visible in {100 * checks['target_visible']:.0f}% of frames; "
+        f"previews in {labeled / 'previews'}",
+        f"- trained: ModAttn small preset, {args.steps} steps of batch {args.batch_size} on the CPU; "
+        f"loss {fmt(curve['first_loss'])} -> {fmt(curve['last_loss'])}; checkpoint {ckpt}",
+        f"- evaluated on {ev['episodes']} new layouts with held-out instruction phrasings: success "
+        f"{100 * ev['success_rate']:.0f}%; module errors TAR3D {fmt(ev.get('TAR3D_cm'), ' cm')}, "
+        f"EE3D {fmt(ev.get('EE3D_cm'), ' cm')}, DISP {fmt(ev.get('DISP_cm'), ' cm')}",
+        "",
+        "A demo this small (a few dozen demonstrations, minutes of CPU training) shows the path working end to",
+        "end; it is not expected to succeed at the tasks. docs/ has the figures for full-size runs.",
+        "",
+        "step times: " + ", ".join(f"{k} {v:.0f}s" for k, v in step.times.items()) + f"; total {time.time() - t_start:.0f}s",
+    ]
+    summary = "\n".join(lines)
+    (out / "summary.md").write_text(summary + "\n")
+    print("\n" + summary)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

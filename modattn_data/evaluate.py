@@ -1,0 +1,258 @@
+"""`modattn-data eval`: roll a trained LeRobot policy out in the simulated scene.
+
+Works with any LeRobot policy trained on a modattn recording (ModAttn, or a baseline such as ACT):
+the checkpoint is loaded with LeRobot's own `from_pretrained` and processor pipelines, fed the
+scene's camera image, joint state and a fresh instruction, and its absolute end-effector goals are
+sent to the same OSC controller the experts use. Episodes are drawn like the recorder's (seeded
+layouts, targets, instructions, by default from the held-out `eval` phrasings) but with seeds that
+recording never uses.
+
+Reported: success rate per task and overall; for policies that expose their modules (ModAttn's
+`select_action_with_modules`), the paper's module errors in cm — TAR3D, EE3D and DISP against the
+simulator's truth — averaged over all steps.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from modattn_data.cli import CLIError
+from modattn_data.config import parse_config
+from modattn_data.experts import ScriptedExpert
+from modattn_data.instructions import SPLITS, generate
+from modattn_data.objects import OBJECT_NAMES
+from modattn_data.robots import robot_info
+from modattn_data.tasks import TASK_NAMES, TaskMonitor
+
+logger = logging.getLogger(__name__)
+
+EVAL_SEED_OFFSET = 1_000_000  # evaluation layouts never coincide with recorded ones
+MAX_STEPS = {"pick": 200, "push": 220, "putdown": 320}
+SUCCESS_HOLD = 10  # pick/push end once the predicate has held for this many steps
+
+
+@dataclass
+class EvalConfig:
+    """Roll a policy out in the simulated scene and report success rates and module errors."""
+
+    # Checkpoint folder (…/checkpoints/last/pretrained_model) or any folder saved by save_pretrained.
+    policy: str = ""
+    robot: str = "panda"
+    # pick, push, putdown or all.
+    task: str = "all"
+    episodes: int = 10
+    seed: int = 0
+    # Instruction phrasings: eval (held out from training), train or all.
+    instructions: str = "eval"
+    # Where to write results.json (and videos when --video).
+    out: str = ""
+    # Save an mp4 per episode.
+    video: bool = False
+    device: str = "cpu"
+    quiet: bool = False
+
+    def validate(self) -> None:
+        if not self.policy:
+            raise CLIError("--policy is required: a checkpoint folder (e.g. outputs/train/…/checkpoints/last/pretrained_model)")
+        p = Path(self.policy)
+        if not (p / "config.json").exists():
+            raise CLIError(f"{p} is not a saved LeRobot policy (no config.json); pass the pretrained_model folder")
+        try:
+            self.robot = robot_info(self.robot).name
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        if self.task not in (*TASK_NAMES, "all"):
+            raise CLIError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
+        if self.episodes < 1:
+            raise CLIError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.instructions not in SPLITS:
+            raise CLIError(f"--instructions must be one of {', '.join(SPLITS)}")
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return TASK_NAMES if self.task == "all" else (self.task,)
+
+
+def load_policy(path: str, device: str):
+    """A LeRobot policy and its pre/post-processors from a checkpoint folder."""
+    import modattn_train  # noqa: F401  (registers the `modattn` policy type)
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    cfg = PreTrainedConfig.from_pretrained(path)
+    cfg.device = device
+    policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
+    policy.to(device).eval()
+    pre, post = make_pre_post_processors(
+        cfg, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": device}}
+    )
+    return policy, pre, post
+
+
+def _camera_setup(policy) -> tuple[list[str], int]:
+    cams, size = [], None
+    for key, ft in policy.config.input_features.items():
+        if key.startswith("observation.images."):
+            cams.append(key.split(".", 2)[2])
+            size = int(ft.shape[-1])
+    if not cams:
+        raise CLIError("the policy takes no camera image; nothing in the scene can drive it")
+    return cams, size
+
+
+def _observation(env, obs: dict, cams: list[str], instruction: str) -> dict:
+    import torch
+
+    batch = {
+        f"observation.images.{c}": torch.from_numpy(np.ascontiguousarray(obs[f"{c}_image"])).permute(2, 0, 1)[None].float() / 255.0
+        for c in cams
+    }
+    state = np.concatenate([env.arm_qpos(), [env.gripper_opening()]]).astype(np.float32)
+    batch["observation.state"] = torch.from_numpy(state)[None]
+    batch["task"] = [instruction]
+    return batch
+
+
+def run_episode(env, policy, pre, post, cams, task, target, instruction, seed, frames=None) -> dict:
+    import torch
+
+    from modattn_data.episode import SETTLE_STEPS, reset_episode
+    from modattn_data.experts import make_expert
+
+    obs = reset_episode(env, seed)
+    hold = make_expert(task, env, target).hold_action()
+    for _ in range(SETTLE_STEPS):
+        obs, _, _, _ = env.step(hold)
+    policy.reset()
+    monitor = TaskMonitor(task, target).start(env)
+    ti = OBJECT_NAMES.index(target)
+    errs = {"TAR3D": [], "EE3D": [], "DISP": []}
+    held = 0
+    steps = 0
+    with_modules = hasattr(policy, "select_action_with_modules")
+    for steps in range(1, MAX_STEPS[task] + 1):
+        batch = pre(_observation(env, obs, cams, instruction))
+        with torch.inference_mode():
+            if with_modules:
+                action, modules = policy.select_action_with_modules(batch)
+            else:
+                action, modules = policy.select_action(batch), {}
+        action = post(action)
+        goal = action[0].detach().cpu().numpy().astype(np.float64)
+        env.sim.forward()
+        ee = env.world_to_base(env.grip_site_pos_world())
+        tgt = env.world_to_base(env.object_pos_world()[ti])
+        for name, truth in (("TAR3D", tgt), ("EE3D", ee), ("DISP", tgt - ee)):
+            if name in modules:
+                pred = np.asarray(modules[name].detach().cpu() if hasattr(modules[name], "detach") else modules[name])
+                errs[name].append(float(np.linalg.norm(pred.reshape(-1)[:3] - truth)))
+        if frames is not None:
+            frames.append(obs[f"{cams[0]}_image"].copy())
+        obs, _, _, _ = env.step(ScriptedExpert.to_controller(goal))
+        monitor.update(env)
+        held = held + 1 if monitor.success else 0
+        if task != "putdown" and held >= SUCCESS_HOLD:
+            break
+    return {
+        "task": task,
+        "target": target,
+        "instruction": instruction,
+        "seed": seed,
+        "success": bool(monitor.success),
+        "steps": steps,
+        **{f"{k}_cm": (100 * float(np.mean(v)) if v else None) for k, v in errs.items()},
+    }
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    from modattn_data.scene import make_env
+
+    cfg.validate()
+    policy, pre, post = load_policy(cfg.policy, cfg.device)
+    cams, size = _camera_setup(policy)
+    env = make_env(cfg.robot, camera_size=size, cameras=tuple(cams))
+    n_state = policy.config.input_features["observation.state"].shape[0]
+    if n_state != len(env.arm_joint_names()) + 1:
+        raise CLIError(
+            f"the policy expects a {n_state}-long observation.state, but {cfg.robot} gives "
+            f"{len(env.arm_joint_names()) + 1} (joints + gripper): it was trained on another robot; "
+            "fine-tune it on this robot's data first"
+        )
+    out = Path(cfg.out) if cfg.out else Path(cfg.policy) / "eval" / cfg.robot
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    t0 = time.time()
+    for i in tqdm(range(cfg.episodes), desc=f"eval {cfg.robot}", unit="ep", disable=cfg.quiet):
+        rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, EVAL_SEED_OFFSET + i]))
+        task = cfg.tasks[i % len(cfg.tasks)]
+        target = OBJECT_NAMES[int(rng.integers(len(OBJECT_NAMES)))]
+        instruction = generate(task, target, rng, split=cfg.instructions)
+        frames = [] if cfg.video else None
+        seed = int(np.random.SeedSequence([cfg.seed, EVAL_SEED_OFFSET + i, 0]).generate_state(1)[0])
+        r = run_episode(env, policy, pre, post, cams, task, target, instruction, seed, frames)
+        results.append(r)
+        if frames:
+            _write_video(out / f"episode_{i:03d}.mp4", frames, int(env.control_freq))
+    env.close()
+    summary = summarise(results)
+    summary.update(policy=cfg.policy, robot=cfg.robot, episodes=cfg.episodes, seconds=round(time.time() - t0, 1))
+    (out / "results.json").write_text(json.dumps({"summary": summary, "episodes": results}, indent=2) + "\n")
+    summary["results_file"] = str(out / "results.json")
+    return summary
+
+
+def summarise(results: list[dict]) -> dict:
+    s = {"success_rate": float(np.mean([r["success"] for r in results]))}
+    for task in TASK_NAMES:
+        rs = [r["success"] for r in results if r["task"] == task]
+        if rs:
+            s[f"success_{task}"] = float(np.mean(rs))
+    for k in ("TAR3D_cm", "EE3D_cm", "DISP_cm"):
+        vals = [r[k] for r in results if r[k] is not None]
+        s[k] = float(np.mean(vals)) if vals else None
+    return s
+
+
+def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
+    import av
+
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264" if "libx264" in av.codecs_available else "mpeg4", rate=fps)
+        stream.height, stream.width = frames[0].shape[:2]
+        stream.pix_fmt = "yuv420p"
+        for f in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def format_summary(s: dict) -> str:
+    lines = [f"success rate: {100 * s['success_rate']:.1f}% over {s['episodes']} episodes ({s['robot']})"]
+    for task in TASK_NAMES:
+        if f"success_{task}" in s:
+            lines.append(f"  {task:8s} {100 * s[f'success_{task}']:.1f}%")
+    errs = [f"{k[:-3]} {s[k]:.2f} cm" for k in ("TAR3D_cm", "EE3D_cm", "DISP_cm") if s.get(k) is not None]
+    if errs:
+        lines.append("module errors: " + ", ".join(errs))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = parse_config(EvalConfig, argv, prog="modattn-data eval")
+    summary = evaluate(cfg)
+    print(format_summary(summary))
+    print(f"results: {summary['results_file']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,435 @@
+"""`modattn-data label`: add attention-supervision labels (``label.*``) to a LeRobot dataset.
+
+    modattn-data label --root DIR --calib FILE [--robot R | --urdf PATH --ee-frame NAME]
+                       [--out DIR | --inplace] [--preview N] [--hierarchy SPEC.json] [--neighbours]
+
+Works the same on simulated and real datasets: the end-effector comes from Pinocchio FK of
+``observation.state``, the image points from the calibration; ``sim.*`` is read only for the target
+position rule (see ``modattn_data.labeling`` and docs/labeling.md). The labelled dataset is a new
+LeRobot dataset written with ``lerobot.datasets.dataset_tools.modify_features`` (videos copied, not
+re-encoded); the source is never modified unless ``--inplace``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from modattn_data.cli import CLIError
+
+logger = logging.getLogger(__name__)
+
+RECORDING_META = "modattn_recording.json"
+EPISODES_META = "modattn_episodes.jsonl"
+CALIBRATION_META = "modattn_calibration.json"
+LABELING_META = "modattn_labeling.json"
+LABEL_PREFIX = "label."
+
+
+@dataclass
+class LabelConfig:
+    root: Path
+    calib: Path
+    robot: str | None = None  # short name (modattn_data.robots.ROBOTS); default: from the recording
+    urdf: Path | None = None  # URDF or MJCF of another robot
+    ee_frame: str | None = None  # end-effector frame of --urdf
+    tool_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # in the EE frame, for --urdf
+    gripper: str | None = None  # robosuite gripper class; default: recording meta / robot default
+    out: Path | None = None  # default: <root>_labeled
+    inplace: bool = False
+    repo_id: str | None = None
+    preview: int = 0
+    preview_grid: tuple[int, int] = (28, 28)
+    hierarchy: Path | None = None
+    neighbours: bool = False
+    camera: str | None = None  # default: the calibration's camera
+
+    def __post_init__(self) -> None:
+        for name in ("root", "calib", "urdf", "out", "hierarchy"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Path):
+                setattr(self, name, Path(value))
+
+
+# -- argument parsing ----------------------------------------------------------------------------
+def _grid(text: str) -> tuple[int, int]:
+    parts = text.lower().split("x")
+    try:
+        vals = tuple(int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"grid must be N or HxW (e.g. 28 or 7x7), got {text!r}") from None
+    if len(vals) == 1:
+        vals = (vals[0], vals[0])
+    if len(vals) != 2 or min(vals) <= 0:
+        raise argparse.ArgumentTypeError(f"grid must be N or HxW with positive sizes, got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="modattn-data label", description=__doc__.split("\n\n")[0])
+    p.add_argument("--root", type=Path, required=True, help="source LeRobot dataset directory")
+    p.add_argument("--calib", type=Path, required=True, help="camera calibration JSON (modattn-data calibrate)")
+    p.add_argument("--robot", help="robot short name (panda, ur5e, kinova3, ...); default: the recording's robot")
+    p.add_argument("--urdf", type=Path, help="URDF or MJCF of a robot that is not built in (needs --ee-frame)")
+    p.add_argument("--ee-frame", help="end-effector frame name in --urdf")
+    p.add_argument("--tool-offset", type=float, nargs=3, metavar=("X", "Y", "Z"), default=(0.0, 0.0, 0.0),
+                   help="TCP offset in the --ee-frame frame, metres (with --urdf)")
+    p.add_argument("--gripper", help="robosuite gripper class (default: the recording's, else the robot's default)")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--out", type=Path, help="labelled dataset directory (default: <root>_labeled)")
+    out.add_argument("--inplace", action="store_true", help="replace the source dataset by the labelled one")
+    p.add_argument("--repo-id", help="repo id of the labelled dataset (default: local/<out dir name>)")
+    p.add_argument("--preview", type=int, default=0, metavar="N", help="write N preview PNGs to <out>/previews/")
+    p.add_argument("--preview-grid", type=_grid, default=(28, 28), metavar="HxW",
+                   help="patch grid drawn in the previews (default 28x28, the paper's)")
+    p.add_argument("--hierarchy", type=Path, help="hierarchy spec JSON (default: the paper's hierarchy)")
+    p.add_argument("--neighbours", action="store_true",
+                   help="mark the labels to use the point's patch plus its 8 neighbours (the paper's real-data labels)")
+    p.add_argument("--camera", help="camera key suffix (observation.images.<camera>); default: the calibration's")
+    return p
+
+
+def parse_config(argv: list[str]) -> LabelConfig:
+    ns = build_parser().parse_args(argv)
+    cfg = LabelConfig(
+        root=ns.root, calib=ns.calib, robot=ns.robot, urdf=ns.urdf, ee_frame=ns.ee_frame,
+        tool_offset=tuple(ns.tool_offset), gripper=ns.gripper, out=ns.out, inplace=ns.inplace,
+        repo_id=ns.repo_id, preview=ns.preview, preview_grid=ns.preview_grid, hierarchy=ns.hierarchy,
+        neighbours=ns.neighbours, camera=ns.camera,
+    )
+    validate_config(cfg)
+    return cfg
+
+
+def validate_config(cfg: LabelConfig) -> None:
+    if not (cfg.root / "meta" / "info.json").is_file():
+        raise CLIError(
+            f"{cfg.root} is not a LeRobot dataset (no meta/info.json); record one with `modattn-data record` "
+            "or pass the dataset's root directory"
+        )
+    if not cfg.calib.is_file():
+        raise CLIError(f"calibration file {cfg.calib} does not exist; write one with `modattn-data calibrate`")
+    if cfg.urdf is not None and cfg.robot is not None:
+        raise CLIError("pass either --robot or --urdf, not both")
+    if cfg.urdf is not None and not cfg.ee_frame:
+        raise CLIError("--urdf needs --ee-frame NAME (the end-effector frame of that model)")
+    if cfg.urdf is None and cfg.ee_frame:
+        raise CLIError("--ee-frame is only used with --urdf")
+    if cfg.preview < 0:
+        raise CLIError(f"--preview must be >= 0, got {cfg.preview}")
+    if cfg.out is not None and cfg.out.resolve() == cfg.root.resolve():
+        raise CLIError("--out is the source dataset; use --inplace to replace it")
+
+
+# -- reading the source dataset ------------------------------------------------------------------
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CLIError(f"cannot read {path}: {e}") from None
+
+
+def read_episode_meta(root: Path) -> list[dict]:
+    path = root / "meta" / EPISODES_META
+    if not path.is_file():
+        return []
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines()):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                raise CLIError(f"{path} line {i + 1} is not JSON: {e}") from None
+    return rows
+
+
+def _column_array(table, name: str) -> np.ndarray:
+    """A fixed-length numeric column of a pyarrow table as an (N, dim) numpy array."""
+    import pyarrow as pa
+
+    col = table.column(name).combine_chunks()
+    if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or pa.types.is_large_list(col.type):
+        return col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), -1)
+    return col.to_numpy(zero_copy_only=False).reshape(len(col), 1)
+
+
+def read_columns(root: Path, features: dict, names: list[str]) -> dict[str, np.ndarray]:
+    """Columns from every data parquet file, in the order `dataset_tools.modify_features` walks them."""
+    import pyarrow.parquet as pq
+
+    files = sorted((root / "data").glob("*/*.parquet"))
+    if not files:
+        raise CLIError(f"{root} has no data files (data/*/*.parquet); the dataset is incomplete")
+    parts: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    for f in files:
+        table = pq.read_table(f, columns=names)
+        for n in names:
+            parts[n].append(_column_array(table, n))
+    return {n: np.concatenate(v, axis=0) for n, v in parts.items()}
+
+
+def _feature_names(features: dict, key: str) -> list[str]:
+    names = features[key].get("names")
+    if isinstance(names, dict):  # older LeRobot layout {"motors": [...]}
+        names = next(iter(names.values()))
+    return [str(n) for n in names] if names else []
+
+
+def _image_size(feature: dict) -> tuple[int, int]:
+    shape = list(feature["shape"])
+    names = feature.get("names") or []
+    if "height" in names and "width" in names:
+        return int(shape[names.index("width")]), int(shape[names.index("height")])
+    if len(shape) == 3 and shape[-1] in (1, 3, 4):
+        return int(shape[1]), int(shape[0])
+    return int(shape[2]), int(shape[1])
+
+
+# -- set-up: robot model, calibration, hierarchy -------------------------------------------------
+def build_arm(cfg: LabelConfig, recording: dict, info: dict):
+    from modattn_data.kinematics import ArmKinematics, KinematicsError
+    from modattn_data.robots import robot_info
+
+    try:
+        if cfg.urdf is not None:
+            return ArmKinematics.from_file(cfg.urdf, cfg.ee_frame, cfg.tool_offset), None
+        name = cfg.robot or recording.get("robot") or info.get("robot_type")
+        if not name:
+            raise CLIError("the dataset does not name its robot; pass --robot R (or --urdf PATH --ee-frame NAME)")
+        try:
+            rinfo = robot_info(str(name))
+        except ValueError as e:
+            raise CLIError(f"{e}; for another robot pass --urdf PATH --ee-frame NAME") from None
+        data_robot = recording.get("robot")
+        if cfg.robot and data_robot and robot_info(str(data_robot)).name != rinfo.name:
+            raise CLIError(f"--robot {cfg.robot} but the dataset was recorded with {data_robot}")
+        gripper = cfg.gripper or recording.get("gripper")
+        arm = ArmKinematics.for_robosuite(rinfo.robosuite_name, gripper=gripper)
+        rec_offset = recording.get("grasp_site_offset")
+        if rec_offset is not None and np.abs(np.asarray(rec_offset, float) - arm.tool_offset).max() > 1e-6:
+            logger.warning("the recording's grasp-site offset %s differs from the gripper model's %s; using the model's",
+                           rec_offset, arm.tool_offset.tolist())
+        return arm, rinfo.name
+    except KinematicsError as e:
+        raise CLIError(str(e)) from None
+
+
+def load_calibration(cfg: LabelConfig):
+    from modattn_data.calibration import CalibrationError, CameraCalibration
+
+    try:
+        return CameraCalibration.load(cfg.calib)
+    except CalibrationError as e:
+        raise CLIError(f"bad calibration file: {e}") from None
+
+
+def load_hierarchy(cfg: LabelConfig):
+    from modattn_data.hierarchy import HierarchySpec, HierarchySpecError, default_hierarchy
+
+    if cfg.hierarchy is None:
+        return default_hierarchy()
+    if not cfg.hierarchy.is_file():
+        raise CLIError(f"hierarchy spec {cfg.hierarchy} does not exist")
+    try:
+        return HierarchySpec.load(cfg.hierarchy)
+    except (HierarchySpecError, TypeError) as e:
+        raise CLIError(f"bad hierarchy spec {cfg.hierarchy}: {e}") from None
+
+
+def check_hierarchy(spec, features: set[str]) -> None:
+    """Every module target and image point of the spec must exist in the labelled dataset."""
+    for m in spec.modules:
+        if m.target is not None and m.target != "action" and m.target not in features:
+            raise CLIError(
+                f"hierarchy module {m.name} regresses {m.target!r}, which the labelled dataset does not have; "
+                f"label features: {sorted(f for f in features if f.startswith(LABEL_PREFIX))}"
+            )
+    for point in spec.image_points:
+        if f"label.{point}_uv" not in features:
+            raise CLIError(f"hierarchy reads image:{point} but the labeler makes no label.{point}_uv "
+                           "(points: ee, target)")
+
+
+@contextlib.contextmanager
+def _quiet_torchcodec_probe():
+    """modify_features reopens the new dataset with LeRobot's default video backend, whose probe logs
+    a long traceback when torchcodec is installed but cannot load (we decode with pyav anyway)."""
+    probe = logging.getLogger("lerobot.utils.import_utils")
+    level = probe.level
+    probe.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        probe.setLevel(level)
+
+
+# -- the command ---------------------------------------------------------------------------------
+def label_dataset(cfg: LabelConfig) -> Path:
+    """Label ``cfg.root`` and return the labelled dataset's root."""
+    from lerobot.datasets.compute_stats import compute_episode_stats
+    from lerobot.datasets.dataset_tools import modify_features
+    from lerobot.datasets.io_utils import load_stats, write_stats
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from modattn_data.calibration import CalibrationMismatch
+    from modattn_data.kinematics import KinematicsError
+    from modattn_data.labeling import LABEL_FEATURES, LabelInputs, compute_labels
+
+    t0 = time.perf_counter()
+    validate_config(cfg)
+    root = cfg.root
+    info = _read_json(root / "meta" / "info.json")
+    features = info.get("features", {})
+    recording = _read_json(root / "meta" / RECORDING_META) if (root / "meta" / RECORDING_META).is_file() else {}
+
+    if "observation.state" not in features:
+        raise CLIError(
+            f"{root}: observation.state is missing (the joint values the labeler needs); record with "
+            "`modattn-data record`, or record the arm's joint positions as observation.state"
+        )
+    state_names = _feature_names(features, "observation.state")
+    if not state_names:
+        raise CLIError(f"{root}: observation.state has no names; the labeler matches joints by name "
+                       "(docs/data_contract.md): write the joint names into the feature's 'names'")
+
+    calib = load_calibration(cfg)
+    camera = cfg.camera or calib.camera
+    cam_key = f"observation.images.{camera}"
+    visual = [k for k, f in features.items() if f.get("dtype") in ("video", "image")]
+    if cam_key not in features:
+        raise CLIError(f"{root} has no {cam_key} (the calibration's camera {camera!r}); image features: {visual}; "
+                       "pass --camera or a calibration for one of them")
+    arm, robot_name = build_arm(cfg, recording, info)
+    data_robot = recording.get("robot") or robot_name or info.get("robot_type")
+    try:
+        calib.check_matches(image_size=_image_size(features[cam_key]), robot=str(data_robot) if data_robot else None)
+    except CalibrationMismatch as e:
+        raise CLIError(str(e)) from None
+    try:
+        arm.state_columns(state_names)
+    except KinematicsError as e:
+        raise CLIError(str(e)) from None
+    spec = load_hierarchy(cfg)
+    check_hierarchy(spec, set(features) | set(LABEL_FEATURES))
+
+    # columns
+    wanted = ["observation.state", "episode_index"]
+    optional = ["action", "sim.target_pos", "sim.object_pos", "sim.target_index"]
+    wanted += [k for k in optional if k in features]
+    cols = read_columns(root, features, wanted)
+    episode_target = None
+    if "sim.target_index" not in cols:
+        from modattn_data.objects import OBJECT_NAMES
+
+        episode_target = {}
+        for row in read_episode_meta(root):
+            if "episode_index" in row and row.get("target") in OBJECT_NAMES:
+                episode_target[int(row["episode_index"])] = OBJECT_NAMES.index(row["target"])
+    inputs = LabelInputs(
+        state=cols["observation.state"],
+        state_names=state_names,
+        episode_index=cols["episode_index"].reshape(-1),
+        action=cols.get("action"),
+        action_names=_feature_names(features, "action") if "action" in features else None,
+        sim_target_pos=cols.get("sim.target_pos"),
+        sim_object_pos=cols.get("sim.object_pos"),
+        sim_target_index=cols["sim.target_index"].reshape(-1) if "sim.target_index" in cols else None,
+        episode_target_index=episode_target or None,
+    )
+    try:
+        labels, report = compute_labels(inputs, arm, calib)
+    except ValueError as e:
+        raise CLIError(f"{root}: {e}") from None
+    t_labels = time.perf_counter() - t0
+    if report.n_invalid_joints:
+        logger.warning("%d of %d frames have NaN/inf joint values: flagged label.valid = 0, labels NaN",
+                       report.n_invalid_joints, report.n_frames)
+    if report.episodes_without_grasp:
+        logger.warning("the gripper never closes in episode(s) %s: no target there (label.valid = 0)",
+                       report.episodes_without_grasp)
+    logger.info("labels for %d frames in %.2f s (target rule: %s; EE visible %.1f%%, target visible %.1f%%)",
+                report.n_frames, t_labels, report.target_rule, 100 * report.ee_visible_fraction,
+                100 * report.target_visible_fraction)
+
+    # write
+    out = cfg.root.with_name(cfg.root.name + ".labeling-tmp") if cfg.inplace else (
+        cfg.out or cfg.root.with_name(cfg.root.name + "_labeled"))
+    if out.exists():
+        raise CLIError(f"output {out} already exists; pass another --out or remove it")
+    repo_id = cfg.repo_id or f"local/{(cfg.root if cfg.inplace else out).name}"
+    src = LeRobotDataset(repo_id=f"local/{root.name}", root=root, video_backend="pyav")
+    old_labels = [k for k in src.meta.features if k.startswith(LABEL_PREFIX)]
+    if old_labels:
+        logger.info("replacing the existing label features %s", old_labels)
+    add = {k: (labels[k], {**LABEL_FEATURES[k], "shape": list(LABEL_FEATURES[k]["shape"])}) for k in LABEL_FEATURES}
+    stripped = out.with_name(out.name + ".unlabelled-tmp")
+    with _quiet_torchcodec_probe():
+        if old_labels:  # modify_features refuses to add a feature that exists, even one it removes
+            shutil.rmtree(stripped, ignore_errors=True)
+            src = modify_features(src, remove_features=old_labels, output_dir=stripped, repo_id=repo_id)
+        try:
+            modify_features(src, add_features=add, output_dir=out, repo_id=repo_id)
+        finally:
+            shutil.rmtree(stripped, ignore_errors=True)
+
+    # stats of the new features over the valid frames (modify_features only carries the old ones)
+    valid = labels["label.valid"][:, 0] > 0
+    stats = load_stats(out) or {}
+    if valid.any():
+        new_stats = compute_episode_stats({k: v[valid] for k, v in labels.items()}, LABEL_FEATURES)
+        stats.update(new_stats)
+    else:
+        logger.warning("no valid frame: no statistics for the label features")
+    write_stats(stats, out)
+
+    # side files
+    for f in sorted((root / "meta").glob("modattn_*.json*")):
+        if f.name not in (CALIBRATION_META, "modattn_hierarchy.json", LABELING_META):
+            shutil.copy2(f, out / "meta" / f.name)
+    spec.save(out / "meta" / "modattn_hierarchy.json")
+    calib.save(out / "meta" / CALIBRATION_META)
+    summary = {
+        "source": str(cfg.root.resolve()),
+        "robot_model": arm.source,
+        "ee_frame": arm.ee_frame,
+        "gripper": arm.gripper,
+        "tool_offset": arm.tool_offset.tolist(),
+        "camera": camera,
+        "target_rule": report.target_rule,
+        "neighbours": bool(cfg.neighbours),
+        "frames": report.n_frames,
+        "invalid_joint_frames": report.n_invalid_joints,
+        "no_target_frames": report.n_no_target,
+        "episodes_without_grasp": report.episodes_without_grasp,
+        "ee_visible_fraction": report.ee_visible_fraction,
+        "target_visible_fraction": report.target_visible_fraction,
+    }
+    (out / "meta" / LABELING_META).write_text(json.dumps(summary, indent=2) + "\n")
+
+    if cfg.inplace:
+        old = cfg.root.with_name(cfg.root.name + ".labeling-old")
+        cfg.root.rename(old)
+        out.rename(cfg.root)
+        shutil.rmtree(old)
+        out = cfg.root
+    if cfg.preview:
+        from modattn_data.preview import write_previews
+
+        write_previews(out, cam_key, cfg.preview, cfg.preview_grid, neighbours=1 if cfg.neighbours else 0)
+    logger.info("labelled dataset written to %s in %.1f s", out, time.perf_counter() - t0)
+    return out
+
+
+def main(argv: list[str]) -> int:
+    cfg = parse_config(argv)
+    out = label_dataset(cfg)
+    print(f"labelled dataset: {out}")
+    return 0

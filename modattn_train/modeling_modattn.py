@@ -1,0 +1,426 @@
+"""`ModAttnPolicy`: LeRobot policy for ModAttn (supervised attention + hierarchical modularity).
+
+Batches reach `forward` after LeRobot's preprocessor (images, state and action normalised with the
+dataset's stats). The ``label.*`` targets come from the batch when present, otherwise from the
+labelled dataset by frame ``index`` (see `labels.py` for why). Regression targets are normalised with
+the dataset's stats for the loss; reported errors are de-normalised (metres for positions).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import deque
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor
+
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from modattn_data.hierarchy import IMAGE_PREFIX, SPEC_FILENAME, HierarchySpec
+
+from .configuration_modattn import ENCODER_GROUPS, ModAttnConfig
+from .curriculum import Curriculum
+from .labels import (
+    VALID_KEY,
+    LabelNormalizer,
+    LabelTable,
+    point_of_uv_target,
+    required_label_keys,
+    uv_key,
+    visible_key,
+)
+from .losses import (
+    attention_on,
+    masked_cross_entropy,
+    masked_mean,
+    masked_mse,
+    pair_heads,
+    supervised_attention_loss,
+    uv_to_patch,
+)
+from .network import ModAttnNet
+from .text_encoder import SentenceEncoder
+
+logger = logging.getLogger(__name__)
+
+
+def _object_names_from_dataset(root: Path) -> list[str] | None:
+    rec = root / "meta" / "modattn_recording.json"
+    if rec.exists():
+        try:
+            data = json.loads(rec.read_text())
+        except json.JSONDecodeError:
+            data = {}
+        for key in ("object_names", "objects"):
+            names = data.get(key)
+            if isinstance(names, list) and all(isinstance(n, str) for n in names):
+                return list(names)
+    return None
+
+
+def _default_object_names() -> list[str] | None:
+    try:
+        from modattn_data.objects import OBJECT_NAMES
+    except Exception:  # robosuite missing or broken: names are cosmetic
+        return None
+    return list(OBJECT_NAMES)
+
+
+class ModAttnPolicy(PreTrainedPolicy):
+    config_class = ModAttnConfig
+    name = "modattn"
+
+    def __init__(self, config: ModAttnConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
+        super().__init__(config)
+        self._fill_config_from_dataset(config, dataset_meta, dataset_stats)
+        config.validate_features()
+        self.config = config
+        self.spec = HierarchySpec.from_dict(json.loads(config.hierarchy_json))
+        self._check_modules(config.freeze_modules, "freeze_modules")
+        self._check_modules(config.reinit_modules, "reinit_modules")
+
+        text = SentenceEncoder(config.text_encoder, config.text_encoder_path, frozen=config.freeze_text_encoder)
+        if config.freeze_text_encoder:
+            object.__setattr__(self, "_text_encoder", text)  # not a submodule: not saved, stays on CPU
+        else:
+            self.text_encoder = text
+        state_dim = config.robot_state_feature.shape[0]
+        action_dim = config.action_feature.shape[0]
+        self.net = ModAttnNet(
+            config, self.spec, state_dim, action_dim, text.dim, len(config.target_names),
+            dict(config.label_dims), list(config.class_targets),
+        )
+        self.label_norm = LabelNormalizer(dict(config.label_dims), dataset_stats)
+        trainable = [m for m in self.spec.curriculum() if m not in config.freeze_modules]
+        if not trainable:
+            raise ValueError("freeze_modules freezes every module: nothing would be trained")
+        self.curriculum = Curriculum(
+            trainable, config.curriculum_patience, config.curriculum_min_delta, config.curriculum_min_steps,
+            config.curriculum_max_steps, enabled=config.hierarchical,
+            min_delta_abs=config.curriculum_min_delta_abs,
+        )
+        self.label_keys = required_label_keys(self.spec) + [VALID_KEY]
+        # heads that carry each (module, input) supervision pair, and the heads shown as a module's
+        # image attention (those of its image pairs, else all)
+        self.pair_heads: dict[str, dict[str, list[int]]] = {}
+        self.image_heads: dict[str, list[int]] = {}
+        for m in self.spec.modules:
+            groups = pair_heads(len(m.inputs), config.n_heads, config.attention_heads)
+            self.pair_heads[m.name] = dict(zip(m.inputs, groups, strict=True))
+            img = sorted({h for inp, g in self.pair_heads[m.name].items() if inp.startswith(IMAGE_PREFIX) for h in g})
+            self.image_heads[m.name] = img or list(range(config.n_heads))
+        self._label_table: LabelTable | None = None
+        if dataset_meta is not None:
+            keys = [k for k in self.label_keys if k in dataset_meta.features]
+            self._label_table = LabelTable(dataset_meta.root, keys)
+        self._apply_freeze()
+        self._val_sum, self._val_n = 0.0, 0
+        self._win_sum, self._win_n = 0.0, 0
+        self._seen_validation = False
+        self._last_stage_loss: float | None = None
+        self.last_module_outputs: dict | None = None
+        self.reset()
+
+    # -- construction helpers ---------------------------------------------------------------------
+    @staticmethod
+    def _fill_config_from_dataset(config: ModAttnConfig, meta, stats: dict | None) -> None:
+        """Complete the config from the labelled dataset (spec, label sizes, classes, joint count)."""
+        config._transferred_from_state_dim = None
+        if meta is not None:
+            if config.hierarchy_json is None:
+                spec = HierarchySpec.load(Path(meta.root) / "meta" / SPEC_FILENAME)
+                config.hierarchy_json = json.dumps(spec.to_dict())
+            st = meta.features.get(OBS_STATE)
+            if st is not None and config.input_features and OBS_STATE in config.input_features:
+                old = config.input_features[OBS_STATE].shape[0]
+                if old != st["shape"][0]:
+                    logger.info(
+                        "transfer: the dataset's robot has %d state dims, the checkpoint's %d; "
+                        "re-creating the proprioception encoder (PROPRIO)", st["shape"][0], old,
+                    )
+                    config.input_features[OBS_STATE] = PolicyFeature(type=FeatureType.STATE, shape=tuple(st["shape"]))
+                    config._transferred_from_state_dim = old
+        if config.hierarchy_json is None:
+            raise ValueError(
+                "no hierarchy spec: train on a labelled dataset (it has meta/modattn_hierarchy.json; "
+                "run `modattn-data label`) or set --policy.hierarchy_json"
+            )
+        spec = HierarchySpec.from_dict(json.loads(config.hierarchy_json))
+        if config.label_dims is None or config.class_targets is None:
+            if meta is None:
+                raise ValueError("label_dims/class_targets are unknown: build the policy from a labelled dataset")
+            label_dims, class_targets = {}, []
+            for m in spec.modules:
+                if m.target is None or m.target == "action":
+                    continue
+                ft = meta.features.get(m.target)
+                if ft is None:
+                    raise ValueError(
+                        f"module {m.name} regresses {m.target!r}, which the dataset at {meta.root} lacks: "
+                        "label it with `modattn-data label`"
+                    )
+                if "int" in ft["dtype"]:
+                    class_targets.append(m.target)
+                else:
+                    label_dims[m.target] = int(ft["shape"][0])
+            config.label_dims, config.class_targets = label_dims, class_targets
+        if config.target_names is None:
+            names = (_object_names_from_dataset(Path(meta.root)) if meta is not None else None) or _default_object_names()
+            n = len(names) if names else 0
+            for key in config.class_targets:
+                st = (stats or {}).get(key, {})
+                if "max" in st:
+                    n = max(n, int(torch.as_tensor(st["max"]).max().item()) + 1)
+            if names is None or len(names) < n:
+                names = (names or []) + [f"object_{i}" for i in range(len(names or []), n)]
+            config.target_names = names if names else ["object_0"]
+
+    def _check_modules(self, names: list[str], option: str) -> None:
+        valid = set(self.spec.module_names) | set(ENCODER_GROUPS)
+        bad = [n for n in names if n not in valid]
+        if bad:
+            raise ValueError(f"{option}: unknown module(s) {bad}; valid: {sorted(valid)}")
+
+    def _group_prefixes(self, name: str) -> list[str]:
+        if name == "VISION":
+            return ["net.vision."]
+        if name == "LANGUAGE":
+            return ["net.text_proj.", "text_encoder."]
+        if name == "PROPRIO":
+            return ["net.proprio."]
+        return [f"net.blocks.{name}.", f"net.decoders.{name}.", f"net.slots.{name}"]
+
+    def _apply_freeze(self) -> None:
+        prefixes = [p for n in self.config.freeze_modules for p in self._group_prefixes(n)]
+        frozen = 0
+        for pname, p in self.named_parameters():
+            if any(pname == pre or pname.startswith(pre) for pre in prefixes):
+                p.requires_grad_(False)
+                frozen += p.numel()
+        if prefixes:
+            logger.info("frozen %s (%d parameters)", ", ".join(self.config.freeze_modules), frozen)
+
+    @classmethod
+    def _load_as_safetensor(cls, model: "ModAttnPolicy", model_file: str, map_location: str, strict: bool):
+        """Load weights, dropping tensors whose shape changed (PROPRIO on transfer) or that are re-initialised."""
+        from safetensors.torch import load_file
+
+        state = load_file(model_file, device="cpu")
+        own = model.state_dict()
+        reinit = [p for n in model.config.reinit_modules for p in model._group_prefixes(n)]
+        dropped = []
+        for k in list(state):
+            if k in own and own[k].shape != state[k].shape:
+                dropped.append(k)
+                state.pop(k)
+            elif any(k == pre or k.startswith(pre) for pre in reinit):
+                dropped.append(k)
+                state.pop(k)
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        missing = [k for k in missing if k not in dropped]
+        if missing or unexpected:
+            logger.warning("checkpoint keys missing: %s; unexpected: %s", missing, unexpected)
+        if dropped:
+            logger.info("kept fresh weights for %d tensors: %s", len(dropped), sorted({k.rsplit('.', 2)[0] for k in dropped}))
+        if model.config._transferred_from_state_dim is not None or model.config.reinit_modules:
+            model.curriculum.reset()
+            logger.info("transfer: curriculum restarts at stage 0 (%s)", model.curriculum.stages[0])
+        model._apply_freeze()
+        return model
+
+    # -- LeRobot API ------------------------------------------------------------------------------
+    def get_optim_params(self) -> list:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def reset(self):
+        self._action_queue = deque([], maxlen=self.config.n_action_steps)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if mode and getattr(self, "_val_n", 0) > 0:
+            # lerobot-train's held-out eval ran forward() in eval mode: one validation round.
+            self._seen_validation = True
+            self.curriculum.observe(self._val_sum / self._val_n)
+            self._val_sum, self._val_n = 0.0, 0
+        return self
+
+    def update(self) -> None:
+        """Called by lerobot-train after each optimizer step: curriculum step budget and loss windows."""
+        self.curriculum.step()
+        if self._last_stage_loss is not None:
+            self._win_sum += self._last_stage_loss
+            self._win_n += 1
+        if self._win_n >= self.config.curriculum_window:
+            if not self._seen_validation:
+                self.curriculum.observe(self._win_sum / self._win_n)
+            self._win_sum, self._win_n = 0.0, 0
+
+    # -- forward ----------------------------------------------------------------------------------
+    def _text(self) -> SentenceEncoder:
+        return self._text_encoder if self.config.freeze_text_encoder else self.text_encoder
+
+    def _encode(self, batch: dict) -> dict:
+        cfg = self.config
+        img = batch[cfg.camera_key]
+        if img.dim() == 5:  # (B, T, C, H, W) with n_obs_steps = 1
+            img = img[:, -1]
+        if img.shape[-1] != cfg.image_size or img.shape[-2] != cfg.image_size:
+            img = F.interpolate(img, size=(cfg.image_size, cfg.image_size), mode="bilinear",
+                                align_corners=False, antialias=True)
+        state = batch[OBS_STATE]
+        if state.dim() == 3:
+            state = state[:, -1]
+        task = batch.get("task")
+        if task is None:
+            raise KeyError("the batch has no 'task' (the language instruction)")
+        if isinstance(task, str):
+            task = [task] * img.shape[0]
+        lang = self._text()(list(task)).to(img.device)
+        return self.net(img, lang, state)
+
+    def _labels(self, batch: dict, device) -> dict[str, Tensor]:
+        missing = [k for k in self.label_keys if k not in batch]
+        labels = {k: batch[k] for k in self.label_keys if k in batch}
+        if missing:
+            if self._label_table is None or "index" not in batch:
+                raise KeyError(
+                    f"the batch lacks {missing} and the policy has no label table: build it from a labelled "
+                    "dataset (make_policy(cfg, ds_meta=...)) or pass label.* in the batch"
+                )
+            looked_up = self._label_table.lookup(batch["index"])
+            labels.update({k: v for k, v in looked_up.items() if k in missing})
+        out = {}
+        for k, v in labels.items():
+            v = torch.as_tensor(v).to(device)
+            out[k] = v.reshape(v.shape[0], -1) if v.dim() != 1 else v.reshape(-1, 1)
+        return out
+
+    def _frame_mask(self, labels: dict, b: int, device, point: str | None = None) -> Tensor:
+        mask = torch.ones(b, device=device, dtype=torch.bool)
+        if VALID_KEY in labels:
+            mask &= labels[VALID_KEY].reshape(b) > 0.5
+        if point is not None:
+            mask &= labels[visible_key(point)].reshape(b) > 0.5
+        return mask
+
+    def compute_losses(self, batch: dict, out: dict) -> tuple[dict[str, Tensor], dict[str, float]]:
+        """Per-module loss tensors (attention + task) and logging metrics."""
+        cfg = self.config
+        dev = out["slots"][self.spec.module_names[0]].device
+        b = out["slots"][self.spec.module_names[0]].shape[0]
+        labels = self._labels(batch, dev)
+        g = cfg.grid_size
+        losses: dict[str, Tensor] = {}
+        metrics: dict[str, float] = {}
+        for m in self.spec.modules:
+            total = torch.zeros((), device=dev)
+            # supervised attention: one (slot, key) pair per input of the module, on the pair's heads
+            for inp in m.inputs:
+                attn = out["attn"][m.name][:, self.pair_heads[m.name][inp]]
+                if inp.startswith(IMAGE_PREFIX):
+                    pt = inp[len(IMAGE_PREFIX):]
+                    key, inside = uv_to_patch(labels[uv_key(pt)], g, g)
+                    mask = self._frame_mask(labels, b, dev, pt) & inside
+                    mass = attention_on(attn, key, image_grid=(g, g), neighbors=cfg.attention_patch_neighbors)
+                    peak = attn.mean(1)[:, : g * g].argmax(1) == key
+                    metrics[f"{m.name}_peak_acc_{pt}"] = masked_mean(peak.float(), mask).item()
+                else:
+                    key = torch.full((b,), self.net.token_index(inp), device=dev, dtype=torch.long)
+                    mask = self._frame_mask(labels, b, dev)
+                    mass = attention_on(attn, key)
+                la = supervised_attention_loss(mass, mask, cfg.attention_loss)
+                metrics[f"{m.name}_attn_{inp.replace(IMAGE_PREFIX, 'img_')}"] = mass.detach().mean().item()
+                if cfg.supervised_attention:
+                    total = total + cfg.attention_loss_weight * la
+            # task loss of the module's decoder
+            if m.target == "action":
+                pred = out["outputs"][m.name].view(b, cfg.chunk_size, -1)
+                target = batch[ACTION]
+                pad = batch.get("action_is_pad")
+                valid = ~pad if pad is not None else torch.ones(target.shape[:2], dtype=torch.bool, device=dev)
+                lt = masked_mean((pred - target).abs(), valid)
+                metrics[f"{m.name}_l1"] = lt.item()
+                total = total + cfg.action_loss_weight * lt
+            elif m.target in cfg.class_targets:
+                logits = out["outputs"][m.name]
+                target = labels[m.target].reshape(b)
+                mask = self._frame_mask(labels, b, dev)
+                lt = masked_cross_entropy(logits, target, mask)
+                metrics[f"{m.name}_acc"] = masked_mean((logits.argmax(1) == target).float(), mask).item()
+                total = total + cfg.task_loss_weight * lt
+            elif m.target is not None:
+                pred = out["outputs"][m.name]
+                raw = labels[m.target].float()
+                target = self.label_norm.normalize(m.target, raw)
+                mask = self._frame_mask(labels, b, dev, point_of_uv_target(m.target))
+                lt = masked_mse(pred, target, mask)
+                err = (self.label_norm.unnormalize(m.target, pred.detach()) - torch.nan_to_num(raw)).norm(dim=-1)
+                unit = "uv" if point_of_uv_target(m.target) else "m"
+                metrics[f"{m.name}_err_{unit}"] = masked_mean(err, mask).item()
+                total = total + cfg.task_loss_weight * lt
+            losses[m.name] = total
+        return losses, metrics
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        out = self._encode(batch)
+        losses, metrics = self.compute_losses(batch, out)
+        active = self.curriculum.active()
+        loss = sum(losses[m] for m in active)
+        metrics.update({f"loss_{m}": v.item() for m, v in losses.items()})
+        metrics["stage"] = float(self.curriculum.index)
+        stage_loss = loss.item()
+        if self.training:
+            self._last_stage_loss = stage_loss
+        else:
+            self._val_sum += stage_loss
+            self._val_n += 1
+        return loss, metrics
+
+    # -- inference --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor]) -> Tensor:
+        self.eval()
+        out = self._encode(batch)
+        self.last_module_outputs = self.module_outputs(out)
+        ctrl = [m.name for m in self.spec.modules if m.target == "action"]
+        if not ctrl:
+            raise ValueError("the hierarchy has no controller module (target 'action')")
+        b = out["outputs"][ctrl[0]].shape[0]
+        return out["outputs"][ctrl[0]].view(b, self.config.chunk_size, -1)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor]) -> Tensor:
+        self.eval()
+        if len(self._action_queue) == 0:
+            actions = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
+            self._action_queue.extend(actions.transpose(0, 1))
+        return self._action_queue.popleft()
+
+    @torch.no_grad()
+    def select_action_with_modules(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """Like `select_action`, plus every module's output of the last network call (see `module_outputs`)."""
+        action = self.select_action(batch)
+        return action, self.last_module_outputs
+
+    def module_outputs(self, out: dict) -> dict:
+        """De-normalised module outputs: positions in metres, uv in [0, 1], the picked object, and each
+        module's attention over the image grid (B, G, G) (mean of the heads of its image pairs)."""
+        g = self.config.grid_size
+        res: dict = {}
+        for m in self.spec.modules:
+            heads = self.image_heads[m.name]
+            entry: dict = {"attention_image": out["attn"][m.name][:, heads].mean(1)[:, : g * g].reshape(-1, g, g).cpu()}
+            pred = out["outputs"].get(m.name)
+            if pred is not None and m.target in self.config.class_targets:
+                prob = pred.softmax(-1).cpu()
+                entry["probs"] = prob
+                entry["index"] = prob.argmax(-1)
+                entry["names"] = [self.config.target_names[i] for i in entry["index"].tolist()]
+            elif pred is not None and m.target != "action":
+                entry["value"] = self.label_norm.unnormalize(m.target, pred).cpu()
+            res[m.name] = entry
+        return res

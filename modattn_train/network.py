@@ -1,0 +1,177 @@
+"""The ModAttn network: modality encoders, one attention block + register slot per module, decoders.
+
+Tokens (keys/values) of the attention layers, in this order:
+``[image patches (Gh*Gw) | language (1) | proprioception (1) | register slots (one per module)]``.
+Register slots are the queries. Layer ``l`` runs the blocks of the modules the spec hosts in layer
+``l``; each reads all tokens (including the slots written by earlier layers) and writes its own slot.
+A slot keeps its value after its layer, so it "stores the output of a module" (paper, App.). Each
+module owns its query/key/value projections, feed-forward and decoder, so a module can be frozen,
+re-initialised or transferred on its own.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+from modattn_data.hierarchy import HierarchySpec
+
+from .configuration_modattn import ModAttnConfig
+
+
+def mlp(d_in: int, hidden: list[int], d_out: int, dropout: float = 0.0) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    d = d_in
+    for h in hidden:
+        layers += [nn.Linear(d, h), nn.GELU()]
+        if dropout > 0:
+            layers.append(nn.Dropout(dropout))
+        d = h
+    layers.append(nn.Linear(d, d_out))
+    return nn.Sequential(*layers)
+
+
+def _norm(c: int) -> nn.GroupNorm:
+    return nn.GroupNorm(min(8, c), c)
+
+
+class ResBlock(nn.Module):
+    def __init__(self, c: int):
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.Conv2d(c, c, 3, 1, 1, bias=False), _norm(c), nn.ReLU(inplace=True),
+            nn.Conv2d(c, c, 3, 1, 1, bias=False), _norm(c),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.relu(x + self.body(x))
+
+
+class ImageEncoder(nn.Module):
+    """CNN (paper Tab. image encoder for the `paper` preset) -> (B, Gh*Gw, D) tokens + 2-D positions."""
+
+    def __init__(self, cfg: ModAttnConfig):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = 3
+        for k, c, s in zip(cfg.cnn_kernels, cfg.cnn_channels, cfg.cnn_strides, strict=True):
+            layers += [nn.Conv2d(c_in, c, k, s, k // 2, bias=False), _norm(c), nn.ReLU(inplace=True)]
+            c_in = c
+        layers += [ResBlock(c_in) for _ in range(cfg.cnn_res_blocks)]
+        layers.append(nn.Conv2d(c_in, cfg.dim_model, 1))
+        self.cnn = nn.Sequential(*layers)
+        g = cfg.grid_size
+        self.grid = g
+        self.pos_row = nn.Parameter(torch.randn(g, cfg.dim_model) * 0.02)
+        self.pos_col = nn.Parameter(torch.randn(g, cfg.dim_model) * 0.02)
+
+    def forward(self, img: Tensor) -> Tensor:
+        x = self.cnn(img)  # (B, D, Gh, Gw)
+        b, d, gh, gw = x.shape
+        x = x.flatten(2).transpose(1, 2)  # (B, Gh*Gw, D), row-major: token = row * Gw + col
+        pos = (self.pos_row[:gh, None, :] + self.pos_col[None, :gw, :]).reshape(gh * gw, d)
+        return x + pos
+
+
+class ModuleBlock(nn.Module):
+    """One module: its slot (the query) attends over all tokens; residual + feed-forward."""
+
+    def __init__(self, dim: int, heads: int, ff: int, dropout: float):
+        super().__init__()
+        self.heads = heads
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim)
+        self.v = nn.Linear(dim, dim)
+        self.o = nn.Linear(dim, dim)
+        self.ff = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, ff), nn.GELU(), nn.Linear(ff, dim))
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, slot: Tensor, tokens: Tensor) -> tuple[Tensor, Tensor]:
+        """slot (B, D), tokens (B, N, D) -> new slot (B, D), attention map (B, H, N) (softmax over N)."""
+        b, n, d = tokens.shape
+        h, dh = self.heads, d // self.heads
+        q = self.q(self.norm_q(slot)).view(b, h, 1, dh)
+        kv = self.norm_kv(tokens)
+        k = self.k(kv).view(b, n, h, dh).transpose(1, 2)  # (B, H, N, dh)
+        v = self.v(kv).view(b, n, h, dh).transpose(1, 2)
+        attn = torch.softmax((q @ k.transpose(-1, -2)) / math.sqrt(dh), dim=-1)  # (B, H, 1, N)
+        out = (attn @ v).reshape(b, d)
+        slot = slot + self.drop(self.o(out))
+        slot = slot + self.drop(self.ff(slot))
+        return slot, attn.squeeze(2)
+
+
+class ModAttnNet(nn.Module):
+    def __init__(
+        self,
+        cfg: ModAttnConfig,
+        spec: HierarchySpec,
+        state_dim: int,
+        action_dim: int,
+        text_dim: int,
+        n_classes: int,
+        label_dims: dict[str, int],
+        class_targets: list[str],
+    ):
+        super().__init__()
+        d = cfg.dim_model
+        self.spec = spec
+        self.names = spec.module_names
+        self.chunk_size = cfg.chunk_size
+        self.action_dim = action_dim
+        self.vision = ImageEncoder(cfg)
+        self.text_proj = nn.Linear(text_dim, d)
+        self.proprio = mlp(state_dim, list(cfg.proprio_hidden), d)
+        self.slots = nn.ParameterDict({m: nn.Parameter(torch.randn(d) * 0.02) for m in self.names})
+        self.blocks = nn.ModuleDict(
+            {m: ModuleBlock(d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout) for m in self.names}
+        )
+        dec: dict[str, nn.Module] = {}
+        for m in spec.modules:
+            if m.target is None:
+                continue
+            if m.target == "action":
+                dec[m.name] = mlp(d, list(cfg.controller_hidden), cfg.chunk_size * action_dim, cfg.dropout)
+            elif m.target in class_targets:
+                dec[m.name] = mlp(d, [cfg.decoder_hidden], n_classes)
+            else:
+                dec[m.name] = mlp(d, [cfg.decoder_hidden], label_dims[m.target])
+        self.decoders = nn.ModuleDict(dec)
+        self.layers = [
+            [m for m in self.names if spec.layer_of(m) == layer] for layer in range(spec.num_layers)
+        ]
+        self.num_image_tokens = cfg.grid_size**2
+
+    def token_index(self, name: str) -> int:
+        """Index of a non-image key token: 'language', 'proprio' or a module's register slot."""
+        z = self.num_image_tokens
+        if name == "language":
+            return z
+        if name == "proprio":
+            return z + 1
+        return z + 2 + self.names.index(name)
+
+    def replace_proprio(self, state_dim: int, hidden: list[int]) -> None:
+        d = self.text_proj.out_features
+        self.proprio = mlp(state_dim, hidden, d).to(self.text_proj.weight.device)
+
+    def forward(self, image: Tensor, lang: Tensor, state: Tensor) -> dict:
+        img_tok = self.vision(image)
+        b = img_tok.shape[0]
+        lang_tok = self.text_proj(lang.to(img_tok.dtype))[:, None]
+        prop_tok = self.proprio(state)[:, None]
+        slots = {m: self.slots[m].expand(b, -1) for m in self.names}
+        attn: dict[str, Tensor] = {}
+        for hosted in self.layers:
+            tokens = torch.cat([img_tok, lang_tok, prop_tok, torch.stack([slots[m] for m in self.names], 1)], 1)
+            new = {}
+            for m in hosted:
+                new[m], attn[m] = self.blocks[m](slots[m], tokens)
+            slots.update(new)
+        outputs = {m: dec(slots[m]) for m, dec in self.decoders.items()}
+        return {"slots": slots, "attn": attn, "outputs": outputs}

@@ -1,0 +1,282 @@
+"""ModAttn policy: shapes per preset, supervised-attention loss, curriculum, ablations, save/load, transfer.
+
+All on a tiny synthetic labelled dataset (modattn_train.synthetic) built once per module.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+from modattn_train.configuration_modattn import ModAttnConfig
+from modattn_train.curriculum import Curriculum
+from modattn_train.losses import attention_on, pair_heads, supervised_attention_loss, uv_to_patch
+from modattn_train.modeling_modattn import ModAttnPolicy
+from modattn_train.synthetic import make_synthetic_dataset
+
+REPO = "local/modattn_synthetic"
+CHUNK = 10
+
+
+def _load(root, fps=20):
+    return LeRobotDataset(REPO, root=root, video_backend="pyav",
+                          delta_timestamps={"action": [i / fps for i in range(CHUNK)]})
+
+
+@pytest.fixture(scope="module")
+def ds7(tmp_path_factory):
+    """7 joints + gripper (state 8)."""
+    root = tmp_path_factory.mktemp("syn7") / "ds"
+    make_synthetic_dataset(root, episodes=3, frames=8, image_size=64, state_dim=8)
+    return _load(root)
+
+
+@pytest.fixture(scope="module")
+def ds6(tmp_path_factory):
+    """6 joints + gripper (state 7): another robot."""
+    root = tmp_path_factory.mktemp("syn6") / "ds"
+    make_synthetic_dataset(root, episodes=2, frames=8, image_size=64, state_dim=7, seed=1)
+    return _load(root)
+
+
+def _batch(ds, n=4):
+    dl = torch.utils.data.DataLoader(ds, batch_size=n, shuffle=False)
+    return next(iter(dl))
+
+
+def _policy(ds, **kw):
+    cfg = ModAttnConfig(device="cpu", **kw)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    return policy, pre, post
+
+
+@pytest.mark.parametrize("preset,grid", [("small", 12), ("paper", 28)])
+def test_shapes_for_every_preset(ds7, preset, grid):
+    policy, pre, post = _policy(ds7, preset=preset)
+    cfg = policy.config
+    assert cfg.grid_size == grid
+    batch = pre(_batch(ds7, 2))
+    out = policy._encode(batch)
+    n_tokens = grid * grid + 2 + len(policy.spec.module_names)
+    for m in policy.spec.module_names:
+        assert out["attn"][m].shape == (2, cfg.n_heads, n_tokens)
+        assert torch.allclose(out["attn"][m].sum(-1), torch.ones(2, cfg.n_heads), atol=1e-5)
+    assert out["outputs"]["CTRL"].shape == (2, CHUNK * 7)
+    assert out["outputs"]["TAR3D"].shape == (2, 3)
+    assert out["outputs"]["TAR2D"].shape == (2, 2)
+    assert out["outputs"]["LANG"].shape == (2, len(cfg.target_names))
+    chunk = policy.predict_action_chunk(batch)
+    assert chunk.shape == (2, CHUNK, 7)
+    assert post(chunk).shape == (2, CHUNK, 7)
+    mods = policy.last_module_outputs
+    assert mods["TAR2D"]["attention_image"].shape == (2, grid, grid)
+    assert mods["TAR3D"]["value"].shape == (2, 3)
+    assert len(mods["LANG"]["names"]) == 2
+
+
+def test_supervised_attention_loss_hand_computed():
+    # one query, 2x2 image grid + 1 extra token; 2 heads; frames: patch (row 1, col 0) and the extra token
+    attn = torch.tensor([
+        [[0.1, 0.2, 0.3, 0.3, 0.1], [0.3, 0.2, 0.1, 0.1, 0.3]],  # head mean: .2 .2 .2 .2 .2
+        [[0.0, 0.0, 0.5, 0.0, 0.5], [0.0, 0.0, 0.9, 0.0, 0.1]],  # head mean: 0 0 .7 0 .3
+    ])
+    key, inside = uv_to_patch(torch.tensor([[0.25, 0.75], [0.9, 0.1]]), 2, 2)
+    assert key.tolist() == [2, 1] and inside.all()
+    mass = attention_on(attn, torch.tensor([2, 4]))
+    assert torch.allclose(mass, torch.tensor([0.2, 0.3]))
+    loss = supervised_attention_loss(mass, kind="mse")
+    assert math.isclose(loss.item(), ((0.2 - 1) ** 2 + (0.3 - 1) ** 2) / 2, rel_tol=1e-6)
+    ce = supervised_attention_loss(mass, kind="ce")
+    assert math.isclose(ce.item(), -(math.log(0.2) + math.log(0.3)) / 2, rel_tol=1e-6)
+    masked = supervised_attention_loss(mass, torch.tensor([True, False]))
+    assert math.isclose(masked.item(), (0.2 - 1) ** 2, rel_tol=1e-6)
+    # neighbourhood: radius 1 around patch 2 on a 2x2 grid covers all 4 patches
+    near = attention_on(attn, torch.tensor([2, 2]), image_grid=(2, 2), neighbors=1)
+    assert torch.allclose(near, torch.tensor([0.8, 0.7]))
+    # heads per pair: split deals heads round-robin, mean shares all of them
+    assert pair_heads(2, 4) == [[0, 2], [1, 3]]
+    assert pair_heads(3, 2) == [[0], [1], [0]]
+    assert pair_heads(2, 4, "mean") == [[0, 1, 2, 3], [0, 1, 2, 3]]
+    first_head = attention_on(attn[:, [0]], torch.tensor([2, 4]))
+    assert torch.allclose(first_head, torch.tensor([0.3, 0.5]))
+
+
+def test_curriculum_advances_on_plateau_and_never_before():
+    cur = Curriculum(["A", "B", "C"], patience=2, min_delta=0.01, min_steps=3, max_steps=1000, min_delta_abs=1e-3)
+    assert cur.active() == ["A"]
+    for loss in [1.0, 0.8, 0.6, 0.5, 0.4, 0.3]:  # steady progress: no advance
+        cur.step()
+        assert not cur.observe(loss)
+    assert cur.index == 0
+    assert not cur.observe(0.299)  # < 1% better: first bad round
+    assert cur.index == 0
+    assert cur.observe(0.2995)  # second bad round = plateau
+    assert cur.active() == ["A", "B"] and int(cur.steps_in_stage) == 0
+    # min_steps: a plateau right after a stage starts does not count
+    cur.observe(0.5)
+    cur.observe(0.5)
+    assert not cur.observe(0.5) and cur.index == 1
+    for _ in range(3):
+        cur.step()
+    assert cur.observe(0.5) and cur.index == 2
+    assert cur.is_last and not cur.observe(0.5) and not cur.step()  # CTRL (last) never ends
+    budget = Curriculum(["A", "B"], max_steps=5)
+    for i in range(5):
+        advanced = budget.step()
+        assert advanced == (i == 4)
+    assert budget.index == 1
+    # a loss creeping towards 0 (each round 10% better, but by less than min_delta_abs) is a plateau
+    tiny = Curriculum(["A", "B"], patience=2, min_delta=0.01, min_delta_abs=1e-3)
+    assert not tiny.observe(1e-3)
+    assert not tiny.observe(9e-4)
+    assert tiny.observe(8.1e-4)
+    off = Curriculum(["A", "B", "C"], enabled=False)
+    assert off.active() == ["A", "B", "C"]
+
+
+def test_policy_curriculum_and_ablations(ds7):
+    policy, pre, _ = _policy(ds7, curriculum_window=1, curriculum_patience=1, curriculum_min_steps=0)
+    batch = pre(_batch(ds7, 4))
+    assert policy.curriculum.stages == policy.spec.curriculum()
+    assert policy.curriculum.stages[-1] == "CTRL"
+    loss, info = policy.forward(batch)
+    assert math.isclose(loss.item(), info["loss_LANG"], rel_tol=1e-5)  # stage 0: LANG only
+    policy.update()  # first round sets the best value
+    policy.forward(batch)
+    policy.update()  # same batch, no training: plateau -> stage 1
+    assert policy.curriculum.index == 1
+    loss, info = policy.forward(batch)
+    first_two = info[f"loss_{policy.curriculum.stages[0]}"] + info[f"loss_{policy.curriculum.stages[1]}"]
+    assert math.isclose(loss.item(), first_two, rel_tol=1e-5)
+
+    # a held-out eval pass (lerobot-train: policy.eval(); forward(...); policy.train()) is one validation round
+    val, _, _ = _policy(ds7, curriculum_patience=1, curriculum_min_steps=0, curriculum_window=10_000)
+    for _ in range(2):
+        val.eval()
+        with torch.no_grad():
+            val.forward(batch)
+            val.forward(batch)
+        assert val.curriculum.index == 0
+        val.train()
+    assert val.curriculum.index == 1 and val._seen_validation
+
+    flat, _, _ = _policy(ds7, hierarchical=False)
+    loss, info = flat.forward(batch)
+    assert math.isclose(loss.item(), sum(info[f"loss_{m}"] for m in flat.spec.module_names), rel_tol=1e-5)
+
+    noattn, _, _ = _policy(ds7, supervised_attention=False, hierarchical=False)
+    noattn.load_state_dict(flat.state_dict())
+    loss_na, _ = noattn.forward(batch)
+    assert loss_na.item() < loss.item()  # the attention terms are gone
+    with torch.no_grad():
+        out = noattn._encode(batch)
+        losses, _ = noattn.compute_losses(batch, out)
+    # without supervised attention LANG's loss is its cross-entropy only
+    logits = out["outputs"]["LANG"]
+    tgt = torch.as_tensor(ds7.hf_dataset["label.target_index"][:4]).reshape(-1)
+    assert math.isclose(losses["LANG"].item(), torch.nn.functional.cross_entropy(logits, tgt).item(), rel_tol=1e-5)
+
+
+def test_label_errors_are_in_metres(ds7):
+    policy, pre, _ = _policy(ds7)
+    batch = pre(_batch(ds7, 4))
+    with torch.no_grad():
+        out = policy._encode(batch)
+        _, info = policy.compute_losses(batch, out)
+        pred_m = policy.label_norm.unnormalize("label.target_pos", out["outputs"]["TAR3D"])
+    truth = torch.stack([torch.as_tensor(x) for x in ds7.hf_dataset["label.target_pos"][:4]])
+    assert math.isclose(info["TAR3D_err_m"], (pred_m - truth).norm(dim=-1).mean().item(), rel_tol=1e-4)
+    stats = ds7.meta.stats["label.target_pos"]
+    assert torch.allclose(policy.label_norm.mean__label__target_pos, torch.as_tensor(stats["mean"]).float())
+
+
+def test_free_form_instructions(ds7):
+    policy, pre, post = _policy(ds7)
+    obs = {k: v[:1] for k, v in _batch(ds7, 1).items() if k.startswith("observation.")}
+    for text in ["pikc up teh grene botle!!", "could you maybe grab that blue thing", "cube. red. now"]:
+        policy.reset()
+        action = post(policy.select_action(pre({**obs, "task": [text]})))
+        assert action.shape == (1, 7) and torch.isfinite(action).all()
+        assert policy.last_module_outputs["LANG"]["names"][0] in policy.config.target_names
+
+
+def test_save_load_round_trip(ds7, tmp_path):
+    policy, pre, post = _policy(ds7, freeze_modules=["LANG"])
+    opt = torch.optim.AdamW(policy.get_optim_params(), 1e-3)
+    batch = pre(_batch(ds7, 4))
+    policy.train()
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    opt.step()
+    policy.curriculum.stage.fill_(2)
+    policy.save_pretrained(tmp_path / "ckpt")
+    pre.save_pretrained(tmp_path / "ckpt")
+    saved = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    assert saved["type"] == "modattn" and saved["hierarchy_json"] and saved["label_dims"]
+    loaded = ModAttnPolicy.from_pretrained(tmp_path / "ckpt")  # no dataset: the checkpoint is self-contained
+    assert loaded.config.hierarchy_json == policy.config.hierarchy_json
+    assert loaded.config.target_names == policy.config.target_names
+    sd_a, sd_b = policy.state_dict(), loaded.state_dict()
+    assert sd_a.keys() == sd_b.keys()
+    for k in sd_a:
+        assert torch.equal(sd_a[k], sd_b[k]), k
+    assert loaded.curriculum.index == 2
+    policy.eval()
+    assert torch.equal(policy.predict_action_chunk(batch), loaded.predict_action_chunk(batch))
+    assert not any(p.requires_grad for n, p in loaded.named_parameters() if n.startswith("net.blocks.LANG."))
+
+
+def test_transfer_7_to_6_joints(ds7, ds6, tmp_path):
+    policy, _, _ = _policy(ds7)
+    policy.save_pretrained(tmp_path / "a")
+    cfg = ModAttnConfig.from_pretrained(tmp_path / "a", cli_overrides=['--freeze_modules=["LANG","TAR2D","TAR3D"]'])
+    cfg.device = "cpu"
+    cfg.pretrained_path = tmp_path / "a"
+    moved = make_policy(cfg, ds_meta=ds6.meta)  # what lerobot-train --policy.path=<a> does with robot B's data
+    assert moved.config.robot_state_feature.shape == (7,)
+    assert moved.net.proprio[0].in_features == 7
+    sd_a, sd_b = policy.state_dict(), moved.state_dict()
+    for k in sd_a:
+        if k.startswith("net.proprio."):
+            continue
+        assert torch.equal(sd_a[k], sd_b[k]), k  # everything but PROPRIO is kept
+    assert moved.curriculum.stages[0] == "EE2D"  # frozen LANG is not trained again
+    frozen = {n for n, p in moved.named_parameters() if not p.requires_grad}
+    assert any(n.startswith("net.blocks.TAR3D.") for n in frozen)
+    assert not any(n.startswith("net.blocks.EE3D.") for n in frozen)
+    pre, post = make_pre_post_processors(moved.config, dataset_stats=ds6.meta.stats)
+    batch = pre(_batch(ds6, 2))
+    moved.train()
+    loss, _ = moved.forward(batch)
+    loss.backward()
+    assert post(moved.predict_action_chunk(batch)).shape == (2, CHUNK, 7)
+
+
+def test_render_episode_with_module_outputs(ds7, tmp_path):
+    from modattn_data.cli import main as modattn_data
+
+    policy, pre, post = _policy(ds7)
+    ckpt = tmp_path / "ckpt"
+    policy.save_pretrained(ckpt)
+    pre.save_pretrained(ckpt)
+    post.save_pretrained(ckpt)
+    out, jl = tmp_path / "ep.mp4", tmp_path / "ep.jsonl"
+    assert modattn_data(["render", "--policy", str(ckpt), "--root", str(ds7.root), "--repo-id", REPO,
+                         "--episode", "1", "--out", str(out), "--jsonl", str(jl), "--size", "128"]) == 0
+    import cv2
+
+    cap = cv2.VideoCapture(str(out))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 8
+    ok, frame = cap.read()
+    assert ok and frame.shape == (128, 128, 3)
+    rows = [json.loads(line) for line in jl.read_text().splitlines()]
+    assert len(rows) == 8 and rows[0]["LANG"]["object"] in policy.config.target_names
+    assert len(rows[0]["TAR3D"]["value"]) == 3 and len(rows[0]["TAR2D"]["attention_peak_patch"]) == 2
+    assert modattn_data(["render", "--policy", str(tmp_path / "nope"), "--root", str(ds7.root),
+                         "--out", str(out)]) == 2

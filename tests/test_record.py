@@ -1,0 +1,204 @@
+"""The scene, the experts and `modattn-data record` (issue: Foundation and record)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from modattn_data.cli import CLIError, main as cli_main
+from modattn_data.episode import run_expert_episode
+from modattn_data.instructions import VERBS, generate, phrasings, phrasings_in_split, split_of
+from modattn_data.objects import OBJECT_NAMES
+from modattn_data.record import EPISODES_META, RECORDING_META, RecordConfig, record
+from modattn_data.robots import TESTED_ROBOTS
+from modattn_data.scene import make_env
+from modattn_data.tasks import TASK_NAMES
+
+SIZE = 48  # small camera for fast tests
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> dict[str, Path]:
+    """Two-episode recordings (pick then push) on each tested robot."""
+    roots = {}
+    for robot in TESTED_ROBOTS:
+        root = tmp_path_factory.mktemp("rec") / f"{robot}_ds"
+        record(RecordConfig(robot=robot, task="all", episodes=2, root=str(root), camera_size=SIZE, quiet=True))
+        roots[robot] = root
+    return roots
+
+
+@pytest.mark.parametrize("robot", TESTED_ROBOTS)
+def test_scene_builds_and_places_six_objects(robot):
+    env = make_env(robot, cameras=())
+    env.layout_rng = np.random.default_rng(3)
+    env.reset()
+    assert [p.name for p in env.layout] == list(OBJECT_NAMES)
+    xy = np.array([[p.x, p.y] for p in env.layout])
+    for i in range(len(xy)):
+        for j in range(i + 1, len(xy)):
+            gap = np.linalg.norm(xy[i] - xy[j]) - env.footprint_radius(OBJECT_NAMES[i]) - env.footprint_radius(OBJECT_NAMES[j])
+            assert gap > 0.03, (OBJECT_NAMES[i], OBJECT_NAMES[j], gap)
+    # Every object is in front of the robot, within reach.
+    reach = np.linalg.norm(env.world_to_base(env.object_pos_world())[:, :2], axis=1)
+    assert np.all((reach > 0.25) & (reach < 0.75)), reach
+    env.close()
+
+
+def test_camera_sees_the_table_upright():
+    env = make_env("panda", camera_size=64)
+    env.layout_rng = np.random.default_rng(0)
+    obs = env.reset()
+    img = obs["workspace_image"]
+    assert img.shape == (64, 64, 3) and img.dtype == np.uint8
+    # OpenCV convention: the white table fills the bottom of the image, not the top.
+    assert img[-8:].mean() > img[:8].mean()
+    env.close()
+
+
+@pytest.mark.parametrize("robot", TESTED_ROBOTS)
+def test_expert_succeeds_on_seeded_episodes(robot):
+    env = make_env(robot, cameras=())
+    for k, task in enumerate(TASK_NAMES):
+        target = OBJECT_NAMES[(3 * k + 1) % len(OBJECT_NAMES)]
+        result = run_expert_episode(env, task, target, seed=100 + k)
+        assert result.success, (robot, task, target, result.final_state)
+    env.close()
+
+
+def test_instruction_templates_and_split():
+    rng = np.random.default_rng(0)
+    sentences = {generate("pick", "coke", rng) for _ in range(50)}
+    assert len(sentences) > 10  # paraphrases vary
+    assert all(any(v in s.lower() for v in ("pick", "raise")) for s in sentences)
+    assert generate("push", "bread", np.random.default_rng(5)) == generate("push", "bread", np.random.default_rng(5))
+    for task in VERBS:
+        for obj in OBJECT_NAMES:
+            train = {p.key for p in phrasings_in_split(task, obj, "train")}
+            evals = {p.key for p in phrasings_in_split(task, obj, "eval")}
+            assert train and evals
+            assert len(phrasings(task, obj)) == 1 or not (train & evals) or len(train | evals) == 1
+    assert {split_of(p) for p in phrasings("pick", "bottle")} == {"train", "eval"}
+    with pytest.raises(ValueError, match="valid tasks"):
+        generate("throw", "coke", rng)
+
+
+@pytest.mark.parametrize("robot", TESTED_ROBOTS)
+def test_recording_loads_with_stock_lerobot(recorded, robot):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = recorded[robot]
+    ds = LeRobotDataset(f"modattn/{robot}_all", root=root, video_backend="pyav")
+    assert ds.num_episodes == 2 and ds.fps == 20
+    feats = ds.meta.features
+    env = make_env(robot, cameras=())
+    n_joints = len(env.arm_joint_names())
+    assert feats["observation.state"]["names"] == env.arm_joint_names() + ["gripper"]
+    assert feats["action"]["names"] == ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
+    item = ds[0]
+    assert tuple(item["observation.images.workspace"].shape) == (3, SIZE, SIZE)
+    assert tuple(item["observation.state"].shape) == (n_joints + 1,)
+    assert tuple(item["action"].shape) == (7,)
+    assert tuple(item["sim.object_pos"].shape) == (3 * len(OBJECT_NAMES),)
+    # The instruction is the frame's task, and episode metadata sits beside it.
+    episodes = [json.loads(line) for line in (root / "meta" / EPISODES_META).read_text().splitlines()]
+    assert [e["episode_index"] for e in episodes] == [0, 1]
+    assert [e["task"] for e in episodes] == ["pick", "push"]
+    assert item["task"] == episodes[0]["instruction"]
+    assert {"robot", "target", "seed", "layout", "expert_success"} <= set(episodes[0])
+    assert json.loads((root / "meta" / RECORDING_META).read_text())["robot"] == robot
+    # Ground truth is consistent: the target position is the target's entry in the object list.
+    obj = item["sim.object_pos"].reshape(-1, 3)[int(item["sim.target_index"])]
+    np.testing.assert_allclose(obj.numpy(), item["sim.target_pos"].numpy(), atol=1e-6)
+    # Actions are absolute goals in the base frame near the EE, not deltas.
+    assert np.linalg.norm(item["action"][:3].numpy() - item["sim.ee_pos"].numpy()) < 0.1
+    env.close()
+
+
+def test_same_seed_gives_identical_frames(recorded, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    again = tmp_path / "again"
+    record(RecordConfig(robot="panda", task="all", episodes=1, root=str(again), camera_size=SIZE, quiet=True))
+    a = LeRobotDataset("modattn/panda_all", root=recorded["panda"], video_backend="pyav")
+    b = LeRobotDataset("modattn/panda_all", root=again, video_backend="pyav")
+    n = b.num_frames
+    cols = ["observation.state", "action", "sim.ee_pos", "sim.object_pos"]
+    ta = a.hf_dataset.with_format("numpy")[:n]
+    tb = b.hf_dataset.with_format("numpy")[:n]
+    for c in cols:
+        np.testing.assert_array_equal(ta[c], tb[c])
+    for idx in (0, n // 2, n - 1):
+        np.testing.assert_array_equal(
+            a[idx]["observation.images.workspace"].numpy(), b[idx]["observation.images.workspace"].numpy()
+        )
+
+
+def test_workers_give_the_same_episodes(recorded, tmp_path):
+    import pandas as pd
+
+    par = tmp_path / "par"
+    record(RecordConfig(robot="ur5e", task="all", episodes=2, root=str(par), camera_size=SIZE, workers=2, quiet=True))
+    one = pd.concat(pd.read_parquet(p) for p in sorted((recorded["ur5e"] / "data").rglob("*.parquet")))
+    two = pd.concat(pd.read_parquet(p) for p in sorted((par / "data").rglob("*.parquet")))
+    np.testing.assert_array_equal(np.stack(one["action"]), np.stack(two["action"]))
+    np.testing.assert_array_equal(np.stack(one["observation.state"]), np.stack(two["observation.state"]))
+    assert list(one["episode_index"]) == list(two["episode_index"])
+
+
+def test_resume_after_kill_keeps_finished_episodes(tmp_path):
+    root = tmp_path / "killed"
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    cmd = [sys.executable, "-m", "modattn_data.cli", "record", "--robot", "kinova3", "--task", "pick",
+           "--episodes", "3", "--root", str(root), "--camera-size", "32", "--quiet"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    parts = root.with_name(root.name + ".parts")
+    deadline = time.time() + 240
+    while time.time() < deadline and not list(parts.glob("episode_000000")):
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (parts / "episode_000000").exists(), "the first episode should have finished before the kill"
+    assert not (root / "meta" / "info.json").exists()
+    # Without --resume the interrupted recording is not silently overwritten.
+    with pytest.raises(CLIError, match="--resume"):
+        record(RecordConfig(robot="kinova3", task="pick", episodes=3, root=str(root), camera_size=32, quiet=True))
+    first = (parts / "episode_000000" / "meta" / EPISODES_META).read_text()
+    record(RecordConfig(robot="kinova3", task="pick", episodes=3, root=str(root), camera_size=32, resume=True, quiet=True))
+    episodes = [json.loads(line) for line in (root / "meta" / EPISODES_META).read_text().splitlines()]
+    assert len(episodes) == 3 and json.loads(first)["layout"] == episodes[0]["layout"]
+    assert not parts.exists()
+    # Resuming with another robot is refused with the reason.
+    with pytest.raises(CLIError, match="robot"):
+        record(RecordConfig(robot="panda", task="pick", episodes=4, root=str(root), camera_size=32, resume=True, quiet=True))
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--robot", "r2d2", "--root", "X"], "valid robots: panda, ur5e, kinova3"),
+        (["--robot", "panda", "--task", "juggle", "--root", "X"], "valid tasks: pick, push, putdown, all"),
+        (["--robot", "panda", "--episodes", "0", "--root", "X"], "--episodes must be >= 1"),
+        (["--robot", "panda", "--camera-size", "7", "--root", "X"], "between 16 and 1024"),
+        (["--robot", "panda", "--camera-size", "99", "--root", "X"], "must be even"),
+        (["--robot", "panda"], "--root is required"),
+        (["--robot", "panda", "--root", "/proc/modattn/x"], "cannot write"),
+    ],
+)
+def test_bad_inputs_give_clear_errors(args, message, tmp_path, capsys):
+    args = [str(tmp_path / a) if a == "X" else a for a in args]
+    assert cli_main(["record", *args]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_existing_dataset_is_not_overwritten(recorded):
+    with pytest.raises(CLIError, match="already holds a dataset with 2 episodes"):
+        record(RecordConfig(robot="panda", task="all", episodes=3, root=str(recorded["panda"]), camera_size=SIZE, quiet=True))
