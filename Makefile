@@ -12,7 +12,7 @@ export TOKENIZERS_PARALLELISM ?= false
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml scripts/find_python.sh
+$(STAMP): pyproject.toml plugins/lerobot_policy_modattn/pyproject.toml scripts/find_python.sh
 	@set -e; \
 	if [ ! -x $(PY) ]; then \
 	  base=$$(PYTHON="$(PYTHON)" scripts/find_python.sh); \
@@ -21,11 +21,12 @@ $(STAMP): pyproject.toml scripts/find_python.sh
 	fi; \
 	$(PY) -m pip install --quiet --upgrade pip; \
 	$(PY) -m pip install --quiet -e '.[test]'; \
+	$(PY) -m pip install --quiet --no-deps -e plugins/lerobot_policy_modattn; \
 	if $(PY) -m pip show opencv-python >/dev/null 2>&1; then \
 	  $(PY) -m pip uninstall --quiet -y opencv-python; \
 	  $(PY) -m pip install --quiet --force-reinstall --no-deps opencv-python-headless; \
 	fi; \
-	$(PY) -c "import cv2, mujoco, robosuite, pinocchio, lerobot, modattn_data, modattn_train; print('environment ready:', 'lerobot', lerobot.__version__, 'robosuite', robosuite.__version__, 'mujoco', mujoco.__version__)"; \
+	$(PY) -c "import cv2, mujoco, robosuite, pinocchio, lerobot, modattn_data, modattn_train, lerobot_policy_modattn; print('environment ready:', 'lerobot', lerobot.__version__, 'robosuite', robosuite.__version__, 'mujoco', mujoco.__version__)"; \
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -151,8 +151,11 @@ def run_episode(env, policy, pre, post, cams, task, target, instruction, seed, f
         ee = env.world_to_base(env.grip_site_pos_world())
         tgt = env.world_to_base(env.object_pos_world()[ti])
         for name, truth in (("TAR3D", tgt), ("EE3D", ee), ("DISP", tgt - ee)):
-            if name in modules:
-                pred = np.asarray(modules[name].detach().cpu() if hasattr(modules[name], "detach") else modules[name])
+            value = modules.get(name)
+            if isinstance(value, dict):  # ModAttn: {"value": metres, "attention_image": ...}
+                value = value.get("value")
+            if value is not None:
+                pred = np.asarray(value.detach().cpu() if hasattr(value, "detach") else value, dtype=np.float64)
                 errs[name].append(float(np.linalg.norm(pred.reshape(-1)[:3] - truth)))
         if frames is not None:
             frames.append(obs[f"{cams[0]}_image"].copy())

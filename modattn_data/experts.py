@@ -21,6 +21,7 @@ from modattn_data.objects import OBJECT_INFO, OBJECT_NAMES
 from modattn_data.scene import ModAttnTableEnv, TABLE_TOP_Z
 
 OPEN, CLOSED = -1.0, 1.0
+TRANSIT_HEIGHT = 0.25  # above the table: clears the tallest object (16 cm) with the fingers
 
 
 @dataclass
@@ -78,6 +79,7 @@ class ScriptedExpert:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.dt = 1.0 / env.control_freq
         self.finger_axis_site, self._open_half_width = self._finger_geometry()
+        self.start = self._start()
         self.plan = self.make_plan()
         self._goals = self._interpolate(self.plan.waypoints)
         self._t = 0
@@ -168,17 +170,23 @@ class ScriptedExpert:
         pos = self.env.world_to_base(self.env.grip_site_pos_world())
         rot = self.env.base_pose[:3, :3].T @ self.env.grip_site_mat_world()
         f = rot @ self.finger_axis_site
-        yaw = float(np.arctan2(f[1], f[0]))
-        yaw = wrap_angle(yaw)
-        if yaw >= np.pi / 2:
-            yaw -= np.pi
-        elif yaw < -np.pi / 2:
-            yaw += np.pi
-        return Waypoint(pos, yaw, OPEN, name="start")
+        return Waypoint(pos, float(np.arctan2(f[1], f[0])), OPEN, name="start")
+
+    def near_start(self, yaw: float) -> float:
+        """The finger axis is symmetric under a half turn: of yaw + k*pi, the one nearest the
+        arm's starting yaw, so that the wrist never spins needlessly."""
+        ref = self.start.yaw
+        return float(yaw + np.pi * np.round((ref - yaw) / np.pi))
+
+    def transit(self, gripper: float) -> Waypoint:
+        """Straight up from the start to a height that clears every object, before moving sideways."""
+        pos = self.start.pos.copy()
+        pos[2] = max(pos[2], self.table_z + TRANSIT_HEIGHT)
+        return Waypoint(pos, self.start.yaw, gripper, speed=0.3, name="transit")
 
     def _interpolate(self, waypoints: list[Waypoint]) -> list[tuple[np.ndarray, float, float]]:
         goals: list[tuple[np.ndarray, float, float]] = []
-        prev = self._start()
+        prev = self.start
         for wp in waypoints:
             dist = float(np.linalg.norm(wp.pos - prev.pos))
             dyaw = wp.yaw - prev.yaw
@@ -192,9 +200,9 @@ class ScriptedExpert:
 
     def hold_action(self) -> np.ndarray:
         """Controller action that keeps the arm where it is, gripper open."""
-        start = self._start()
-        rpy = rotation_to_rpy(down_rotation(start.yaw, self.finger_axis_site))
-        return self.to_controller(np.concatenate([start.pos, rpy, [OPEN]]))
+        pos = self.env.world_to_base(self.env.grip_site_pos_world())
+        rot = self.env.base_pose[:3, :3].T @ self.env.grip_site_mat_world()
+        return self.to_controller(np.concatenate([pos, rotation_to_rpy(rot), [OPEN]]))
 
     @property
     def num_steps(self) -> int:
@@ -230,6 +238,7 @@ class PickExpert(ScriptedExpert):
         pre = np.array([c[0], c[1], z + 0.05])
         at = np.array([c[0], c[1], z])
         return [
+            self.transit(OPEN),
             Waypoint(above, yaw, OPEN, speed=0.4, hold=3, name="above"),
             Waypoint(pre, yaw, OPEN, speed=0.25, hold=6, name="pre-grasp"),
             Waypoint(at, yaw, OPEN, speed=0.1, hold=6, name="grasp"),
@@ -237,7 +246,7 @@ class PickExpert(ScriptedExpert):
         ]
 
     def make_plan(self) -> Plan:
-        yaw = self.best_grasp_yaw(self.finger_reach)
+        yaw = self.near_start(self.best_grasp_yaw(self.finger_reach))
         wps = self.grasp_waypoints(yaw)
         up = wps[-1].pos + np.array([0.0, 0.0, self.lift_height])
         wps.append(Waypoint(up, yaw, CLOSED, speed=0.15, hold=8, name="lift"))
@@ -252,11 +261,12 @@ class PutDownExpert(PickExpert):
     turn = np.pi / 2
 
     def make_plan(self) -> Plan:
-        yaw = self.best_grasp_yaw(self.finger_reach)
+        yaw = self.near_start(self.best_grasp_yaw(self.finger_reach))
         wps = self.grasp_waypoints(yaw)
         at = wps[-1].pos
         up = at + np.array([0.0, 0.0, self.lift_height])
-        new_yaw = yaw - self.turn if yaw >= 0 else yaw + self.turn
+        # Turn back towards the arm's starting yaw: the wrist stays near its home configuration.
+        new_yaw = yaw - self.turn if yaw >= self.start.yaw else yaw + self.turn
         down = at + np.array([0.0, 0.0, 0.008])
         wps += [
             Waypoint(up, yaw, CLOSED, speed=0.15, hold=2, name="lift"),
@@ -306,7 +316,7 @@ class PushExpert(ScriptedExpert):
         d2 = self.push_direction()
         d = np.array([d2[0], d2[1], 0.0])
         yaw = wrap_angle(float(np.arctan2(d[1], d[0])) + np.pi / 2)  # fingers across the push direction
-        yaw = yaw - np.pi if yaw >= np.pi / 2 else (yaw + np.pi if yaw < -np.pi / 2 else yaw)
+        yaw = self.near_start(yaw)
         z_push = self.table_z + 0.02
         start = c - d * (r + 0.045)
         start[2] = z_push
@@ -314,6 +324,7 @@ class PushExpert(ScriptedExpert):
         above[2] = max(self.table_z + 0.2, c[2] + 0.15)
         end = start + d * (self.distance + 0.02)
         wps = [
+            self.transit(CLOSED),
             Waypoint(above, yaw, CLOSED, speed=0.4, hold=3, name="above"),
             Waypoint(start, yaw, CLOSED, speed=0.2, hold=6, name="lower"),
             Waypoint(end, yaw, CLOSED, speed=0.06, hold=2, name="push"),

@@ -128,6 +128,15 @@ class ModAttnTableEnv(ManipulationEnv):
 
     def _sample_layout(self) -> list[ObjectPlacement]:
         rng = self.layout_rng
+        # Objects that would reach up into the open gripper at the arm's start pose keep clear of it.
+        self.sim.forward()
+        ee = self.grip_site_pos_world()
+        ee_clear = 0.1  # open-finger reach around the grip site, metres
+
+        def blocks_gripper(name: str, x: float, y: float) -> bool:
+            tall = TABLE_TOP_Z + self.object_height(name) > ee[2] - 0.05
+            return tall and np.hypot(x - ee[0], y - ee[1]) < ee_clear + self.footprint_radius(name)
+
         for _attempt in range(1000):
             placed: list[ObjectPlacement] = []
             for name in OBJECT_NAMES:
@@ -135,7 +144,7 @@ class ModAttnTableEnv(ManipulationEnv):
                 for _ in range(200):
                     x = rng.uniform(PLACEMENT_X[0] + r, PLACEMENT_X[1] - r)
                     y = rng.uniform(PLACEMENT_Y[0] + r, PLACEMENT_Y[1] - r)
-                    if all(
+                    if not blocks_gripper(name, x, y) and all(
                         np.hypot(x - q.x, y - q.y) > r + self.footprint_radius(q.name) + MIN_GAP for q in placed
                     ):
                         placed.append(ObjectPlacement(name, float(x), float(y), float(rng.uniform(-np.pi, np.pi))))
@@ -266,7 +275,7 @@ def osc_absolute_controller_config(robosuite_name: str) -> dict:
         type="OSC_POSE",
         input_type="absolute",
         input_ref_frame="base",
-        kp=300,
+        kp=600,
         damping_ratio=1,
         uncouple_pos_ori=True,
         interpolation=None,

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from modattn_data.cli import CLIError, main as cli_main
-from modattn_data.episode import run_expert_episode
+from modattn_data.episode import SETTLE_STEPS, run_expert_episode
+from modattn_data.experts import make_expert
 from modattn_data.instructions import VERBS, generate, phrasings, phrasings_in_split, split_of
 from modattn_data.objects import OBJECT_NAMES
 from modattn_data.record import EPISODES_META, RECORDING_META, RecordConfig, record
@@ -50,6 +51,16 @@ def test_scene_builds_and_places_six_objects(robot):
     # Every object is in front of the robot, within reach.
     reach = np.linalg.norm(env.world_to_base(env.object_pos_world())[:, :2], axis=1)
     assert np.all((reach > 0.25) & (reach < 0.75)), reach
+    # The layout is physically valid: holding the arm still, nothing moves while objects settle.
+    for seed in range(8):
+        env.layout_rng = np.random.default_rng(seed)
+        env.reset()
+        before = env.object_pos_world()
+        hold = make_expert("pick", env, "cube").hold_action()
+        for _ in range(SETTLE_STEPS):
+            env.step(hold)
+        moved = np.linalg.norm(env.object_pos_world() - before, axis=1)
+        assert moved.max() < 0.005, (seed, dict(zip(OBJECT_NAMES, moved.round(4))))
     env.close()
 
 
