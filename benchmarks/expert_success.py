@@ -51,6 +51,12 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(table, fh, indent=1)
+    print()
+    print("| robot | " + " | ".join(args.tasks) + " |")
+    print("| --- |" + " --- |" * len(args.tasks))
+    for robot in args.robots:
+        cells = [f"{100 * table[f'{robot}/{t}']['success']:.0f}% ({round(table[f'{robot}/{t}']['success'] * args.episodes)}/{args.episodes})" for t in args.tasks]
+        print(f"| {robot} | " + " | ".join(cells) + " |")
     return 0
 
 

@@ -64,7 +64,8 @@ def phrasings(task: str, target: str) -> list[Phrasing]:
 
 
 def split_of(phrasing: Phrasing) -> str:
-    """'eval' for a stable ~20% of phrasings (by hash), else 'train'."""
+    """'eval' for a stable ~20% of phrasings (by hash), else 'train' (before the guarantee of
+    `phrasings_in_split` that each split of a task and object is non-empty)."""
     h = int(hashlib.sha1(phrasing.key.encode()).hexdigest()[:8], 16)
     return "eval" if (h % 1000) < EVAL_FRACTION * 1000 else "train"
 
@@ -73,11 +74,15 @@ def phrasings_in_split(task: str, target: str, split: str) -> list[Phrasing]:
     if split not in SPLITS:
         raise ValueError(f"unknown instruction split {split!r}; valid: {', '.join(SPLITS)}")
     all_ = phrasings(task, target)
-    chosen = [p for p in all_ if split == "all" or split_of(p) == split]
-    # Every (task, target) keeps at least one phrasing in each split.
-    if not chosen:
-        chosen = [all_[0]] if split == "train" else [all_[-1]]
-    return chosen
+    if split == "all":
+        return all_
+    evals = [p for p in all_ if split_of(p) == "eval"]
+    # Every (task, target) keeps at least one phrasing in each split, and the two never overlap.
+    if not evals:
+        evals = [all_[-1]]
+    elif len(evals) == len(all_):
+        evals = all_[1:]
+    return evals if split == "eval" else [p for p in all_ if p not in evals]
 
 
 def render(phrasing: Phrasing, rng: np.random.Generator, paraphrase: bool = True) -> str:

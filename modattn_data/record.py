@@ -100,13 +100,15 @@ class RecordConfig:
         if self.repo_id is None:
             self.repo_id = f"modattn/{self.robot}_{self.task}"
         root = Path(self.root).expanduser().resolve()
-        parent = root if root.exists() else root.parent
-        while not parent.exists():
-            parent = parent.parent
-        if not os.access(parent, os.W_OK):
-            raise CLIError(f"cannot write to {parent} (for --root {self.root}); choose a writable directory")
         if root.exists() and not root.is_dir():
             raise CLIError(f"--root {self.root} exists and is not a directory")
+        try:  # the honest test of writability (permissions, read-only or virtual file systems)
+            root.parent.mkdir(parents=True, exist_ok=True)
+            probe = root.parent / f".modattn-write-test-{os.getpid()}"
+            probe.touch()
+            probe.unlink()
+        except OSError as e:
+            raise CLIError(f"cannot write to {root.parent} (for --root {self.root}): {e.strerror}; choose a writable directory") from None
         self.root = str(root)
 
     @property
@@ -283,8 +285,22 @@ class EpisodeRecorder:
 _WORKER: EpisodeRecorder | None = None
 
 
+def _die_with_parent() -> None:
+    """Ask Linux to end this worker when the recording process dies (even by SIGKILL), so that no
+    orphan goes on writing parts behind a resumed recording's back."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        logger.debug("prctl(PR_SET_PDEATHSIG) unavailable; workers may outlive a killed parent")
+
+
 def _worker_init(cfg: RecordConfig) -> None:
     global _WORKER
+    _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
     logging.basicConfig(level=logging.WARNING)
     _WORKER = EpisodeRecorder(cfg)

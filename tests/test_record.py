@@ -95,8 +95,8 @@ def test_instruction_templates_and_split():
         for obj in OBJECT_NAMES:
             train = {p.key for p in phrasings_in_split(task, obj, "train")}
             evals = {p.key for p in phrasings_in_split(task, obj, "eval")}
-            assert train and evals
-            assert len(phrasings(task, obj)) == 1 or not (train & evals) or len(train | evals) == 1
+            assert train and evals and not (train & evals)
+            assert train | evals == {p.key for p in phrasings(task, obj)}
     assert {split_of(p) for p in phrasings("pick", "bottle")} == {"train", "eval"}
     with pytest.raises(ValueError, match="valid tasks"):
         generate("throw", "coke", rng)
