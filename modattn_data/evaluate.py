@@ -57,6 +57,8 @@ class EvalConfig:
     # Save an mp4 per episode.
     video: bool = False
     device: str = "cpu"
+    # Cap on control steps per episode (default: per task, 200-320 steps = 10-16 s).
+    max_steps: int | None = None
     quiet: bool = False
 
     def validate(self) -> None:
@@ -121,7 +123,7 @@ def _observation(env, obs: dict, cams: list[str], instruction: str) -> dict:
     return batch
 
 
-def run_episode(env, policy, pre, post, cams, task, target, instruction, seed, frames=None) -> dict:
+def run_episode(env, policy, pre, post, cams, task, target, instruction, seed, frames=None, max_steps=None) -> dict:
     import torch
 
     from modattn_data.episode import SETTLE_STEPS, reset_episode
@@ -138,7 +140,7 @@ def run_episode(env, policy, pre, post, cams, task, target, instruction, seed, f
     held = 0
     steps = 0
     with_modules = hasattr(policy, "select_action_with_modules")
-    for steps in range(1, MAX_STEPS[task] + 1):
+    for steps in range(1, (max_steps or MAX_STEPS[task]) + 1):
         batch = pre(_observation(env, obs, cams, instruction))
         with torch.inference_mode():
             if with_modules:
@@ -200,7 +202,7 @@ def evaluate(cfg: EvalConfig) -> dict:
         instruction = generate(task, target, rng, split=cfg.instructions)
         frames = [] if cfg.video else None
         seed = int(np.random.SeedSequence([cfg.seed, EVAL_SEED_OFFSET + i, 0]).generate_state(1)[0])
-        r = run_episode(env, policy, pre, post, cams, task, target, instruction, seed, frames)
+        r = run_episode(env, policy, pre, post, cams, task, target, instruction, seed, frames, cfg.max_steps)
         results.append(r)
         if frames:
             _write_video(out / f"episode_{i:03d}.mp4", frames, int(env.control_freq))
