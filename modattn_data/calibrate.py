@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from modattn_data.calibration import CalibrationError, CameraCalibration
-from modattn_data.cli import CLIError
+from modattn_data.cli import CLIError, echo
 
 logger = logging.getLogger(__name__)
 
@@ -572,7 +572,7 @@ def validate_config(cfg: CalibrateConfig) -> None:
 def run_sim(cfg: CalibrateConfig) -> CameraCalibration:
     calib = sim_calibration(cfg.robot, cfg.camera, cfg.camera_size)
     calib.save(cfg.out)
-    print(f"wrote {cfg.out}: simulated camera {calib.camera!r} of {cfg.robot}, {calib.width}x{calib.height}, "
+    echo(f"wrote {cfg.out}: simulated camera {calib.camera!r} of {cfg.robot}, {calib.width}x{calib.height}, "
           f"f = {calib.fx:.3f} px, camera at {np.round(calib.camera_position, 4).tolist()} m in the base frame")
     return calib
 
@@ -597,15 +597,15 @@ def run_images(cfg: CalibrateConfig) -> ImageCalibrationResult:
     calib = result.calibration
     calib.save(cfg.out)
     for name, why in sorted(result.failed.items()):
-        print(f"skipped {name}: {why}")
+        echo(f"skipped {name}: {why}")
     worst = max(result.per_image_rms, key=result.per_image_rms.get)
-    print(f"calibrated {calib.width}x{calib.height} from {len(result.used)} images: reprojection RMS "
+    echo(f"calibrated {calib.width}x{calib.height} from {len(result.used)} images: reprojection RMS "
           f"{calib.reprojection_rms_px:.3f} px (worst image {worst}: {result.per_image_rms[worst]:.3f} px)")
-    print(f"fx {calib.fx:.2f}  fy {calib.fy:.2f}  cx {calib.cx:.2f}  cy {calib.cy:.2f}  distortion "
+    echo(f"fx {calib.fx:.2f}  fy {calib.fy:.2f}  cx {calib.cx:.2f}  cy {calib.cy:.2f}  distortion "
           f"{[round(d, 5) for d in calib.distortion]}")
     if result.hand_eye_residual_mm is not None:
-        print(f"hand-eye consistency: board origin in the EE frame spreads {result.hand_eye_residual_mm:.2f} mm RMS")
-    print(f"wrote {cfg.out} ({calib.source}): camera at {np.round(calib.camera_position, 4).tolist()} m "
+        echo(f"hand-eye consistency: board origin in the EE frame spreads {result.hand_eye_residual_mm:.2f} mm RMS")
+    echo(f"wrote {cfg.out} ({calib.source}): camera at {np.round(calib.camera_position, 4).tolist()} m "
           "in the base frame")
     return result
 

@@ -23,6 +23,12 @@ class CLIError(Exception):
     """An error caused by the user's input: printed as one line, exit code 2."""
 
 
+def echo(message: str = "") -> None:
+    """A command's result for the person at the terminal (stdout). Progress and diagnostics go
+    through `logging`; library code never prints."""
+    print(message, flush=True)
+
+
 def _usage() -> str:
     lines = ["usage: modattn-data COMMAND [options]", "", "commands:"]
     lines += [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from modattn_data.cli import echo
+
 logger = logging.getLogger("modattn.demo")
 
 ROBOT = "panda"
@@ -110,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     step.run("train", [bin_path("lerobot-train"), "--policy.type=modattn", "--policy.preset=small",
                        f"--dataset.repo_id={REPO_ID}", f"--dataset.root={labeled}",
                        "--dataset.video_backend=pyav", f"--output_dir={train}", f"--steps={args.steps}",
-                       f"--batch_size={args.batch_size}", f"--save_freq={args.steps}", "--log_freq=50",
+                       f"--batch_size={args.batch_size}", f"--save_freq={args.steps}", f"--log_freq={max(1, args.steps // 16)}",
                        "--num_workers=1", "--policy.device=cpu", "--wandb.enable=false",
                        "--policy.push_to_hub=false", f"--job_name=demo_{ROBOT}"], done=ckpt / "config.json")
     step.run("eval", [mdata, "eval", "--policy", str(ckpt), "--robot", ROBOT, "--episodes", str(args.eval_episodes),
@@ -127,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         f"- recorded: {info['total_episodes']} Panda episodes (pick, push, putdown), {info['total_frames']} frames "
         f"at {args.camera_size}x{args.camera_size}, in {data}",
         f"- labelled: {checks['frames']} frames; FK end-effector vs simulator truth: max error "
-        f"{checks['fk_err_max_mm']:.3f} mm; target visible in {100 * checks['target_visible']:.0f}% of frames; "
+        f"{checks['fk_err_max_mm']:.2g} mm; target visible in {100 * checks['target_visible']:.0f}% of frames; "
         f"previews in {labeled / 'previews'}",
         f"- trained: ModAttn small preset, {args.steps} steps of batch {args.batch_size} on the CPU; "
         f"loss {fmt(curve['first_loss'])} -> {fmt(curve['last_loss'])}; checkpoint {ckpt}",
@@ -142,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     summary = "\n".join(lines)
     (out / "summary.md").write_text(summary + "\n")
-    print("\n" + summary)
+    echo("\n" + summary)
     return 0
 
 

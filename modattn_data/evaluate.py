@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from modattn_data.cli import CLIError
+from modattn_data.cli import CLIError, echo
 from modattn_data.config import parse_config
 from modattn_data.experts import ScriptedExpert
 from modattn_data.instructions import SPLITS, generate
@@ -254,8 +254,8 @@ def format_summary(s: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(EvalConfig, argv, prog="modattn-data eval")
     summary = evaluate(cfg)
-    print(format_summary(summary))
-    print(f"results: {summary['results_file']}")
+    echo(format_summary(summary))
+    echo(f"results: {summary['results_file']}")
     return 0
 
 

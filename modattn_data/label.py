@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from modattn_data.cli import CLIError
+from modattn_data.cli import CLIError, echo
 
 logger = logging.getLogger(__name__)
 
@@ -431,5 +431,5 @@ def label_dataset(cfg: LabelConfig) -> Path:
 def main(argv: list[str]) -> int:
     cfg = parse_config(argv)
     out = label_dataset(cfg)
-    print(f"labelled dataset: {out}")
+    echo(f"labelled dataset: {out}")
     return 0

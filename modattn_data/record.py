@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from modattn_data.cli import CLIError
+from modattn_data.cli import CLIError, echo
 from modattn_data.config import parse_config
 from modattn_data.instructions import SPLITS, generate
 from modattn_data.objects import OBJECT_NAMES
@@ -489,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
         root = record(cfg)
     except KeyboardInterrupt:
         return 130
-    print(f"dataset written to {root}")
+    echo(f"dataset written to {root}")
     return 0
 
 

@@ -87,8 +87,9 @@ class Curriculum(nn.Module):
             return True
         return False
 
-    def observe(self, val_loss: float) -> bool:
-        """Feed one validation round's loss of the current stage. Returns True when the stage advanced."""
+    def observe(self, val_loss: float, source: str = "validation") -> bool:
+        """Feed one round's loss of the current stage (held-out validation, or a training-loss window).
+        Returns True when the stage advanced."""
         if not self.enabled or self.is_last or not math.isfinite(val_loss):
             return False
         best = float(self.best)
@@ -99,6 +100,6 @@ class Curriculum(nn.Module):
         self.best.fill_(min(best, val_loss))
         self.bad_rounds += 1
         if int(self.bad_rounds) >= self.patience and int(self.steps_in_stage) >= self.min_steps:
-            self._advance(f"validation loss plateaued at {best:.4g} for {int(self.bad_rounds)} rounds")
+            self._advance(f"{source} loss plateaued at {best:.4g} for {int(self.bad_rounds)} rounds")
             return True
         return False

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from modattn_data.cli import echo
 from modattn_data.hierarchy import IMAGE_PREFIX
 
 logger = logging.getLogger(__name__)
@@ -139,9 +140,9 @@ def main(argv: list[str] | None = None) -> int:
         result = {"policy": str(ns.policy), "dataset": str(ns.root), "episodes": episodes,
                   **evaluate(policy, pre, post, ds, ns.batch_size)}
     except EvalError as e:
-        print(f"evaluate_modules: error: {e}", file=sys.stderr)
+        logging.getLogger(__name__).error("evaluate_modules: %s", e)
         return 2
-    print(json.dumps(result, indent=2))
+    echo(json.dumps(result, indent=2))
     if ns.json:
         ns.json.write_text(json.dumps(result, indent=2) + "\n")
     return 0

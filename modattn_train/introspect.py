@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from modattn_data.cli import CLIError
+from modattn_data.cli import CLIError, echo
 
 logger = logging.getLogger(__name__)
 
@@ -155,5 +155,5 @@ def main(argv: list[str]) -> int:
         raise CLIError("--size must be at least 64 pixels")
     path = render(ns.policy, ns.root, ns.episode, ns.out, ns.size, ns.attention_module, ns.jsonl,
                   ns.instruction, ns.repo_id)
-    print(f"wrote {path}")
+    echo(f"wrote {path}")
     return 0

@@ -256,7 +256,7 @@ class ModAttnPolicy(PreTrainedPolicy):
             self._win_n += 1
         if self._win_n >= self.config.curriculum_window:
             if not self._seen_validation:
-                self.curriculum.observe(self._win_sum / self._win_n)
+                self.curriculum.observe(self._win_sum / self._win_n, source=f"{self._win_n}-step training")
             self._win_sum, self._win_n = 0.0, 0
 
     # -- forward ----------------------------------------------------------------------------------

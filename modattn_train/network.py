@@ -4,7 +4,10 @@ Tokens (keys/values) of the attention layers, in this order:
 ``[image patches (Gh*Gw) | language (1) | proprioception (1) | register slots (one per module)]``.
 Register slots are the queries. Layer ``l`` runs the blocks of the modules the spec hosts in layer
 ``l``; each reads all tokens (including the slots written by earlier layers) and writes its own slot.
-A slot keeps its value after its layer, so it "stores the output of a module" (paper, App.). Each
+A module's query is its slot plus the tokens of its declared non-image inputs (parent slots,
+language, proprio), so where it looks can depend on what its parents found (TAR2D looks for the
+object LANG picked). A slot keeps its value after its layer, so it "stores the output of a module"
+(paper, App.). Each
 module owns its query/key/value projections, feed-forward and decoder, so a module can be frozen,
 re-initialised or transferred on its own.
 """
@@ -167,11 +170,20 @@ class ModAttnNet(nn.Module):
         prop_tok = self.proprio(state)[:, None]
         slots = {m: self.slots[m].expand(b, -1) for m in self.names}
         attn: dict[str, Tensor] = {}
+        named = {"language": lang_tok[:, 0], "proprio": prop_tok[:, 0]}
         for hosted in self.layers:
             tokens = torch.cat([img_tok, lang_tok, prop_tok, torch.stack([slots[m] for m in self.names], 1)], 1)
             new = {}
             for m in hosted:
-                new[m], attn[m] = self.blocks[m](slots[m], tokens)
+                # the query is conditioned on the module's declared non-image inputs (its parents'
+                # slots, language, proprio): without this a slot's query is a constant and e.g. TAR2D
+                # could not look for the object that LANG picked
+                query = slots[m]
+                for inp in self.spec.module(m).inputs:
+                    src = named.get(inp, slots.get(inp))
+                    if src is not None and inp not in (m,):
+                        query = query + src
+                new[m], attn[m] = self.blocks[m](query, tokens)
             slots.update(new)
         outputs = {m: dec(slots[m]) for m, dec in self.decoders.items()}
         return {"slots": slots, "attn": attn, "outputs": outputs}
