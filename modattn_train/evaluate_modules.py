@@ -32,9 +32,8 @@ class EvalError(ValueError):
 
 
 def load_policy_and_processors(path: str | Path, device: str = "cpu"):
-    from lerobot.policies.factory import make_pre_post_processors
+    from modattn_data.evaluate import load_policy
 
-    from .configuration_modattn import ModAttnConfig
     from .modeling_modattn import ModAttnPolicy
 
     path = Path(path)
@@ -43,11 +42,9 @@ def load_policy_and_processors(path: str | Path, device: str = "cpu"):
             f"{path} is not a policy checkpoint (config.json + model.safetensors); use "
             "<output_dir>/checkpoints/last/pretrained_model"
         )
-    cfg = ModAttnConfig.from_pretrained(path)
-    cfg.device = device
-    policy = ModAttnPolicy.from_pretrained(path, config=cfg)
-    pre, post = make_pre_post_processors(cfg, pretrained_path=str(path),
-                                         preprocessor_overrides={"device_processor": {"device": device}})
+    policy, pre, post = load_policy(str(path), device)
+    if not isinstance(policy, ModAttnPolicy):
+        raise EvalError(f"{path} holds a {policy.config.type!r} policy; module errors need a ModAttn checkpoint")
     return policy, pre, post
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from modattn_data.labeling import LABEL_FEATURES
 from modattn_data.hierarchy import SPEC_FILENAME, HierarchySpec, default_hierarchy
 
 COLOURS = {"red": (220, 30, 30), "blue": (30, 60, 220), "green": (30, 180, 60)}
@@ -47,15 +48,7 @@ def make_synthetic_dataset(
         "observation.state": {"dtype": "float32", "shape": (state_dim,),
                               "names": [f"joint_{i}" for i in range(state_dim - 1)] + ["gripper"]},
         "action": {"dtype": "float32", "shape": (7,), "names": ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]},
-        "label.ee_pos": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-        "label.target_pos": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-        "label.displacement": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-        "label.ee_uv": {"dtype": "float32", "shape": (2,), "names": ["u", "v"]},
-        "label.target_uv": {"dtype": "float32", "shape": (2,), "names": ["u", "v"]},
-        "label.ee_visible": {"dtype": "float32", "shape": (1,), "names": None},
-        "label.target_visible": {"dtype": "float32", "shape": (1,), "names": None},
-        "label.valid": {"dtype": "float32", "shape": (1,), "names": None},
-        "label.target_index": {"dtype": "int64", "shape": (1,), "names": None},
+        **LABEL_FEATURES,
     }
     ds = LeRobotDataset.create(repo_id, fps=fps, features=features, root=root, robot_type="synthetic",
                                use_videos=use_videos, video_backend="pyav")
