@@ -24,7 +24,7 @@ import signal
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -35,7 +35,7 @@ from modattn_data.cli import CLIError, echo
 from modattn_data.config import parse_config
 from modattn_data.instructions import SPLITS, generate
 from modattn_data.objects import OBJECT_NAMES
-from modattn_data.robots import ROBOTS, robot_info
+from modattn_data.robots import robot_info
 from modattn_data.tasks import TASK_NAMES
 
 logger = logging.getLogger(__name__)
@@ -136,7 +136,7 @@ class EpisodeSpec:
         return int(np.random.SeedSequence([cfg.seed, self.index, attempt]).generate_state(1)[0])
 
 
-def dataset_features(robot: str, camera_size: int, cameras: list[str], joint_names: list[str]) -> dict:
+def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str]) -> dict:
     feats = {
         f"observation.images.{cam}": {
             "dtype": "video",
@@ -176,7 +176,7 @@ class EpisodeRecorder:
         self.env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras))
         self.env.reset()
         self.joint_names = self.env.arm_joint_names()
-        self.features = dataset_features(cfg.robot, cfg.camera_size, cfg.cameras, self.joint_names)
+        self.features = dataset_features(cfg.camera_size, cfg.cameras, self.joint_names)
 
     def recording_meta(self) -> dict:
         env, cfg = self.env, self.cfg
@@ -216,6 +216,9 @@ class EpisodeRecorder:
             robot_type=cfg.robot,
             use_videos=True,
             video_backend="pyav",
+            # Encode frames while the simulation runs, instead of writing PNGs and encoding them at
+            # save_episode (recorder overhead 40% -> 28% of a bare loop, docs/record.md).
+            streaming_encoding=True,
         )
         target_index = OBJECT_NAMES.index(spec.target)
         task_index = TASK_NAMES.index(spec.task)
@@ -412,7 +415,7 @@ def record(cfg: RecordConfig) -> Path:
 
     # Probe the scene once: features and compatibility.
     probe = EpisodeRecorder(cfg)
-    features, rec_meta = probe.features, probe.recording_meta()
+    features = probe.features
     if dataset_exists:
         _check_compatible(cfg, root / "meta" / RECORDING_META, features)
     parts.mkdir(parents=True, exist_ok=True)
@@ -479,7 +482,6 @@ def record(cfg: RecordConfig) -> Path:
         "%s: %d episodes (%d recorded now, %d failed attempts discarded), %d frames in %.0fs",
         root, cfg.episodes, stats["done"], stats["failed"], stats["frames"], elapsed,
     )
-    del rec_meta
     return root
 
 

@@ -24,7 +24,7 @@ from robosuite.models.arenas import TableArena
 from robosuite.models.tasks import ManipulationTask
 from robosuite.utils import transform_utils as T
 
-from modattn_data.objects import OBJECT_INFO, OBJECT_NAMES, make_objects
+from modattn_data.objects import OBJECT_NAMES, make_objects
 from modattn_data.robots import robot_info
 
 logger = logging.getLogger(__name__)
