@@ -2,11 +2,15 @@
 
     python benchmarks/record_throughput.py --robot panda --episodes 6 --camera-size 224
 
-* bare:      the same episodes (same seeds, tasks, targets), `env.step` + camera rendering only;
-* record:    `record()` with one worker (adds frame buffering, video encoding, parquet, merging);
-* record x2: `record()` with `--workers 2`.
+* bare:      the same episodes (same seeds, tasks, targets, failed attempts included), building the
+             scene, then `env.step` + camera rendering only;
+* record:    `record()` with one worker (builds the scene; adds frame buffering, video encoding,
+             parquet, per-episode parts and the final merge);
+* record x2: `record()` with `--workers 2` (adds the workers' start-up: spawn, imports, scenes).
 
-Overhead = 1 - record / bare. The figures go to docs/ with this command line.
+Library imports (robosuite, LeRobot, torch) happen once before any timing: they are not per-frame
+work and the bare loop does not pay them either. Overhead = 1 - record / bare frames/s. The figures
+go to docs/ with this command line.
 """
 
 from __future__ import annotations
@@ -26,9 +30,9 @@ from modattn_data.scene import make_env
 
 
 def bare_loop(cfg: RecordConfig) -> tuple[int, float]:
+    t0 = time.perf_counter()
     env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras))
     env.reset()
-    t0 = time.perf_counter()
     frames = 0
     for i in range(cfg.episodes):
         spec = EpisodeSpec.make(cfg, i)
@@ -59,6 +63,9 @@ def main(argv=None) -> int:
     p.add_argument("--workdir", default=None)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    import lerobot.datasets.aggregate  # noqa: F401  (imports outside the timings, see above)
+    import lerobot.datasets.lerobot_dataset  # noqa: F401
+
     work = Path(args.workdir or tempfile.mkdtemp(prefix="modattn_bench_"))
     base = dict(robot=args.robot, task=args.task, episodes=args.episodes, camera_size=args.camera_size, quiet=True)
 

@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="demo_out")
     p.add_argument("--episodes", type=int, default=24)
-    p.add_argument("--camera-size", type=int, default=96)
+    p.add_argument("--camera-size", type=int, default=128)
     p.add_argument("--steps", type=int, default=800, help="lerobot-train steps")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--eval-episodes", type=int, default=6)

@@ -83,6 +83,17 @@ class EvalConfig:
         return TASK_NAMES if self.task == "all" else (self.task,)
 
 
+def draw_eval_episode(seed: int, index: int, tasks: tuple[str, ...], split: str) -> tuple[str, str, str, int]:
+    """Evaluation episode `index`: (task, target, instruction, layout seed), from (seed, index) alone
+    and disjoint from every recorded episode's seeds."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, EVAL_SEED_OFFSET + index]))
+    task = tasks[index % len(tasks)]
+    target = OBJECT_NAMES[int(rng.integers(len(OBJECT_NAMES)))]
+    instruction = generate(task, target, rng, split=split)
+    layout_seed = int(np.random.SeedSequence([seed, EVAL_SEED_OFFSET + index, 0]).generate_state(1)[0])
+    return task, target, instruction, layout_seed
+
+
 def load_policy(path: str, device: str):
     """A LeRobot policy and its pre/post-processors from a checkpoint folder."""
     import modattn_train  # noqa: F401  (registers the `modattn` policy type)
@@ -196,12 +207,8 @@ def evaluate(cfg: EvalConfig) -> dict:
     results = []
     t0 = time.time()
     for i in tqdm(range(cfg.episodes), desc=f"eval {cfg.robot}", unit="ep", disable=cfg.quiet):
-        rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, EVAL_SEED_OFFSET + i]))
-        task = cfg.tasks[i % len(cfg.tasks)]
-        target = OBJECT_NAMES[int(rng.integers(len(OBJECT_NAMES)))]
-        instruction = generate(task, target, rng, split=cfg.instructions)
+        task, target, instruction, seed = draw_eval_episode(cfg.seed, i, cfg.tasks, cfg.instructions)
         frames = [] if cfg.video else None
-        seed = int(np.random.SeedSequence([cfg.seed, EVAL_SEED_OFFSET + i, 0]).generate_state(1)[0])
         r = run_episode(env, policy, pre, post, cams, task, target, instruction, seed, frames, cfg.max_steps)
         results.append(r)
         if frames:

@@ -7,8 +7,10 @@ How it stays safe and parallel:
   most the episode in progress; `--resume` records only the missing episodes.
 * Episode `i` depends only on `(seed, i)`: its task, target, instruction and layout seeds are
   derived from them, so `--workers K` gives the same episodes whatever K.
-* When all parts exist they are merged, in episode order, with LeRobot's `merge_datasets` into
-  `<root>`; the parts are then removed.
+* While recording goes on, a background process merges each run of `SHARD_EPISODES` consecutive
+  finished parts into a *shard* (written under a temporary name, renamed, then its parts deleted).
+* When all episodes exist they are merged, in episode order, with LeRobot's dataset aggregation
+  (what `merge_datasets` runs) into `<root>`; the parts and shards are then removed.
 
 Failed expert attempts are discarded (the episode buffer is cleared) and counted; the episode is
 retried on a fresh layout.
@@ -19,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import sys
@@ -44,6 +47,7 @@ RECORDING_META = "modattn_recording.json"
 EPISODES_META = "modattn_episodes.jsonl"
 ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 MAX_ATTEMPTS = 20
+SHARD_EPISODES = 8  # finished parts merged into one shard in the background while recording
 
 
 @dataclass
@@ -169,10 +173,11 @@ def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str
 class EpisodeRecorder:
     """Owns one scene and writes episodes as part datasets; one per process."""
 
-    def __init__(self, cfg: RecordConfig):
+    def __init__(self, cfg: RecordConfig, encoder_threads: int | None = None):
         from modattn_data.scene import make_env
 
         self.cfg = cfg
+        self.encoder_threads = encoder_threads  # None: the codec's default (one per core)
         self.env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras))
         self.env.reset()
         self.joint_names = self.env.arm_joint_names()
@@ -219,6 +224,7 @@ class EpisodeRecorder:
             # Encode frames while the simulation runs, instead of writing PNGs and encoding them at
             # save_episode (recorder overhead 40% -> 28% of a bare loop, docs/record.md).
             streaming_encoding=True,
+            encoder_threads=self.encoder_threads,
         )
         target_index = OBJECT_NAMES.index(spec.target)
         task_index = TASK_NAMES.index(spec.task)
@@ -301,12 +307,30 @@ def _die_with_parent() -> None:
         logger.debug("prctl(PR_SET_PDEATHSIG) unavailable; workers may outlive a killed parent")
 
 
+def thread_budget(workers: int) -> int:
+    """CPU threads each recording process may use: the machine's cores shared among the workers."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, cores // max(1, workers))
+
+
 def _worker_init(cfg: RecordConfig) -> None:
     global _WORKER
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
     logging.basicConfig(level=logging.WARNING)
-    _WORKER = EpisodeRecorder(cfg)
+    # Mesa's software rasteriser (llvmpipe, what EGL renders with on a machine without a GPU) and
+    # the video encoder each start one thread per core by default; K workers would then run K times
+    # too many threads. Each worker gets its share (a value the user exported is kept).
+    os.environ.setdefault("LP_NUM_THREADS", str(thread_budget(cfg.workers)))
+    _WORKER = EpisodeRecorder(cfg, encoder_threads=thread_budget(cfg.workers))
+
+
+def _worker_features() -> dict:
+    assert _WORKER is not None
+    return _WORKER.features
 
 
 def _worker_record(index: int, part_dir: str) -> dict:
@@ -365,34 +389,167 @@ def _check_compatible(cfg: RecordConfig, meta_path: Path, features: dict) -> Non
         )
 
 
-def merge_parts(cfg: RecordConfig, root: Path, part_dirs: list[Path]) -> None:
-    """Merge `root` (if it holds episodes) and the part datasets into `root`, in order."""
-    from lerobot.datasets.dataset_tools import merge_datasets
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+def _shard_name(first: int, last: int) -> str:
+    return f"shard_{first:06d}_{last:06d}"
 
-    # merge_datasets re-opens the result with the default video backend; its probe of torchcodec
-    # (unloadable without system FFmpeg) would print a traceback. pyav is what we use anyway.
-    logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
-    sources = ([root] if _existing_episodes(root) else []) + part_dirs
-    merging = root.with_name(root.name + ".merging")
-    shutil.rmtree(merging, ignore_errors=True)
-    datasets = [LeRobotDataset(cfg.repo_id, root=p, video_backend="pyav") for p in sources]
-    if len(datasets) == 1:
-        shutil.copytree(sources[0], merging)
+
+def finished_units(parts: Path) -> list[tuple[int, int, Path]]:
+    """The finished parts (one episode) and shards (consecutive episodes) in `parts`, as sorted
+    (first episode, last episode, folder); unfinished `.tmp` folders are not listed."""
+    units = []
+    if parts.exists():
+        for d in parts.iterdir():
+            if m := re.fullmatch(r"episode_(\d{6})", d.name):
+                units.append((int(m[1]), int(m[1]), d))
+            elif m := re.fullmatch(r"shard_(\d{6})_(\d{6})", d.name):
+                units.append((int(m[1]), int(m[2]), d))
+    return sorted(units)
+
+
+def _drop_parts_inside_shards(parts: Path) -> None:
+    """A run killed between writing a shard and deleting its parts leaves both: keep the shard."""
+    units = finished_units(parts)
+    shards = [(a, b) for a, b, d in units if d.name.startswith("shard_")]
+    for a, _, d in units:
+        if d.name.startswith("episode_") and any(lo <= a <= hi for lo, hi in shards):
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def _aggregate(cfg: RecordConfig, sources: list[Path], out: Path, reindex: bool) -> None:
+    """Write `sources` (datasets of this recording, in episode order) as one dataset at `out`."""
+    # `aggregate_datasets` is what LeRobot's `merge_datasets` runs; called directly it works from the
+    # sources' metadata alone, without opening every source as a LeRobotDataset and re-opening the
+    # result (docs/record.md).
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    shutil.rmtree(out, ignore_errors=True)
+    if len(sources) == 1:
+        shutil.copytree(sources[0], out)
     else:
-        merge_datasets(datasets, output_repo_id=cfg.repo_id, output_dir=merging)
+        aggregate_datasets(
+            repo_ids=[cfg.repo_id] * len(sources), aggr_repo_id=cfg.repo_id, roots=sources, aggr_root=out
+        )
     episodes = []
     for p in sources:
         episodes += [json.loads(line) for line in (p / "meta" / EPISODES_META).read_text().splitlines() if line]
-    for new_index, ep in enumerate(episodes):
-        ep["episode_index"] = new_index
-    (merging / "meta" / EPISODES_META).write_text("".join(json.dumps(e) + "\n" for e in episodes))
-    shutil.copy(sources[-1] / "meta" / RECORDING_META, merging / "meta" / RECORDING_META)
+    if reindex:
+        for new_index, ep in enumerate(episodes):
+            ep["episode_index"] = new_index
+    (out / "meta" / EPISODES_META).write_text("".join(json.dumps(e) + "\n" for e in episodes))
+    shutil.copy(sources[-1] / "meta" / RECORDING_META, out / "meta" / RECORDING_META)
+
+
+def make_shard(cfg: RecordConfig, part_dirs: list[Path]) -> Path:
+    """Merge consecutive finished parts into one shard (atomically), then delete the parts.
+
+    Run in the background while recording goes on, so that the final merge reads a few shards
+    instead of one part per episode (each source costs LeRobot ~0.5 s of metadata loading)."""
+    first, last = (int(re.fullmatch(r"episode_(\d{6})", d.name)[1]) for d in (part_dirs[0], part_dirs[-1]))
+    shard = part_dirs[0].with_name(_shard_name(first, last))
+    tmp = shard.with_name(shard.name + ".tmp")
+    _aggregate(cfg, part_dirs, tmp, reindex=False)
+    os.replace(tmp, shard)
+    for d in part_dirs:
+        shutil.rmtree(d, ignore_errors=True)
+    return shard
+
+
+def merge_parts(cfg: RecordConfig, root: Path, sources: list[Path]) -> None:
+    """Merge `root` (if it holds episodes) and the parts and shards `sources` into `root`, in order."""
+    sources = ([root] if _existing_episodes(root) else []) + list(sources)
+    merging = root.with_name(root.name + ".merging")
+    _aggregate(cfg, sources, merging, reindex=True)
     old = root.with_name(root.name + ".old")
     if root.exists():
         os.replace(root, old)
     os.replace(merging, root)
     shutil.rmtree(old, ignore_errors=True)
+
+
+class ShardMaker:
+    """Turns runs of SHARD_EPISODES consecutive finished parts into shards in one background process
+    (spawned on first use, one merge at a time). A failed merge only leaves its parts as they were."""
+
+    def __init__(self, cfg: RecordConfig, parts: Path):
+        self.cfg, self.parts = cfg, parts
+        self.pool: ProcessPoolExecutor | None = None
+        self.future = None
+
+    def poll(self) -> None:
+        if self.future is not None:
+            if not self.future.done():
+                return
+            self._collect()
+        run: list[Path] = []
+        for first, last, d in finished_units(self.parts):
+            if first != last or (run and first != int(run[-1].name[-6:]) + 1):
+                run = []
+            if first == last:
+                run.append(d)
+            if len(run) == SHARD_EPISODES:
+                if self.pool is None:
+                    self.pool = ProcessPoolExecutor(1, mp_context=get_context("spawn"), initializer=_merger_init)
+                self.future = self.pool.submit(make_shard, self.cfg, run)
+                return
+
+    def _collect(self) -> None:
+        try:
+            logger.debug("wrote %s", self.future.result())
+        except Exception as e:  # the parts stay; the final merge reads them instead
+            logger.warning("could not merge parts into a shard (%s); they are merged at the end", e)
+        self.future = None
+
+    def close(self) -> None:
+        """Wait for the merge in progress (if any) and stop the process."""
+        if self.future is not None:
+            self.future.exception()
+            self._collect()
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
+
+
+def _merger_init() -> None:
+    _die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging.basicConfig(level=logging.WARNING)
+
+
+def _record_episodes(cfg: RecordConfig, parts: Path, todo: list[int], recorder: EpisodeRecorder | None,
+                     pool: ProcessPoolExecutor | None, shards: ShardMaker) -> dict:
+    """Record the episodes `todo` as parts, in this process (`recorder`) or in the pool's workers."""
+    bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(todo), unit="ep", disable=cfg.quiet,
+               desc=f"record {cfg.robot}/{cfg.task}", dynamic_ncols=True)
+    stats = {"frames": 0, "failed": 0, "done": 0, "t0": time.time()}
+
+    def account(meta: dict) -> None:
+        stats["frames"] += meta["num_frames"]
+        stats["failed"] += meta["failed_attempts"]
+        stats["done"] += 1
+        rate = stats["done"] / (stats["done"] + stats["failed"])
+        fps = stats["frames"] / max(time.time() - stats["t0"], 1e-9)
+        bar.set_postfix(success=f"{100 * rate:.0f}%", failed=stats["failed"], fps=f"{fps:.1f}")
+        bar.update(1)
+        shards.poll()
+
+    try:
+        if pool is None:
+            for i in todo:
+                account(recorder.record(i, parts / _part_name(i)))
+        else:
+            pending = {pool.submit(_worker_record, i, str(parts / _part_name(i))) for i in todo}
+            try:
+                while pending:
+                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        account(fut.result())
+            except BaseException:
+                for fut in pending:
+                    fut.cancel()
+                raise
+    finally:
+        bar.close()
+    return stats
 
 
 def record(cfg: RecordConfig) -> Path:
@@ -413,69 +570,56 @@ def record(cfg: RecordConfig) -> Path:
     if have > cfg.episodes:
         raise CLIError(f"{root} already holds {have} episodes, more than --episodes {cfg.episodes}")
 
-    # Probe the scene once: features and compatibility.
-    probe = EpisodeRecorder(cfg)
-    features = probe.features
-    if dataset_exists:
-        _check_compatible(cfg, root / "meta" / RECORDING_META, features)
-    parts.mkdir(parents=True, exist_ok=True)
     for tmp in parts.glob("*.tmp"):
         shutil.rmtree(tmp, ignore_errors=True)
-    for done in sorted(parts.glob("episode_*")):
-        _check_compatible(cfg, done / "meta" / RECORDING_META, features)
-    todo = [i for i in range(have, cfg.episodes) if not (parts / _part_name(i)).exists()]
-    logger.info(
-        "recording %s/%s: %d episodes wanted, %d in the dataset, %d finished parts, %d to record",
-        cfg.robot, cfg.task, cfg.episodes, have, cfg.episodes - have - len(todo), len(todo),
-    )
+    _drop_parts_inside_shards(parts)
+    covered = {i for first, last, _ in finished_units(parts) for i in range(first, last + 1)}
+    todo = [i for i in range(have, cfg.episodes) if i not in covered]
+    parallel = cfg.workers > 1 and len(todo) > 1
+    shards = ShardMaker(cfg, parts)
 
-    bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(todo), unit="ep", disable=cfg.quiet,
-               desc=f"record {cfg.robot}/{cfg.task}", dynamic_ncols=True)
-    stats = {"frames": 0, "failed": 0, "done": 0, "t0": time.time()}
-
-    def account(meta: dict) -> None:
-        stats["frames"] += meta["num_frames"]
-        stats["failed"] += meta["failed_attempts"]
-        stats["done"] += 1
-        rate = stats["done"] / (stats["done"] + stats["failed"])
-        fps = stats["frames"] / max(time.time() - stats["t0"], 1e-9)
-        bar.set_postfix(success=f"{100 * rate:.0f}%", failed=stats["failed"], fps=f"{fps:.1f}")
-        bar.update(1)
-
+    recorder: EpisodeRecorder | None = None
+    pool: ProcessPoolExecutor | None = None
     try:
-        if cfg.workers == 1 or len(todo) <= 1:
-            for i in todo:
-                account(probe.record(i, parts / _part_name(i)))
+        # The scene's features decide compatibility with what is on disk. With workers, the first
+        # worker to start reports them, so that the main process builds no scene of its own.
+        if parallel:
+            pool = ProcessPoolExecutor(min(cfg.workers, len(todo)), mp_context=get_context("spawn"),
+                                       initializer=_worker_init, initargs=(cfg,))
+            features = pool.submit(_worker_features).result()
         else:
-            probe.close()
-            probe = None
-            ctx = get_context("spawn")
-            with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init, initargs=(cfg,)) as pool:
-                pending = {pool.submit(_worker_record, i, str(parts / _part_name(i))) for i in todo}
-                try:
-                    while pending:
-                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                        for fut in finished:
-                            account(fut.result())
-                except BaseException:
-                    for fut in pending:
-                        fut.cancel()
-                    raise
+            recorder = EpisodeRecorder(cfg)
+            features = recorder.features
+        if dataset_exists:
+            _check_compatible(cfg, root / "meta" / RECORDING_META, features)
+        for _, _, done in finished_units(parts):
+            _check_compatible(cfg, done / "meta" / RECORDING_META, features)
+        parts.mkdir(parents=True, exist_ok=True)
+        logger.info(
+            "recording %s/%s: %d episodes wanted, %d in the dataset, %d finished parts, %d to record",
+            cfg.robot, cfg.task, cfg.episodes, have, cfg.episodes - have - len(todo), len(todo),
+        )
+        stats = _record_episodes(cfg, parts, todo, recorder, pool, shards)
     except KeyboardInterrupt:
-        bar.close()
-        n = len(list(parts.glob("episode_*")))
+        n = sum(last - first + 1 for first, last, _ in finished_units(parts))
         logger.warning("interrupted: %d finished episodes are kept in %s; rerun with --resume to continue", have + n, parts)
         raise
     finally:
-        bar.close()
-        if probe is not None:
-            probe.close()
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+        if recorder is not None:
+            recorder.close()
+        shards.close()
 
-    part_dirs = [parts / _part_name(i) for i in range(have, cfg.episodes)]
-    if part_dirs:
+    units = [(a, b, d) for a, b, d in finished_units(parts) if a >= have]
+    got = [i for a, b, _ in units for i in range(a, b + 1)]
+    if got != list(range(have, cfg.episodes)):
+        raise RuntimeError(f"internal error: {parts} holds episodes {got}, expected {have}..{cfg.episodes - 1}")
+    if units:
         t = time.time()
-        merge_parts(cfg, root, part_dirs)
-        logger.info("merged %d episode parts into %s in %.1fs", len(part_dirs), root, time.time() - t)
+        merge_parts(cfg, root, [d for _, _, d in units])
+        logger.info("merged %d episodes (%d parts and shards) into %s in %.1fs", len(got), len(units), root,
+                    time.time() - t)
     shutil.rmtree(parts, ignore_errors=True)
     elapsed = time.time() - stats["t0"]
     logger.info(

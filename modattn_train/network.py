@@ -54,7 +54,14 @@ class ResBlock(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """CNN (paper Tab. image encoder for the `paper` preset) -> (B, Gh*Gw, D) tokens + 2-D positions."""
+    """CNN (paper Tab. image encoder for the `paper` preset) -> (B, Gh*Gw, D) tokens + 2-D positions.
+
+    Positions: ``fourier`` (default) adds a learned projection of each patch centre's normalised
+    (u, v) and their sin/cos at ``position_frequencies`` octaves. Because the raw (u, v) are among the
+    features, an attention-weighted mean of patch values carries the attended image position (a soft
+    argmax), which is what lets TAR3D / EE3D read a precise location from a 2-D module's slot and
+    generalise to layouts never seen in training. ``learned`` is one free embedding per row and column.
+    """
 
     def __init__(self, cfg: ModAttnConfig):
         super().__init__()
@@ -68,15 +75,37 @@ class ImageEncoder(nn.Module):
         self.cnn = nn.Sequential(*layers)
         g = cfg.grid_size
         self.grid = g
-        self.pos_row = nn.Parameter(torch.randn(g, cfg.dim_model) * 0.02)
-        self.pos_col = nn.Parameter(torch.randn(g, cfg.dim_model) * 0.02)
+        self.position_encoding = cfg.position_encoding
+        if cfg.position_encoding == "learned":
+            self.pos_row = nn.Parameter(torch.randn(g, cfg.dim_model) * 0.02)
+            self.pos_col = nn.Parameter(torch.randn(g, cfg.dim_model) * 0.02)
+        else:
+            self.register_buffer("pos_features", fourier_grid(g, cfg.position_frequencies), persistent=False)
+            self.pos_proj = nn.Linear(self.pos_features.shape[-1], cfg.dim_model)
 
     def forward(self, img: Tensor) -> Tensor:
         x = self.cnn(img)  # (B, D, Gh, Gw)
         b, d, gh, gw = x.shape
+        if (gh, gw) != (self.grid, self.grid):
+            raise ValueError(f"image gives a {gh}x{gw} grid; this encoder was built for {self.grid}x{self.grid}")
         x = x.flatten(2).transpose(1, 2)  # (B, Gh*Gw, D), row-major: token = row * Gw + col
-        pos = (self.pos_row[:gh, None, :] + self.pos_col[None, :gw, :]).reshape(gh * gw, d)
+        if self.position_encoding == "learned":
+            pos = (self.pos_row[:, None, :] + self.pos_col[None, :, :]).reshape(gh * gw, d)
+        else:
+            pos = self.pos_proj(self.pos_features)
         return x + pos
+
+
+def fourier_grid(g: int, frequencies: int) -> Tensor:
+    """(g*g, 2 + 4*frequencies) features of the patch centres, row-major: (u, v) in [-1, 1] and
+    sin/cos(2^k * pi * u), sin/cos(2^k * pi * v) for k < frequencies."""
+    c = (torch.arange(g, dtype=torch.float32) + 0.5) / g * 2 - 1
+    v, u = torch.meshgrid(c, c, indexing="ij")  # v: row, u: column
+    uv = torch.stack([u, v], -1).reshape(g * g, 2)
+    feats = [uv]
+    for k in range(frequencies):
+        feats += [torch.sin((2**k) * math.pi * uv), torch.cos((2**k) * math.pi * uv)]
+    return torch.cat(feats, -1)
 
 
 class ModuleBlock(nn.Module):

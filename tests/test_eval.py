@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from modattn_data.cli import main as modattn_data
@@ -61,3 +62,60 @@ def test_eval_bad_inputs(tmp_path, capsys):
     assert "--policy is required" in capsys.readouterr().err
     assert modattn_data(["eval", "--policy", str(tmp_path), "--robot", "panda"]) == 2
     assert "not a saved LeRobot policy" in capsys.readouterr().err
+
+
+def test_lerobot_eval_runs_the_scene(checkpoint, tmp_path):
+    """LeRobot's own `lerobot-eval` loads the checkpoint by --policy.path and rolls it out in
+    `--env.type=modattn` (registered by the plugin distribution)."""
+    out = tmp_path / "le"
+    proc = subprocess.run(
+        [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=modattn", "--env.task=pick",
+         "--env.camera_size=48", "--env.episode_length=6", "--eval.n_episodes=2", "--eval.batch_size=1",
+         "--policy.device=cpu", f"--output_dir={out}"],
+        env=ENV, capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    info = json.loads((out / "eval_info.json").read_text())
+    overall = info["overall"]
+    assert overall["n_episodes"] == 2
+    assert 0.0 <= overall["pc_success"] <= 100.0
+
+
+def test_env_config_rejects_bad_names():
+    from modattn_data.lerobot_env import ModAttnEnvConfig
+
+    with pytest.raises(ValueError, match="valid robots: panda"):
+        ModAttnEnvConfig(robot="pandaa")
+    with pytest.raises(ValueError, match="valid tasks"):
+        ModAttnEnvConfig(task="stack")
+    cfg = ModAttnEnvConfig(robot="ur5e", camera_size=64)
+    assert cfg.features["agent_pos"].shape == (7,)
+    assert cfg.features_map["pixels/workspace"] == "observation.images.workspace"
+
+
+def test_gym_env_episodes_follow_the_seed():
+    from modattn_data.gym_env import ModAttnGymEnv
+
+    env = ModAttnGymEnv(robot="panda", task="all", camera_size=32, max_steps=3)
+    try:
+        tasks = []
+        for i in range(3):
+            obs, info = env.reset(seed=i)
+            tasks.append(info["task"])
+            assert obs["pixels"]["workspace"].shape == (32, 32, 3) and obs["pixels"]["workspace"].dtype.name == "uint8"
+            assert obs["agent_pos"].shape == (8,)
+            assert env.task_description()
+        assert tasks == ["pick", "push", "putdown"]
+        first = env.reset(seed=1)[0]["agent_pos"], env.task_description()
+        again = env.reset(seed=1)[0]["agent_pos"], env.task_description()
+        assert first[1] == again[1]
+        hold = np.concatenate([env.env.world_to_base(env.env.grip_site_pos_world()), [0, 0, 0, -1]])
+        done = False
+        for _ in range(3):
+            _, _, terminated, truncated, info = env.step(hold)
+            done = terminated or truncated
+        assert done and info["is_success"] is False
+        with pytest.raises(ValueError, match="7-d goal"):
+            env.step(np.zeros(6))
+    finally:
+        env.close()

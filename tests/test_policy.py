@@ -56,7 +56,7 @@ def _policy(ds, **kw):
     return policy, pre, post
 
 
-@pytest.mark.parametrize("preset,grid", [("small", 12), ("paper", 28)])
+@pytest.mark.parametrize("preset,grid", [("small", 16), ("paper", 28)])
 def test_shapes_for_every_preset(ds7, preset, grid):
     policy, pre, post = _policy(ds7, preset=preset)
     cfg = policy.config
@@ -78,6 +78,23 @@ def test_shapes_for_every_preset(ds7, preset, grid):
     assert mods["TAR2D"]["attention_image"].shape == (2, grid, grid)
     assert mods["TAR3D"]["value"].shape == (2, 3)
     assert len(mods["LANG"]["names"]) == 2
+
+
+@pytest.mark.parametrize("encoding", ["fourier", "learned"])
+def test_position_encodings(ds7, encoding):
+    policy, pre, _ = _policy(ds7, position_encoding=encoding)
+    out = policy._encode(pre(_batch(ds7, 2)))
+    assert out["outputs"]["TAR3D"].shape == (2, 3)
+    if encoding == "fourier":
+        from modattn_train.network import fourier_grid
+
+        f = fourier_grid(4, 2)
+        assert f.shape == (16, 2 + 4 * 2)
+        # row-major patch centres: token 1 is row 0 / column 1, token 4 is row 1 / column 0
+        assert torch.allclose(f[1, :2], torch.tensor([-0.25, -0.75]))
+        assert torch.allclose(f[4, :2], torch.tensor([-0.75, -0.25]))
+    with pytest.raises(ValueError, match="position_encoding"):
+        ModAttnConfig(position_encoding="sinusoid")
 
 
 def test_supervised_attention_loss_hand_computed():

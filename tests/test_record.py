@@ -192,6 +192,54 @@ def test_resume_after_kill_keeps_finished_episodes(tmp_path):
         record(RecordConfig(robot="panda", task="pick", episodes=4, root=str(root), camera_size=32, resume=True, quiet=True))
 
 
+def test_finished_units_and_stale_parts(tmp_path):
+    from modattn_data.record import _drop_parts_inside_shards, finished_units
+
+    for name in ("episode_000000", "episode_000001", "shard_000000_000001", "episode_000002", "episode_000003.tmp"):
+        (tmp_path / name).mkdir()
+    _drop_parts_inside_shards(tmp_path)
+    assert [(a, b, d.name) for a, b, d in finished_units(tmp_path)] == [
+        (0, 1, "shard_000000_000001"), (2, 2, "episode_000002")]
+
+
+def test_background_shards_and_resume_give_the_same_dataset(recorded, tmp_path, monkeypatch):
+    """Shards merged while recording, and a run killed between writing a shard and deleting its
+    parts, end in the same dataset as a plain recording."""
+    import shutil
+
+    import pandas as pd
+
+    import modattn_data.record as rec
+
+    monkeypatch.setattr(rec, "SHARD_EPISODES", 2)
+    root = tmp_path / "sharded"
+    cfg = RecordConfig(robot="panda", task="all", episodes=3, root=str(root), camera_size=SIZE, quiet=True)
+    cfg.validate()
+    parts = rec.parts_dir_for(root)
+    parts.mkdir(parents=True)
+    recorder = rec.EpisodeRecorder(cfg)
+    try:
+        dirs = [parts / f"episode_{i:06d}" for i in range(2)]
+        for i, d in enumerate(dirs):
+            recorder.record(i, d)
+        kept = tmp_path / "stale"
+        shutil.copytree(dirs[1], kept)
+        shard = rec.make_shard(cfg, dirs)
+        assert shard.name == "shard_000000_000001" and not dirs[0].exists()
+        shutil.copytree(kept, dirs[1])  # as if killed before the parts were deleted
+    finally:
+        recorder.close()
+    record(RecordConfig(robot="panda", task="all", episodes=3, root=str(root), camera_size=SIZE, resume=True,
+                        quiet=True))
+    eps = [json.loads(line) for line in (root / "meta" / EPISODES_META).read_text().splitlines()]
+    assert [e["episode_index"] for e in eps] == [0, 1, 2] and [e["task"] for e in eps] == ["pick", "push", "putdown"]
+    ref = pd.concat(pd.read_parquet(p) for p in sorted((recorded["panda"] / "data").rglob("*.parquet")))
+    got = pd.concat(pd.read_parquet(p) for p in sorted((root / "data").rglob("*.parquet")))
+    got = got[got["episode_index"] < 2]
+    np.testing.assert_array_equal(np.stack(ref["action"]), np.stack(got["action"]))
+    assert list(ref["episode_index"]) == list(got["episode_index"])
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

@@ -1,0 +1,87 @@
+"""`--env.type=modattn`: the simulated scene as a LeRobot environment (for `lerobot-eval`).
+
+Registered when LeRobot imports its plugins (the `lerobot_policy_modattn` distribution imports this
+module), so that
+
+    lerobot-eval --policy.path=CKPT --env.type=modattn --env.robot=panda --env.task=pick \\
+        --env.camera_size=128 --eval.n_episodes=10 --eval.batch_size=1 --policy.device=cpu
+
+rolls a checkpoint out with LeRobot's own evaluation loop (success rate, rewards, videos). The
+camera size must be the one the policy was trained on. Importing this module is cheap: the scene
+(robosuite, MuJoCo) is only built when LeRobot creates the environment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from modattn_data.robots import ROBOTS, robot_info
+
+GYM_ID = "modattn/Table-v0"  # the id `modattn_data.gym_env` registers
+
+
+@EnvConfig.register_subclass("modattn")
+@dataclass
+class ModAttnEnvConfig(EnvConfig):
+    # pick, push, putdown or all (episodes cycle through the three)
+    task: str | None = "all"
+    fps: int = 20
+    robot: str = "panda"
+    camera_size: int = 224
+    cameras: list[str] = field(default_factory=lambda: ["workspace"])
+    # instruction phrasings: eval (held out from training), train or all
+    instructions: str = "eval"
+    seed: int = 0
+    # cap on control steps per episode (default: per task, as `modattn-data eval`)
+    episode_length: int | None = None
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        from modattn_data.instructions import SPLITS
+        from modattn_data.tasks import TASK_NAMES
+
+        try:
+            info = robot_info(self.robot)
+        except ValueError:
+            raise ValueError(f"unknown --env.robot {self.robot!r}; valid robots: {', '.join(ROBOTS)}") from None
+        self.robot = info.name
+        if self.task not in (*TASK_NAMES, "all"):
+            raise ValueError(f"unknown --env.task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
+        if self.instructions not in SPLITS:
+            raise ValueError(f"--env.instructions must be one of {', '.join(SPLITS)}, got {self.instructions!r}")
+        if not 16 <= self.camera_size <= 2048:
+            raise ValueError(f"--env.camera_size must be between 16 and 2048 pixels, got {self.camera_size}")
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(info.arm_dof + 1,)),
+        }
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
+        for cam in self.cameras:
+            key = f"pixels/{cam}"
+            self.features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.camera_size, self.camera_size, 3))
+            self.features_map[key] = f"{OBS_IMAGES}.{cam}"
+
+    @property
+    def package_name(self) -> str:
+        return "modattn_data.gym_env"
+
+    @property
+    def gym_id(self) -> str:
+        return GYM_ID
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "robot": self.robot,
+            "task": self.task,
+            "camera_size": self.camera_size,
+            "cameras": tuple(self.cameras),
+            "instructions": self.instructions,
+            "seed": self.seed,
+            "max_steps": self.episode_length,
+        }
