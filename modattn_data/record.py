@@ -174,8 +174,11 @@ class EpisodeRecorder:
     """Owns one scene and writes episodes as part datasets; one per process."""
 
     def __init__(self, cfg: RecordConfig, encoder_threads: int | None = None):
+        import datasets
+
         from modattn_data.scene import make_env
 
+        datasets.disable_progress_bars()  # LeRobot's per-episode `map` bars would break up the recorder's bar
         self.cfg = cfg
         self.encoder_threads = encoder_threads  # None: the codec's default (one per core)
         self.env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras))
@@ -510,6 +513,9 @@ class ShardMaker:
 
 
 def _merger_init() -> None:
+    import datasets
+
+    datasets.disable_progress_bars()
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=logging.WARNING)

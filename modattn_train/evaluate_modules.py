@@ -6,7 +6,8 @@
 Per frame (frames with ``label.valid``; 2-D metrics only where the point is visible):
 TAR3D / EE3D / DISP error (Euclidean, metres), LANG accuracy, TAR2D / EE2D attention peak on the
 labelled patch (argmax of the head-averaged image attention == the label's patch), and the
-controller's error of the first goal position of the chunk (metres).
+controller's error of the first goal position of the chunk (metres). The target modules' figures are
+also given per target object (``per_target``).
 """
 
 from __future__ import annotations
@@ -67,11 +68,22 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
     g = cfg.grid_size
     sums: dict[str, float] = {}
     counts: dict[str, int] = {}
+    names = list(cfg.target_names or [])
+    by_target: dict[str, dict[str, list[float]]] = {}  # object -> metric -> [sum, count]
+    target_of: torch.Tensor | None = None  # the current batch's target object per frame
 
     def add(name: str, values: torch.Tensor, mask: torch.Tensor) -> None:
         v = values[mask]
         sums[name] = sums.get(name, 0.0) + float(v.sum())
         counts[name] = counts.get(name, 0) + int(mask.sum())
+        if target_of is None or not name.startswith("TAR"):
+            return
+        for t in torch.unique(target_of[mask]).tolist():
+            sel = mask & (target_of == t)
+            obj = names[t] if 0 <= t < len(names) else str(t)
+            acc = by_target.setdefault(obj, {}).setdefault(name, [0.0, 0])
+            acc[0] += float(values[sel].sum())
+            acc[1] += int(sel.sum())
 
     dl = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
     from .losses import uv_to_patch
@@ -86,6 +98,8 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
         mods = policy.module_outputs(out)
         b = raw["index"].shape[0]
         valid = labels["label.valid"].reshape(b) > 0.5 if "label.valid" in labels else torch.ones(b, dtype=torch.bool)
+        if "label.target_index" in labels:
+            target_of = labels["label.target_index"].reshape(b).long()
         for m in policy.spec.modules:
             if m.target in cfg.class_targets:
                 tgt = labels[m.target].reshape(b)
@@ -109,6 +123,11 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
             add(f"{ctrl[0]}_goal_err_m", err, torch.ones(b, dtype=torch.bool))
     result = {k: sums[k] / counts[k] if counts[k] else math.nan for k in sums}
     result["frames"] = len(dataset)
+    if by_target:  # the target modules' figures per object (which objects are hard to find)
+        result["per_target"] = {
+            obj: {k: (v[0] / v[1] if v[1] else math.nan) for k, v in sorted(m.items())} | {"frames": max(v[1] for v in m.values())}
+            for obj, m in sorted(by_target.items())
+        }
     return result
 
 

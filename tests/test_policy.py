@@ -297,3 +297,28 @@ def test_render_episode_with_module_outputs(ds7, tmp_path):
     assert len(rows[0]["TAR3D"]["value"]) == 3 and len(rows[0]["TAR2D"]["attention_peak_patch"]) == 2
     assert modattn_data(["render", "--policy", str(tmp_path / "nope"), "--root", str(ds7.root),
                          "--out", str(out)]) == 2
+
+
+def test_clip_text_encoder_from_a_local_folder(ds7, tmp_path):
+    """The CLIP option loads from a local folder (never a hub). No CLIP weights ship here, so the
+    folder holds a small randomly initialised CLIP text model with a saved tokenizer: the loading,
+    pooling and projection code path is the one real CLIP weights take."""
+    from transformers import AutoTokenizer, CLIPTextConfig, CLIPTextModelWithProjection
+
+    from modattn_train.text_encoder import SentenceEncoder, minilm_path
+
+    folder = tmp_path / "clip"
+    tok = AutoTokenizer.from_pretrained(minilm_path(), local_files_only=True)
+    cfg = CLIPTextConfig(vocab_size=tok.vocab_size, hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+                         num_attention_heads=2, projection_dim=24, max_position_embeddings=77,
+                         eos_token_id=tok.sep_token_id, pad_token_id=tok.pad_token_id)
+    CLIPTextModelWithProjection(cfg).save_pretrained(folder)
+    tok.save_pretrained(folder)
+    enc = SentenceEncoder("clip", str(folder))
+    emb = enc(["pick up the red cube", "pcik teh red cueb!!"])
+    assert emb.shape == (2, 24) and not torch.allclose(emb[0], emb[1])
+    policy, pre, _ = _policy(ds7, text_encoder="clip", text_encoder_path=str(folder))
+    out = policy._encode(pre(_batch(ds7, 2)))
+    assert out["outputs"]["LANG"].shape[0] == 2
+    with pytest.raises(FileNotFoundError, match="text_encoder_path"):
+        SentenceEncoder("clip", str(tmp_path / "missing"))

@@ -5,6 +5,7 @@ then fine-tune the checkpoint onto a 6-joint robot with `--policy.path` and froz
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import os
 import re
 import subprocess
@@ -67,6 +68,18 @@ def test_lerobot_train_on_recorded_labelled_data_and_transfer(tmp_path):
     assert losses[-1] < losses[0], f"loss did not go down: {losses}"
     ckpt = out_a / "checkpoints" / "last" / "pretrained_model"
     assert (ckpt / "model.safetensors").exists() and (ckpt / "policy_preprocessor.json").exists()
+
+    # held-out module errors, overall and per target object
+    from modattn_train.evaluate_modules import main as evaluate_modules
+
+    report = tmp_path / "modules.json"
+    assert evaluate_modules(["--policy", str(ckpt), "--root", str(lab), "--repo-id", "local/lab",
+                             "--episodes", "0", "--json", str(report)]) == 0
+    res = json.loads(report.read_text())
+    for key in ("TAR3D_err_m", "EE3D_err_m", "TAR2D_attn_peak_acc", "LANG_acc", "CTRL_goal_err_m"):
+        assert 0 <= res[key] < 10, (key, res[key])
+    (obj, per), = res["per_target"].items()  # one pick episode: one target object
+    assert per["frames"] == res["frames"] and abs(per["TAR3D_err_m"] - res["TAR3D_err_m"]) < 1e-6
 
     # robot B: 6 joints + gripper (state 7); LANG/TAR2D/TAR3D frozen, PROPRIO re-created
     syn = tmp_path / "robot_b"
