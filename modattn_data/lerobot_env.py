@@ -22,6 +22,10 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 from modattn_data.robots import ROBOTS, robot_info
 
 GYM_ID = "modattn/Table-v0"  # the id `modattn_data.gym_env` registers
+# Copies of `modattn_data.tasks.TASK_NAMES` and `modattn_data.instructions.SPLITS` (a test keeps them
+# equal): importing those modules loads robosuite, and LeRobot imports this plugin for every command.
+TASK_NAMES = ("pick", "push", "putdown")
+SPLITS = ("train", "eval", "all")
 
 
 @EnvConfig.register_subclass("modattn")
@@ -42,9 +46,6 @@ class ModAttnEnvConfig(EnvConfig):
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
-        from modattn_data.instructions import SPLITS
-        from modattn_data.tasks import TASK_NAMES
-
         try:
             info = robot_info(self.robot)
         except ValueError:

@@ -225,7 +225,7 @@ class EpisodeRecorder:
             use_videos=True,
             video_backend="pyav",
             # Encode frames while the simulation runs, instead of writing PNGs and encoding them at
-            # save_episode (recorder overhead 40% -> 28% of a bare loop, docs/record.md).
+            # save_episode (docs/record.md: where the recorder spends its time).
             streaming_encoding=True,
             encoder_threads=self.encoder_threads,
         )

@@ -82,7 +82,10 @@ def test_lerobot_eval_runs_the_scene(checkpoint, tmp_path):
 
 
 def test_env_config_rejects_bad_names():
+    from modattn_data import instructions, lerobot_env, tasks
     from modattn_data.lerobot_env import ModAttnEnvConfig
+
+    assert lerobot_env.TASK_NAMES == tasks.TASK_NAMES and lerobot_env.SPLITS == tuple(instructions.SPLITS)
 
     with pytest.raises(ValueError, match="valid robots: panda"):
         ModAttnEnvConfig(robot="pandaa")

@@ -1,0 +1,113 @@
+"""Where `modattn-data record` spends its time beyond the simulation: LeRobot's calls, timed one by one.
+
+    python benchmarks/record_breakdown.py --episodes 4 --camera-size 224 --merge-sources 12
+
+1. Records `--episodes` episodes with one `EpisodeRecorder` (one part dataset each) and times every
+   call into LeRobot: `LeRobotDataset.create`, `add_frame` (and inside it the hand-over of the image to
+   the streaming encoder), `save_episode`, `finalize`, `clear_episode_buffer` (a failed attempt).
+2. Times the final merge of `--merge-sources` one-episode parts (copies of the recorded ones): all
+   parts at once, as the recorder did before shards, and as it does now (the first 8 merged into a
+   shard beforehand, in the background while recording, then one shard + the rest).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _timed(table: dict, owner, name: str) -> None:
+    original = getattr(owner, name)
+
+    def wrapper(*args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return original(*args, **kwargs)
+        finally:
+            table.setdefault(name, []).append(time.perf_counter() - t)
+
+    setattr(owner, name, wrapper)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--robot", default="panda")
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--camera-size", type=int, default=224)
+    p.add_argument("--merge-sources", type=int, default=12)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+
+    import lerobot.datasets.video_utils as video_utils
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    import modattn_data.record as rec
+
+    calls: dict[str, list[float]] = {}
+    for name in ("add_frame", "save_episode", "finalize", "clear_episode_buffer"):
+        _timed(calls, LeRobotDataset, name)
+    _timed(calls, video_utils.StreamingVideoEncoder, "feed_frame")
+    create = LeRobotDataset.create.__func__
+
+    def timed_create(cls, *a, **k):
+        t = time.perf_counter()
+        try:
+            return create(cls, *a, **k)
+        finally:
+            calls.setdefault("create", []).append(time.perf_counter() - t)
+
+    LeRobotDataset.create = classmethod(timed_create)
+
+    work = Path(tempfile.mkdtemp(prefix="modattn_breakdown_"))
+    cfg = rec.RecordConfig(robot=args.robot, task="all", episodes=args.episodes, root=str(work / "ds"),
+                           camera_size=args.camera_size, quiet=True)
+    cfg.validate()
+    parts = work / "parts"
+    parts.mkdir()
+    recorder = rec.EpisodeRecorder(cfg)
+    t0 = time.perf_counter()
+    frames = failed = 0
+    for i in range(args.episodes):
+        meta = recorder.record(i, parts / f"episode_{i:06d}")
+        frames += meta["num_frames"]
+        failed += meta["failed_attempts"]
+    wall = time.perf_counter() - t0
+    recorder.close()
+    print(f"{args.robot}, {args.episodes} episodes ({frames} frames, {failed} failed attempts), "
+          f"{args.camera_size}x{args.camera_size} camera, {wall:.1f} s")
+    for name, ts in calls.items():
+        print(f"  {name:22s} calls {len(ts):5d}  total {sum(ts):7.2f} s  mean {1000 * sum(ts) / len(ts):8.2f} ms")
+
+    # merging: copies of the recorded parts stand for a longer recording
+    recorded = sorted(parts.iterdir())
+    many = work / "many"
+    many.mkdir()
+    sources = []
+    for j in range(args.merge_sources):
+        d = many / f"episode_{j:06d}"
+        shutil.copytree(recorded[j % len(recorded)], d)
+        sources.append(d)
+    t = time.perf_counter()
+    rec.merge_parts(cfg, work / "merged_all", sources)
+    all_parts = time.perf_counter() - t
+    n = min(rec.SHARD_EPISODES, len(sources))
+    t = time.perf_counter()
+    shard = rec.make_shard(cfg, sources[:n])
+    shard_s = time.perf_counter() - t
+    t = time.perf_counter()
+    rec.merge_parts(cfg, work / "merged_shards", [shard] + sources[n:])
+    final = time.perf_counter() - t
+    print(f"  final merge of {len(sources)} one-episode parts: {all_parts:.1f} s")
+    print(f"  with a shard of the first {n} (made beforehand in {shard_s:.1f} s, in the background when "
+          f"recording): final merge of 1 shard + {len(sources) - n} parts {final:.1f} s")
+    shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
