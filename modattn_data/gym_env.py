@@ -136,4 +136,5 @@ def register() -> None:
     if GYM_ID not in gym.registry:
         gym.register(GYM_ID, entry_point="modattn_data.gym_env:ModAttnGymEnv")
 
+
 register()

@@ -34,7 +34,7 @@ PRESETS: dict[str, dict] = {
         "controller_hidden": [2048, 1024, 256],
     },
     # 2-CPU-core preset: 128 px -> 16x16 grid (8 px patches), 16/32/32-channel CNN, 64-d tokens.
-    # (96 px / 12x12 localised targets too coarsely: docs/policy.md, "Learning check".)
+    # (The earlier 96 px / 12x12 version, with learned positions, localised targets worse: docs/policy.md.)
     "small": {
         "image_size": 128,
         "cnn_kernels": [5, 3, 3],

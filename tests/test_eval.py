@@ -97,7 +97,12 @@ def test_env_config_rejects_bad_names():
 
 
 def test_gym_env_episodes_follow_the_seed():
-    from modattn_data.gym_env import ModAttnGymEnv
+    import gymnasium as gym
+
+    from modattn_data import lerobot_env
+    from modattn_data.gym_env import GYM_ID, ModAttnGymEnv
+
+    assert lerobot_env.GYM_ID == GYM_ID and GYM_ID in gym.registry
 
     env = ModAttnGymEnv(robot="panda", task="all", camera_size=32, max_steps=3)
     try:

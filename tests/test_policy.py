@@ -97,6 +97,20 @@ def test_position_encodings(ds7, encoding):
         ModAttnConfig(position_encoding="sinusoid")
 
 
+def test_cosine_schedule_spans_the_run():
+    assert ModAttnConfig(device="cpu").get_scheduler_preset() is None  # the paper's constant rate
+    cfg = ModAttnConfig(device="cpu", scheduler="cosine", optimizer_lr=1e-3, scheduler_final_lr_ratio=0.1)
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=cfg.optimizer_lr)
+    sched = cfg.get_scheduler_preset().build(opt, num_training_steps=40)
+    lrs = []
+    for _ in range(41):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs[0] == pytest.approx(1e-3) and lrs[40] == pytest.approx(1e-4)
+    assert lrs[20] == pytest.approx(5.5e-4, rel=1e-3) and all(a >= b for a, b in zip(lrs, lrs[1:]))
+
+
 def test_supervised_attention_loss_hand_computed():
     # one query, 2x2 image grid + 1 extra token; 2 heads; frames: patch (row 1, col 0) and the extra token
     attn = torch.tensor([
