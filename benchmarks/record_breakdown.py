@@ -5,6 +5,8 @@
 1. Records `--episodes` episodes with one `EpisodeRecorder` (one part dataset each) and times every
    call into LeRobot: `LeRobotDataset.create`, `add_frame` (and inside it the hand-over of the image to
    the streaming encoder), `save_episode`, `finalize`, `clear_episode_buffer` (a failed attempt).
+   These run in the recorder's part-writer process; the simulating process's side is timed too:
+   queueing a frame (`PartWriter.add_frame`) and waiting for the previous part (`PartWriter.save`).
 2. Times the final merge of `--merge-sources` one-episode parts (copies of the recorded ones): all
    parts at once, as the recorder did before shards, and as it does now (the first 8 merged into a
    shard beforehand, in the background while recording, then one shard + the rest).
@@ -13,7 +15,9 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import os
 import shutil
 import sys
 import tempfile
@@ -21,7 +25,8 @@ import time
 from pathlib import Path
 
 
-def _timed(table: dict, owner, name: str) -> None:
+def _timed(log_dir: Path, owner, name: str, label: str | None = None) -> None:
+    """Time every call of owner.name, in whichever process it runs (a JSON line per call)."""
     original = getattr(owner, name)
 
     def wrapper(*args, **kwargs):
@@ -29,9 +34,19 @@ def _timed(table: dict, owner, name: str) -> None:
         try:
             return original(*args, **kwargs)
         finally:
-            table.setdefault(name, []).append(time.perf_counter() - t)
+            with open(log_dir / f"calls_{os.getpid()}.jsonl", "a") as f:
+                f.write(json.dumps([label or name, time.perf_counter() - t]) + "\n")
 
     setattr(owner, name, wrapper)
+
+
+def _read_calls(log_dir: Path) -> dict[str, list[float]]:
+    calls: dict[str, list[float]] = {}
+    for path in sorted(log_dir.glob("calls_*.jsonl")):
+        for line in path.read_text().splitlines():
+            name, dt = json.loads(line)
+            calls.setdefault(name, []).append(dt)
+    return calls
 
 
 def main(argv=None) -> int:
@@ -46,12 +61,17 @@ def main(argv=None) -> int:
     import lerobot.datasets.video_utils as video_utils
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    import modattn_data.part_writer as part_writer
     import modattn_data.record as rec
 
-    calls: dict[str, list[float]] = {}
+    work = Path(tempfile.mkdtemp(prefix="modattn_breakdown_"))
+    log_dir = work / "calls"
+    log_dir.mkdir()
     for name in ("add_frame", "save_episode", "finalize", "clear_episode_buffer"):
-        _timed(calls, LeRobotDataset, name)
-    _timed(calls, video_utils.StreamingVideoEncoder, "feed_frame")
+        _timed(log_dir, LeRobotDataset, name)
+    _timed(log_dir, video_utils.StreamingVideoEncoder, "feed_frame")
+    _timed(log_dir, part_writer.PartWriter, "add_frame", "PartWriter.add_frame (simulating process)")
+    _timed(log_dir, part_writer.PartWriter, "save", "PartWriter.save (simulating process)")
     create = LeRobotDataset.create.__func__
 
     def timed_create(cls, *a, **k):
@@ -59,11 +79,11 @@ def main(argv=None) -> int:
         try:
             return create(cls, *a, **k)
         finally:
-            calls.setdefault("create", []).append(time.perf_counter() - t)
+            with open(log_dir / f"calls_{os.getpid()}.jsonl", "a") as f:
+                f.write(json.dumps(["create", time.perf_counter() - t]) + "\n")
 
     LeRobotDataset.create = classmethod(timed_create)
 
-    work = Path(tempfile.mkdtemp(prefix="modattn_breakdown_"))
     cfg = rec.RecordConfig(robot=args.robot, task="all", episodes=args.episodes, root=str(work / "ds"),
                            camera_size=args.camera_size, quiet=True)
     cfg.validate()
@@ -76,8 +96,10 @@ def main(argv=None) -> int:
         meta = recorder.record(i, parts / f"episode_{i:06d}")
         frames += meta["num_frames"]
         failed += meta["failed_attempts"]
+    recorder.flush()
     wall = time.perf_counter() - t0
     recorder.close()
+    calls = _read_calls(log_dir)
     print(f"{args.robot}, {args.episodes} episodes ({frames} frames, {failed} failed attempts), "
           f"{args.camera_size}x{args.camera_size} camera, {wall:.1f} s")
     for name, ts in calls.items():

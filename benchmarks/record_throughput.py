@@ -8,9 +8,10 @@
              parquet, per-episode parts and the final merge);
 * record x2: `record()` with `--workers 2` (adds the workers' start-up: spawn, imports, scenes).
 
-Library imports (robosuite, LeRobot, torch) happen once before any timing: they are not per-frame
-work and the bare loop does not pay them either. Overhead = 1 - record / bare frames/s. The figures
-go to docs/ with this command line.
+Each row runs in a fresh process, as `modattn-data record` would: library imports (robosuite,
+LeRobot, torch) happen there before its timing starts (they are not per-frame work and the bare loop
+does not pay them either), and a recorder that has not rendered yet may fork its helper processes.
+Overhead = 1 - record / bare frames/s. The figures go to docs/ with this command line.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import argparse
 import json
 import logging
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -31,7 +33,8 @@ from modattn_data.scene import make_env
 
 def bare_loop(cfg: RecordConfig) -> tuple[int, float]:
     t0 = time.perf_counter()
-    env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras))
+    env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras),
+                   render_samples=cfg.render_samples)
     env.reset()
     frames = 0
     for i in range(cfg.episodes):
@@ -54,29 +57,54 @@ def timed_record(cfg: RecordConfig) -> tuple[int, float]:
     return int(info["total_frames"]), dt
 
 
+ROWS = {"bare": None, "record": 1, "record x2": 2}
+
+
+def run_row(row: str, base: dict, work: Path) -> tuple[int, float]:
+    import lerobot.datasets.aggregate  # noqa: F401  (imports outside the timings, see above)
+    import lerobot.datasets.lerobot_dataset  # noqa: F401
+
+    workers = ROWS[row]
+    if workers is None:
+        return bare_loop(RecordConfig(root=str(work / "unused"), **base))
+    return timed_record(RecordConfig(root=str(work / f"w{workers}"), workers=workers, **base))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--robot", default="panda")
     p.add_argument("--task", default="all")
     p.add_argument("--episodes", type=int, default=6)
     p.add_argument("--camera-size", type=int, default=224)
+    p.add_argument("--render-samples", type=int, default=0, help="anti-aliasing samples (record --render-samples)")
     p.add_argument("--workdir", default=None)
+    p.add_argument("--child", choices=sorted(ROWS), default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    import lerobot.datasets.aggregate  # noqa: F401  (imports outside the timings, see above)
-    import lerobot.datasets.lerobot_dataset  # noqa: F401
+    base = dict(robot=args.robot, task=args.task, episodes=args.episodes, camera_size=args.camera_size,
+                render_samples=args.render_samples, quiet=True)
+    if args.child:
+        frames, dt = run_row(args.child, base, Path(args.workdir))
+        print(json.dumps({"frames": frames, "seconds": dt}))
+        return 0
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="modattn_bench_"))
-    base = dict(robot=args.robot, task=args.task, episodes=args.episodes, camera_size=args.camera_size, quiet=True)
-
-    frames, dt = bare_loop(RecordConfig(root=str(work / "unused"), **base))
-    rows = {"bare": (frames, dt)}
-    rows["record"] = timed_record(RecordConfig(root=str(work / "w1"), workers=1, **base))
-    rows["record x2"] = timed_record(RecordConfig(root=str(work / "w2"), workers=2, **base))
+    rows = {}
+    for row in ROWS:
+        cmd = [sys.executable, __file__, "--child", row, "--workdir", str(work), "--robot", args.robot,
+               "--task", args.task, "--episodes", str(args.episodes), "--camera-size", str(args.camera_size),
+               "--render-samples", str(args.render_samples)]
+        out = subprocess.run(cmd, capture_output=True, text=True)
+        if out.returncode:
+            sys.stderr.write(out.stderr[-3000:])
+            raise SystemExit(f"row {row!r} failed (exit {out.returncode})")
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        rows[row] = (r["frames"], r["seconds"])
     shutil.rmtree(work, ignore_errors=True)
 
     fps = {k: f / t for k, (f, t) in rows.items()}
-    print(f"{args.robot}, {args.episodes} episodes, {args.camera_size}x{args.camera_size} camera")
+    print(f"{args.robot}, {args.episodes} episodes, {args.camera_size}x{args.camera_size} camera, "
+          f"{args.render_samples} render samples")
     for k, (f, t) in rows.items():
         print(f"  {k:10s} {f:6d} frames {t:7.1f} s {fps[k]:7.1f} frames/s")
     print(f"  recorder overhead vs bare loop: {100 * (1 - fps['record'] / fps['bare']):.1f}%")

@@ -30,6 +30,7 @@ from modattn_data.experts import ScriptedExpert
 from modattn_data.instructions import SPLITS, generate
 from modattn_data.objects import OBJECT_NAMES
 from modattn_data.robots import robot_info
+from modattn_data.scene import RENDER_SAMPLES
 from modattn_data.tasks import TASK_NAMES, TaskMonitor
 
 logger = logging.getLogger(__name__)
@@ -59,6 +60,9 @@ class EvalConfig:
     device: str = "cpu"
     # Cap on control steps per episode (default: per task, 200-320 steps = 10-16 s).
     max_steps: int | None = None
+    # Anti-aliasing samples per pixel (0, 2, 4, 8); use what the training data was recorded with
+    # (`render.samples` in the dataset's meta/modattn_recording.json).
+    render_samples: int = 0
     quiet: bool = False
 
     def validate(self) -> None:
@@ -77,6 +81,8 @@ class EvalConfig:
             raise CLIError(f"--episodes must be >= 1, got {self.episodes}")
         if self.instructions not in SPLITS:
             raise CLIError(f"--instructions must be one of {', '.join(SPLITS)}")
+        if self.render_samples not in RENDER_SAMPLES:
+            raise CLIError(f"--render-samples must be one of {', '.join(map(str, RENDER_SAMPLES))}, got {self.render_samples}")
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -194,7 +200,7 @@ def evaluate(cfg: EvalConfig) -> dict:
     cfg.validate()
     policy, pre, post = load_policy(cfg.policy, cfg.device)
     cams, size = _camera_setup(policy)
-    env = make_env(cfg.robot, camera_size=size, cameras=tuple(cams))
+    env = make_env(cfg.robot, camera_size=size, cameras=tuple(cams), render_samples=cfg.render_samples)
     n_state = policy.config.input_features["observation.state"].shape[0]
     if n_state != len(env.arm_joint_names()) + 1:
         raise CLIError(

@@ -38,6 +38,7 @@ class ModAttnGymEnv(gym.Env):
         seed: int = 0,
         render_mode: str = "rgb_array",
         max_steps: int | None = None,
+        render_samples: int = 0,
     ):
         from modattn_data.scene import make_env
 
@@ -54,7 +55,7 @@ class ModAttnGymEnv(gym.Env):
         self._max_episode_steps = max_steps or max(MAX_STEPS[t] for t in self.tasks)
         self._seed = seed
         self._episode = 0
-        self.env = make_env(info.name, camera_size=camera_size, cameras=self.cameras)
+        self.env = make_env(info.name, camera_size=camera_size, cameras=self.cameras, render_samples=render_samples)
         n_state = len(self.env.arm_joint_names()) + 1
         img = gym.spaces.Box(0, 255, (camera_size, camera_size, 3), np.uint8)
         self.observation_space = gym.spaces.Dict(

@@ -26,6 +26,7 @@ GYM_ID = "modattn/Table-v0"  # the id `modattn_data.gym_env` registers
 # equal): importing those modules loads robosuite, and LeRobot imports this plugin for every command.
 TASK_NAMES = ("pick", "push", "putdown")
 SPLITS = ("train", "eval", "all")
+RENDER_SAMPLES = (0, 2, 4, 8)  # copy of `modattn_data.scene.RENDER_SAMPLES`
 
 
 @EnvConfig.register_subclass("modattn")
@@ -42,6 +43,8 @@ class ModAttnEnvConfig(EnvConfig):
     seed: int = 0
     # cap on control steps per episode (default: per task, as `modattn-data eval`)
     episode_length: int | None = None
+    # anti-aliasing samples per pixel; what the training data was recorded with (0 unless changed)
+    render_samples: int = 0
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -55,6 +58,8 @@ class ModAttnEnvConfig(EnvConfig):
             raise ValueError(f"unknown --env.task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
         if self.instructions not in SPLITS:
             raise ValueError(f"--env.instructions must be one of {', '.join(SPLITS)}, got {self.instructions!r}")
+        if self.render_samples not in RENDER_SAMPLES:
+            raise ValueError(f"--env.render_samples must be one of {RENDER_SAMPLES}, got {self.render_samples}")
         if not 16 <= self.camera_size <= 2048:
             raise ValueError(f"--env.camera_size must be between 16 and 2048 pixels, got {self.camera_size}")
         self.features = {
@@ -85,4 +90,5 @@ class ModAttnEnvConfig(EnvConfig):
             "instructions": self.instructions,
             "seed": self.seed,
             "max_steps": self.episode_length,
+            "render_samples": self.render_samples,
         }

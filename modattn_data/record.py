@@ -20,16 +20,17 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing.util
 import os
 import re
 import shutil
-import signal
 import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Executor, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -38,7 +39,10 @@ from modattn_data.cli import CLIError, echo
 from modattn_data.config import parse_config
 from modattn_data.instructions import SPLITS, generate
 from modattn_data.objects import OBJECT_NAMES
+from modattn_data.part_writer import PartWriter
+from modattn_data.processes import helper_init, process_context, thread_budget
 from modattn_data.robots import robot_info
+from modattn_data.scene import FLOOR_REFLECTANCE, RENDER_SAMPLES
 from modattn_data.tasks import TASK_NAMES
 
 logger = logging.getLogger(__name__)
@@ -70,6 +74,9 @@ class RecordConfig:
     camera_size: int = 224
     # Cameras to record (the fixed `workspace` camera; robosuite names like `frontview` also work).
     cameras: list[str] = field(default_factory=lambda: ["workspace"])
+    # Anti-aliasing samples per pixel of the camera images (0, 2, 4, 8). 0 is ~2.4x faster to render
+    # without a GPU (docs/record.md); 4 is MuJoCo's default.
+    render_samples: int = 0
     # Parallel recording processes.
     workers: int = 1
     # Continue an existing (or interrupted) dataset to `episodes` episodes.
@@ -97,6 +104,8 @@ class RecordConfig:
             raise CLIError(f"--camera-size must be even (video encoding needs it), got {self.camera_size}")
         if self.workers < 1:
             raise CLIError(f"--workers must be >= 1, got {self.workers}")
+        if self.render_samples not in RENDER_SAMPLES:
+            raise CLIError(f"--render-samples must be one of {', '.join(map(str, RENDER_SAMPLES))}, got {self.render_samples}")
         if self.instructions not in SPLITS:
             raise CLIError(f"--instructions must be one of {', '.join(SPLITS)}, got {self.instructions!r}")
         if not self.cameras:
@@ -118,6 +127,10 @@ class RecordConfig:
     @property
     def tasks(self) -> tuple[str, ...]:
         return TASK_NAMES if self.task == "all" else (self.task,)
+
+    @property
+    def render_meta(self) -> dict:
+        return {"samples": self.render_samples, "floor_reflectance": FLOOR_REFLECTANCE}
 
 
 @dataclass
@@ -173,16 +186,35 @@ def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str
 class EpisodeRecorder:
     """Owns one scene and writes episodes as part datasets; one per process."""
 
-    def __init__(self, cfg: RecordConfig, encoder_threads: int | None = None):
+    def __init__(self, cfg: RecordConfig, processes: int = 1, start_helpers: Callable[[], object] | None = None):
+        """`processes`: how many recorders share the machine (one per worker). `start_helpers` runs
+        after the part writer has started and before the scene is built: the moment to start other
+        helper processes (they can still be forked, see processes.py)."""
         import datasets
 
         from modattn_data.scene import make_env
 
         datasets.disable_progress_bars()  # LeRobot's per-episode `map` bars would break up the recorder's bar
         self.cfg = cfg
-        self.encoder_threads = encoder_threads  # None: the codec's default (one per core)
-        self.env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras))
-        self.env.reset()
+        # Mesa's software rasteriser (llvmpipe, what EGL renders with on a machine without a GPU) and
+        # the video encoder each start one thread per core by default. Each recorder gets its share
+        # of the cores for encoding, and one core less for rendering: its part writer encodes beside
+        # it (with 0 render samples, a second render thread gains little: docs/record.md).
+        share = thread_budget(processes)
+        self.encoder_threads = share
+        render_threads = max(1, share - 1)
+        # Before the scene exists, so that the writer process can be forked (see processes.can_fork).
+        self.writer = PartWriter()
+        try:
+            if start_helpers is not None:
+                start_helpers()
+            with _llvmpipe_threads(render_threads):
+                self.env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras),
+                                    render_samples=cfg.render_samples)
+                self.env.reset()
+        except BaseException:
+            self.writer.close()
+            raise
         self.joint_names = self.env.arm_joint_names()
         self.features = dataset_features(cfg.camera_size, cfg.cameras, self.joint_names)
 
@@ -197,6 +229,9 @@ class EpisodeRecorder:
             "grip_site": grip_site,
             "cameras": list(cfg.cameras),
             "camera_size": [cfg.camera_size, cfg.camera_size],
+            # how the images were rendered; datasets without this entry predate it (MuJoCo's 4
+            # samples and robosuite's 1%-reflective floor)
+            "render": cfg.render_meta,
             "fps": int(env.control_freq),
             "tasks": list(cfg.tasks),
             "objects": list(OBJECT_NAMES),
@@ -207,28 +242,14 @@ class EpisodeRecorder:
         }
 
     def record(self, index: int, part_dir: Path) -> dict:
-        """Record episode `index` into `part_dir` (atomically); returns its metadata."""
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
+        """Record episode `index` into `part_dir` (atomically); returns its metadata. The part is
+        written in the background: it is on disk after the next `record` or after `flush`/`close`."""
         from modattn_data.episode import run_expert_episode
 
-        cfg, env = self.cfg, self.env
+        cfg, env, writer = self.cfg, self.env, self.writer
         spec = EpisodeSpec.make(cfg, index)
         tmp = part_dir.with_name(part_dir.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        ds = LeRobotDataset.create(
-            repo_id=cfg.repo_id,
-            fps=int(env.control_freq),
-            features=self.features,
-            root=tmp,
-            robot_type=cfg.robot,
-            use_videos=True,
-            video_backend="pyav",
-            # Encode frames while the simulation runs, instead of writing PNGs and encoding them at
-            # save_episode (docs/record.md: where the recorder spends its time).
-            streaming_encoding=True,
-            encoder_threads=self.encoder_threads,
-        )
+        writer.begin(tmp, self.create_kwargs())
         target_index = OBJECT_NAMES.index(spec.target)
         task_index = TASK_NAMES.index(spec.task)
 
@@ -249,7 +270,7 @@ class EpisodeRecorder:
                     "task": spec.instruction,
                 }
             )
-            ds.add_frame(frame)
+            writer.add_frame(frame)
 
         failed = 0
         for attempt in range(MAX_ATTEMPTS):
@@ -259,16 +280,13 @@ class EpisodeRecorder:
                 break
             failed += 1
             logger.debug("episode %d attempt %d failed (%s)", index, attempt, result.final_state)
-            ds.clear_episode_buffer()
+            writer.discard()
         else:
-            ds.finalize()
-            shutil.rmtree(tmp, ignore_errors=True)
+            writer.abandon(tmp)
             raise RuntimeError(
                 f"the {spec.task} expert failed {MAX_ATTEMPTS} times in a row on episode {index} "
                 f"({cfg.robot}, target {spec.target}); this robot may not suit the scene"
             )
-        ds.save_episode()
-        ds.finalize()
         meta = {
             "episode_index": index,
             "robot": cfg.robot,
@@ -285,50 +303,63 @@ class EpisodeRecorder:
             "num_frames": result.num_frames,
             "plan": result.plan_info,
         }
-        (tmp / "meta" / EPISODES_META).write_text(json.dumps(meta) + "\n")
-        (tmp / "meta" / RECORDING_META).write_text(json.dumps(self.recording_meta(), indent=2) + "\n")
-        os.replace(tmp, part_dir)
+        writer.save(tmp, part_dir, {
+            EPISODES_META: json.dumps(meta) + "\n",
+            RECORDING_META: json.dumps(self.recording_meta(), indent=2) + "\n",
+        })
         return meta
 
+    def create_kwargs(self) -> dict:
+        """`LeRobotDataset.create`'s arguments for one part (all but `root`)."""
+        return dict(
+            repo_id=self.cfg.repo_id,
+            fps=int(self.env.control_freq),
+            features=self.features,
+            robot_type=self.cfg.robot,
+            use_videos=True,
+            video_backend="pyav",
+            # Encode frames while the simulation runs, instead of writing PNGs and encoding them at
+            # save_episode (docs/record.md: where the recorder spends its time).
+            streaming_encoding=True,
+            encoder_threads=self.encoder_threads,
+        )
+
+    def flush(self) -> None:
+        """Wait until every recorded episode's part is on disk."""
+        self.writer.flush()
+
     def close(self) -> None:
-        self.env.close()
+        try:
+            self.writer.close()
+        finally:
+            self.env.close()
+
+
+@contextmanager
+def _llvmpipe_threads(n: int):
+    """LP_NUM_THREADS=n while the scene's rendering context is created (llvmpipe reads it then),
+    unless the user exported a value; restored afterwards."""
+    if "LP_NUM_THREADS" in os.environ:
+        yield
+        return
+    os.environ["LP_NUM_THREADS"] = str(n)
+    try:
+        yield
+    finally:
+        del os.environ["LP_NUM_THREADS"]
 
 
 _WORKER: EpisodeRecorder | None = None
 
 
-def _die_with_parent() -> None:
-    """Ask Linux to end this worker when the recording process dies (even by SIGKILL), so that no
-    orphan goes on writing parts behind a resumed recording's back."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        PR_SET_PDEATHSIG = 1
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    except (OSError, AttributeError):
-        logger.debug("prctl(PR_SET_PDEATHSIG) unavailable; workers may outlive a killed parent")
-
-
-def thread_budget(workers: int) -> int:
-    """CPU threads each recording process may use: the machine's cores shared among the workers."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, cores // max(1, workers))
-
-
 def _worker_init(cfg: RecordConfig) -> None:
     global _WORKER
-    _die_with_parent()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
-    logging.basicConfig(level=logging.WARNING)
-    # Mesa's software rasteriser (llvmpipe, what EGL renders with on a machine without a GPU) and
-    # the video encoder each start one thread per core by default; K workers would then run K times
-    # too many threads. Each worker gets its share (a value the user exported is kept).
-    os.environ.setdefault("LP_NUM_THREADS", str(thread_budget(cfg.workers)))
-    _WORKER = EpisodeRecorder(cfg, encoder_threads=thread_budget(cfg.workers))
+    helper_init()
+    _WORKER = EpisodeRecorder(cfg, processes=cfg.workers)
+    # The last episode's part is still being written when the pool stops this worker: flush it first.
+    # multiprocessing runs finalizers by exit priority when the worker exits; this one must run before
+    # the writer queues' own (priority 10), which stop the threads that send the requests.
+    multiprocessing.util.Finalize(_WORKER, _WORKER.close, exitpriority=100)
 
 
 def _worker_features() -> dict:
@@ -372,6 +403,7 @@ def _check_compatible(cfg: RecordConfig, meta_path: Path, features: dict) -> Non
         ("tasks", list(cfg.tasks)),
         ("seed", cfg.seed),
         ("instructions", cfg.instructions),
+        ("render", cfg.render_meta),
     ):
         if old.get(key) != new:
             problems.append(f"{key}: dataset has {old.get(key)!r}, this run asks for {new!r}")
@@ -470,13 +502,27 @@ def merge_parts(cfg: RecordConfig, root: Path, sources: list[Path]) -> None:
 
 
 class ShardMaker:
-    """Turns runs of SHARD_EPISODES consecutive finished parts into shards in one background process
-    (spawned on first use, one merge at a time). A failed merge only leaves its parts as they were."""
+    """Turns runs of SHARD_EPISODES consecutive finished parts into shards in the background, one
+    merge at a time. A failed merge only leaves its parts as they were.
+
+    `start("process")` starts a helper process now (forked on Linux: call it before this process
+    renders); `start("thread")` merges in a thread of this process, for when the recording runs in
+    worker processes and this one only waits for them."""
 
     def __init__(self, cfg: RecordConfig, parts: Path):
         self.cfg, self.parts = cfg, parts
-        self.pool: ProcessPoolExecutor | None = None
+        self.pool: Executor | None = None
         self.future = None
+
+    def start(self, kind: str) -> "ShardMaker":
+        if kind == "process":
+            self.pool = ProcessPoolExecutor(1, mp_context=process_context(), initializer=_merger_init)
+            self.pool.submit(int).result()  # start the process now, before any rendering context exists
+        elif kind == "thread":
+            self.pool = ThreadPoolExecutor(1, thread_name_prefix="modattn-shards")
+        else:
+            raise ValueError(f"unknown ShardMaker kind {kind!r}")
+        return self
 
     def poll(self) -> None:
         if self.future is not None:
@@ -491,7 +537,7 @@ class ShardMaker:
                 run.append(d)
             if len(run) == SHARD_EPISODES:
                 if self.pool is None:
-                    self.pool = ProcessPoolExecutor(1, mp_context=get_context("spawn"), initializer=_merger_init)
+                    self.start("thread")
                 self.future = self.pool.submit(make_shard, self.cfg, run)
                 return
 
@@ -516,9 +562,7 @@ def _merger_init() -> None:
     import datasets
 
     datasets.disable_progress_bars()
-    _die_with_parent()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    logging.basicConfig(level=logging.WARNING)
+    helper_init()
 
 
 def _record_episodes(cfg: RecordConfig, parts: Path, todo: list[int], recorder: EpisodeRecorder | None,
@@ -590,11 +634,14 @@ def record(cfg: RecordConfig) -> Path:
         # The scene's features decide compatibility with what is on disk. With workers, the first
         # worker to start reports them, so that the main process builds no scene of its own.
         if parallel:
-            pool = ProcessPoolExecutor(min(cfg.workers, len(todo)), mp_context=get_context("spawn"),
+            pool = ProcessPoolExecutor(min(cfg.workers, len(todo)), mp_context=process_context(),
                                        initializer=_worker_init, initargs=(cfg,))
             features = pool.submit(_worker_features).result()
+            shards.start("thread")  # this process only waits for the workers
         else:
-            recorder = EpisodeRecorder(cfg)
+            # the shard merger starts before this process renders (see ShardMaker)
+            start = (lambda: shards.start("process")) if len(todo) >= SHARD_EPISODES else None
+            recorder = EpisodeRecorder(cfg, start_helpers=start)
             features = recorder.features
         if dataset_exists:
             _check_compatible(cfg, root / "meta" / RECORDING_META, features)

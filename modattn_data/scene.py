@@ -12,6 +12,7 @@ controller and sane defaults.
 from __future__ import annotations
 
 import logging
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +45,13 @@ WORKSPACE_CAMERA_POS = np.array([0.75, 0.0, 1.55])
 WORKSPACE_CAMERA_LOOKAT = np.array([-0.12, 0.0, 0.82])
 WORKSPACE_CAMERA_FOVY = 50.0
 CONTROL_FREQ = 20
+# Multisample anti-aliasing of camera images. MuJoCo's default is 4; without a GPU, Mesa's llvmpipe
+# then spends most of a frame on the 4 samples per pixel and spreads it over every core, so one
+# recording process fills the machine. 0 renders a 224 px frame ~2.4x faster on one core
+# (`benchmarks/render_threads.py`, docs/record.md) at a mean image change of about 1/255.
+RENDER_SAMPLES = (0, 2, 4, 8)
+DEFAULT_RENDER_SAMPLES = 0
+FLOOR_REFLECTANCE = 0.0  # robosuite's arena floor has 0.01; see _drop_floor_reflection
 
 
 @dataclass
@@ -66,10 +74,38 @@ def look_at_quat(pos: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.
     return T.convert_quat(T.mat2quat(rot), to="wxyz")
 
 
+def _set_render_samples(task: ManipulationTask, samples: int) -> None:
+    """Multisample anti-aliasing of the offscreen camera images (MuJoCo's `visual/quality offsamples`)."""
+    visual = task.root.find("visual")
+    if visual is None:
+        visual = ET.SubElement(task.root, "visual")
+    quality = visual.find("quality")
+    if quality is None:
+        quality = ET.SubElement(visual, "quality")
+    quality.set("offsamples", str(samples))
+
+
+def _drop_floor_reflection(arena: TableArena) -> None:
+    """Turn off the floor's 1% reflectance.
+
+    MuJoCo draws a reflective plane by rendering the whole scene a second time, mirrored. For the
+    floor's 0.01 reflectance that doubles the software-rendering cost of every frame (llvmpipe,
+    ~68 → ~36 ms per 224 px frame on one core) for an image difference under 1/255 on average
+    (`benchmarks/render_threads.py`, docs/record.md).
+    """
+    for material in arena.asset.iter("material"):
+        if material.get("name") == "floorplane":
+            material.set("reflectance", str(FLOOR_REFLECTANCE))
+
+
 class ModAttnTableEnv(ManipulationEnv):
     """Table-top scene with six objects; the layout is drawn from `self.layout_rng`."""
 
-    def __init__(self, robots, camera_names=(WORKSPACE_CAMERA,), camera_size: int = 224, **kwargs):
+    def __init__(self, robots, camera_names=(WORKSPACE_CAMERA,), camera_size: int = 224,
+                 render_samples: int = DEFAULT_RENDER_SAMPLES, **kwargs):
+        if render_samples not in RENDER_SAMPLES:
+            raise ValueError(f"render_samples must be one of {RENDER_SAMPLES}, got {render_samples}")
+        self.render_samples = render_samples
         self.objects = make_objects()
         self.layout_rng = np.random.default_rng(0)
         self.layout: list[ObjectPlacement] = []
@@ -98,6 +134,7 @@ class ModAttnTableEnv(ManipulationEnv):
             table_full_size=TABLE_SIZE, table_friction=(0.5, 5e-3, 1e-4), table_offset=(0, 0, TABLE_TOP_Z)
         )
         arena.set_origin([0, 0, 0])
+        _drop_floor_reflection(arena)
         arena.set_camera(
             camera_name=WORKSPACE_CAMERA,
             pos=WORKSPACE_CAMERA_POS,
@@ -109,6 +146,7 @@ class ModAttnTableEnv(ManipulationEnv):
             mujoco_robots=[robot_model],
             mujoco_objects=list(self.objects.values()),
         )
+        _set_render_samples(self.model, self.render_samples)
 
     def _setup_references(self):
         super()._setup_references()
@@ -288,6 +326,7 @@ def make_env(
     robot: str,
     camera_size: int = 224,
     cameras: tuple[str, ...] = (WORKSPACE_CAMERA,),
+    render_samples: int = DEFAULT_RENDER_SAMPLES,
     **kwargs,
 ) -> ModAttnTableEnv:
     """Build the scene for a robot given by its short name (see `modattn_data.robots.ROBOTS`)."""
@@ -300,6 +339,7 @@ def make_env(
         robots=info.robosuite_name,
         camera_names=tuple(cameras),
         camera_size=camera_size,
+        render_samples=render_samples,
         **kwargs,
     )
     logger.debug("built %s scene (robosuite %s)", info.robosuite_name, robosuite.__version__)

@@ -82,15 +82,18 @@ def test_lerobot_eval_runs_the_scene(checkpoint, tmp_path):
 
 
 def test_env_config_rejects_bad_names():
-    from modattn_data import instructions, lerobot_env, tasks
+    from modattn_data import instructions, lerobot_env, scene, tasks
     from modattn_data.lerobot_env import ModAttnEnvConfig
 
     assert lerobot_env.TASK_NAMES == tasks.TASK_NAMES and lerobot_env.SPLITS == tuple(instructions.SPLITS)
+    assert lerobot_env.RENDER_SAMPLES == scene.RENDER_SAMPLES
 
     with pytest.raises(ValueError, match="valid robots: panda"):
         ModAttnEnvConfig(robot="pandaa")
     with pytest.raises(ValueError, match="valid tasks"):
         ModAttnEnvConfig(task="stack")
+    with pytest.raises(ValueError, match="render_samples must be one of"):
+        ModAttnEnvConfig(render_samples=3)
     cfg = ModAttnEnvConfig(robot="ur5e", camera_size=64)
     assert cfg.features["agent_pos"].shape == (7,)
     assert cfg.features_map["pixels/workspace"] == "observation.images.workspace"

@@ -64,6 +64,45 @@ def test_scene_builds_and_places_six_objects(robot):
     env.close()
 
 
+def test_render_settings_reach_the_model_and_forking_stops_after_rendering():
+    from modattn_data.processes import can_fork
+
+    env = make_env("panda", camera_size=32, render_samples=4)
+    env.reset()
+    model = env.sim.model._model
+    assert model.vis.quality.offsamples == 4
+    floor = model.geom("floor").matid
+    assert model.mat_reflectance[floor] == 0.0  # robosuite's floor has 0.01 (see scene.py)
+    assert env.sim._render_context_offscreen.con.offSamples == 4
+    # This process now holds a GL driver: a forked helper would hang in Mesa, so none is forked.
+    assert not can_fork()
+    env.close()
+    with pytest.raises(ValueError, match="render_samples must be one of"):
+        make_env("panda", camera_size=32, render_samples=3)
+
+
+def test_part_writer_reports_a_failed_episode(tmp_path):
+    from modattn_data.part_writer import PartWriter, PartWriterError
+
+    writer = PartWriter()
+    try:
+        tmp, part = tmp_path / "episode_000000.tmp", tmp_path / "episode_000000"
+        features = {"x": {"dtype": "float32", "shape": (2,), "names": None}}
+        writer.begin(tmp, dict(repo_id="t/t", fps=20, features=features, use_videos=False))
+        writer.add_frame({"x": np.zeros(3, np.float32), "task": "t"})  # wrong shape
+        writer.save(tmp, part, {})
+        with pytest.raises(PartWriterError, match="writing the episode failed"):
+            writer.flush()
+        assert not part.exists()
+        writer.begin(tmp, dict(repo_id="t/t", fps=20, features=features, use_videos=False))
+        writer.add_frame({"x": np.ones(2, np.float32), "task": "t"})
+        writer.save(tmp, part, {"note.txt": "ok"})
+        writer.flush()
+        assert (part / "meta" / "note.txt").read_text() == "ok" and not tmp.exists()
+    finally:
+        writer.close()
+
+
 def test_camera_sees_the_table_upright():
     env = make_env("panda", camera_size=64)
     env.layout_rng = np.random.default_rng(0)
@@ -222,6 +261,7 @@ def test_background_shards_and_resume_give_the_same_dataset(recorded, tmp_path, 
         dirs = [parts / f"episode_{i:06d}" for i in range(2)]
         for i, d in enumerate(dirs):
             recorder.record(i, d)
+        recorder.flush()  # the last part is written in the background
         kept = tmp_path / "stale"
         shutil.copytree(dirs[1], kept)
         shard = rec.make_shard(cfg, dirs)
@@ -249,6 +289,7 @@ def test_background_shards_and_resume_give_the_same_dataset(recorded, tmp_path, 
         (["--robot", "panda", "--camera-size", "7", "--root", "X"], "between 16 and 1024"),
         (["--robot", "panda", "--camera-size", "99", "--root", "X"], "must be even"),
         (["--robot", "panda"], "--root is required"),
+        (["--robot", "panda", "--render-samples", "3", "--root", "X"], "--render-samples must be one of 0, 2, 4, 8"),
         (["--robot", "panda", "--root", "/proc/modattn/x"], "cannot write"),
     ],
 )
