@@ -74,8 +74,8 @@ class RecordConfig:
     camera_size: int = 224
     # Cameras to record (the fixed `workspace` camera; robosuite names like `frontview` also work).
     cameras: list[str] = field(default_factory=lambda: ["workspace"])
-    # Anti-aliasing samples per pixel of the camera images (0, 2, 4, 8). 0 is ~2.4x faster to render
-    # without a GPU (docs/record.md); 4 is MuJoCo's default.
+    # Anti-aliasing samples per pixel of the camera images (0, 2, 4, 8). 0 renders ~1.8x faster
+    # without a GPU (benchmarks/render_threads.py, docs/record.md); 4 is MuJoCo's default.
     render_samples: int = 0
     # Parallel recording processes.
     workers: int = 1

@@ -47,7 +47,7 @@ WORKSPACE_CAMERA_FOVY = 50.0
 CONTROL_FREQ = 20
 # Multisample anti-aliasing of camera images. MuJoCo's default is 4; without a GPU, Mesa's llvmpipe
 # then spends most of a frame on the 4 samples per pixel and spreads it over every core, so one
-# recording process fills the machine. 0 renders a 224 px frame ~2.4x faster on one core
+# recording process fills the machine. 0 renders a 224 px frame ~1.8x faster on one core
 # (`benchmarks/render_threads.py`, docs/record.md) at a mean image change of about 1/255.
 RENDER_SAMPLES = (0, 2, 4, 8)
 DEFAULT_RENDER_SAMPLES = 0
@@ -89,9 +89,9 @@ def _drop_floor_reflection(arena: TableArena) -> None:
     """Turn off the floor's 1% reflectance.
 
     MuJoCo draws a reflective plane by rendering the whole scene a second time, mirrored. For the
-    floor's 0.01 reflectance that doubles the software-rendering cost of every frame (llvmpipe,
-    ~68 → ~36 ms per 224 px frame on one core) for an image difference under 1/255 on average
-    (`benchmarks/render_threads.py`, docs/record.md).
+    floor's 0.01 reflectance that costs a second pass of software rendering on every frame (with
+    4 samples on one llvmpipe thread, `benchmarks/render_threads.py` gave 57.8 ms per 224 px frame
+    with the reflection and 35.6 ms without; docs/record.md) for a barely visible effect.
     """
     for material in arena.asset.iter("material"):
         if material.get("name") == "floorplane":
