@@ -1,6 +1,6 @@
 """Frames/s of `modattn-data record` against a bare robosuite loop on the same scene, in one run.
 
-    python benchmarks/record_throughput.py --robot panda --episodes 6 --camera-size 224
+    python benchmarks/record_throughput.py --robot panda --episodes 12 --camera-size 224 --repeat 3
 
 * bare:      the same episodes (same seeds, tasks, targets, failed attempts included), building the
              scene, then `env.step` + camera rendering only;
@@ -20,6 +20,7 @@ import argparse
 import json
 import logging
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -78,6 +79,7 @@ def main(argv=None) -> int:
     p.add_argument("--camera-size", type=int, default=224)
     p.add_argument("--render-samples", type=int, default=0, help="anti-aliasing samples (record --render-samples)")
     p.add_argument("--workdir", default=None)
+    p.add_argument("--repeat", type=int, default=1, help="rounds of the three rows (medians are reported)")
     p.add_argument("--child", choices=sorted(ROWS), default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -89,26 +91,33 @@ def main(argv=None) -> int:
         return 0
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="modattn_bench_"))
-    rows = {}
-    for row in ROWS:
-        cmd = [sys.executable, __file__, "--child", row, "--workdir", str(work), "--robot", args.robot,
-               "--task", args.task, "--episodes", str(args.episodes), "--camera-size", str(args.camera_size),
-               "--render-samples", str(args.render_samples)]
-        out = subprocess.run(cmd, capture_output=True, text=True)
-        if out.returncode:
-            sys.stderr.write(out.stderr[-3000:])
-            raise SystemExit(f"row {row!r} failed (exit {out.returncode})")
-        r = json.loads(out.stdout.strip().splitlines()[-1])
-        rows[row] = (r["frames"], r["seconds"])
-    shutil.rmtree(work, ignore_errors=True)
-
-    fps = {k: f / t for k, (f, t) in rows.items()}
     print(f"{args.robot}, {args.episodes} episodes, {args.camera_size}x{args.camera_size} camera, "
-          f"{args.render_samples} render samples")
-    for k, (f, t) in rows.items():
-        print(f"  {k:10s} {f:6d} frames {t:7.1f} s {fps[k]:7.1f} frames/s")
-    print(f"  recorder overhead vs bare loop: {100 * (1 - fps['record'] / fps['bare']):.1f}%")
-    print(f"  speed-up with 2 workers: {fps['record x2'] / fps['record']:.2f}x")
+          f"{args.render_samples} render samples", flush=True)
+    overheads, speedups = [], []
+    for round_ in range(args.repeat):
+        fps = {}
+        for row in ROWS:
+            cmd = [sys.executable, __file__, "--child", row, "--workdir", str(work / f"round_{round_}"),
+                   "--robot", args.robot, "--task", args.task, "--episodes", str(args.episodes),
+                   "--camera-size", str(args.camera_size), "--render-samples", str(args.render_samples)]
+            out = subprocess.run(cmd, capture_output=True, text=True)
+            if out.returncode:
+                sys.stderr.write(out.stderr[-3000:])
+                raise SystemExit(f"row {row!r} failed (exit {out.returncode})")
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            fps[row] = r["frames"] / r["seconds"]
+            print(f"  round {round_ + 1}: {row:10s} {r['frames']:6d} frames {r['seconds']:7.1f} s "
+                  f"{fps[row]:7.1f} frames/s", flush=True)
+        overheads.append(100 * (1 - fps["record"] / fps["bare"]))
+        speedups.append(fps["record x2"] / fps["record"])
+        print(f"  round {round_ + 1}: recorder overhead {overheads[-1]:.1f}%, 2 workers {speedups[-1]:.2f}x",
+              flush=True)
+    shutil.rmtree(work, ignore_errors=True)
+    # Rounds interleave the rows, so a machine whose speed drifts biases every ratio alike.
+    print(f"recorder overhead vs bare loop: median {statistics.median(overheads):.1f}% "
+          f"(rounds: {', '.join(f'{o:.1f}' for o in overheads)})")
+    print(f"speed-up with 2 workers: median {statistics.median(speedups):.2f}x "
+          f"(rounds: {', '.join(f'{x:.2f}' for x in speedups)})")
     return 0
 
 
