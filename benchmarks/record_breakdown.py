@@ -7,6 +7,8 @@
    the streaming encoder), `save_episode`, `finalize`, `clear_episode_buffer` (a failed attempt).
    These run in the recorder's part-writer process; the simulating process's side is timed too:
    queueing a frame (`PartWriter.add_frame`) and waiting for the previous part (`PartWriter.save`).
+   `--lerobot-embed-images` keeps LeRobot's row-by-row image embedding in `save_episode`, which the
+   recorder skips for datasets without image columns (part_writer.skip_needless_image_embedding).
 2. Times the final merge of `--merge-sources` one-episode parts (copies of the recorded ones): all
    parts at once, as the recorder did before shards, and as it does now (the first 8 merged into a
    shard beforehand, in the background while recording, then one shard + the rest).
@@ -30,22 +32,27 @@ def _timed(log_dir: Path, owner, name: str, label: str | None = None) -> None:
     original = getattr(owner, name)
 
     def wrapper(*args, **kwargs):
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.thread_time()
         try:
             return original(*args, **kwargs)
         finally:
-            with open(log_dir / f"calls_{os.getpid()}.jsonl", "a") as f:
-                f.write(json.dumps([label or name, time.perf_counter() - t]) + "\n")
+            _log_call(log_dir, label or name, time.perf_counter() - t, time.thread_time() - cpu)
 
     setattr(owner, name, wrapper)
 
 
-def _read_calls(log_dir: Path) -> dict[str, list[float]]:
-    calls: dict[str, list[float]] = {}
+def _log_call(log_dir: Path, name: str, wall: float, cpu: float) -> None:
+    with open(log_dir / f"calls_{os.getpid()}.jsonl", "a") as f:
+        f.write(json.dumps([name, wall, cpu]) + "\n")
+
+
+def _read_calls(log_dir: Path) -> dict[str, list[tuple[float, float]]]:
+    """{call: [(wall s, CPU s of the calling thread)]}"""
+    calls: dict[str, list[tuple[float, float]]] = {}
     for path in sorted(log_dir.glob("calls_*.jsonl")):
         for line in path.read_text().splitlines():
-            name, dt = json.loads(line)
-            calls.setdefault(name, []).append(dt)
+            name, wall, cpu = json.loads(line)
+            calls.setdefault(name, []).append((wall, cpu))
     return calls
 
 
@@ -55,6 +62,8 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--camera-size", type=int, default=224)
     p.add_argument("--merge-sources", type=int, default=12)
+    p.add_argument("--lerobot-embed-images", action="store_true",
+                   help="let save_episode run LeRobot's embed_images (the recorder skips it without image columns)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
 
@@ -64,6 +73,8 @@ def main(argv=None) -> int:
     import modattn_data.part_writer as part_writer
     import modattn_data.record as rec
 
+    if args.lerobot_embed_images:  # the writer process is forked from this one and looks this up
+        part_writer.skip_needless_image_embedding = lambda: None
     work = Path(tempfile.mkdtemp(prefix="modattn_breakdown_"))
     log_dir = work / "calls"
     log_dir.mkdir()
@@ -75,12 +86,11 @@ def main(argv=None) -> int:
     create = LeRobotDataset.create.__func__
 
     def timed_create(cls, *a, **k):
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.thread_time()
         try:
             return create(cls, *a, **k)
         finally:
-            with open(log_dir / f"calls_{os.getpid()}.jsonl", "a") as f:
-                f.write(json.dumps(["create", time.perf_counter() - t]) + "\n")
+            _log_call(log_dir, "create", time.perf_counter() - t, time.thread_time() - cpu)
 
     LeRobotDataset.create = classmethod(timed_create)
 
@@ -102,8 +112,12 @@ def main(argv=None) -> int:
     calls = _read_calls(log_dir)
     print(f"{args.robot}, {args.episodes} episodes ({frames} frames, {failed} failed attempts), "
           f"{args.camera_size}x{args.camera_size} camera, {wall:.1f} s")
+    print("  (wall time; the part writer runs at low priority beside the simulation, so its calls also "
+          "wait for a core: CPU is the calling thread's own time)")
     for name, ts in calls.items():
-        print(f"  {name:22s} calls {len(ts):5d}  total {sum(ts):7.2f} s  mean {1000 * sum(ts) / len(ts):8.2f} ms")
+        wall, cpu = sum(t for t, _ in ts), sum(c for _, c in ts)
+        print(f"  {name:22s} calls {len(ts):5d}  total {wall:7.2f} s  mean {1000 * wall / len(ts):8.2f} ms  "
+              f"CPU mean {1000 * cpu / len(ts):8.2f} ms")
 
     # merging: copies of the recorded parts stand for a longer recording
     recorded = sorted(parts.iterdir())

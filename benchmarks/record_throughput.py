@@ -11,7 +11,9 @@
 Each row runs in a fresh process, as `modattn-data record` would: library imports (robosuite,
 LeRobot, torch) happen there before its timing starts (they are not per-frame work and the bare loop
 does not pay them either), and a recorder that has not rendered yet may fork its helper processes.
-Overhead = 1 - record / bare frames/s. The figures go to docs/ with this command line.
+Overhead = 1 - record / bare frames/s. Each row also reports the CPU time it used per frame (all
+its processes and threads), which bounds what two workers can reach on this machine's cores. The
+figures go to docs/ with this command line.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -61,14 +65,24 @@ def timed_record(cfg: RecordConfig) -> tuple[int, float]:
 ROWS = {"bare": None, "record": 1, "record x2": 2}
 
 
-def run_row(row: str, base: dict, work: Path) -> tuple[int, float]:
+def cpu_seconds() -> float:
+    """CPU time of this process and of its finished children (helpers are joined when `record`
+    returns, so their time is counted)."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def run_row(row: str, base: dict, work: Path) -> tuple[int, float, float]:
     import lerobot.datasets.aggregate  # noqa: F401  (imports outside the timings, see above)
     import lerobot.datasets.lerobot_dataset  # noqa: F401
 
     workers = ROWS[row]
+    cpu0 = cpu_seconds()
     if workers is None:
-        return bare_loop(RecordConfig(root=str(work / "unused"), **base))
-    return timed_record(RecordConfig(root=str(work / f"w{workers}"), workers=workers, **base))
+        frames, dt = bare_loop(RecordConfig(root=str(work / "unused"), **base))
+    else:
+        frames, dt = timed_record(RecordConfig(root=str(work / f"w{workers}"), workers=workers, **base))
+    return frames, dt, cpu_seconds() - cpu0
 
 
 def main(argv=None) -> int:
@@ -86,14 +100,15 @@ def main(argv=None) -> int:
     base = dict(robot=args.robot, task=args.task, episodes=args.episodes, camera_size=args.camera_size,
                 render_samples=args.render_samples, quiet=True)
     if args.child:
-        frames, dt = run_row(args.child, base, Path(args.workdir))
-        print(json.dumps({"frames": frames, "seconds": dt}))
+        frames, dt, cpu = run_row(args.child, base, Path(args.workdir))
+        print(json.dumps({"frames": frames, "seconds": dt, "cpu_seconds": cpu}))
         return 0
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="modattn_bench_"))
     print(f"{args.robot}, {args.episodes} episodes, {args.camera_size}x{args.camera_size} camera, "
           f"{args.render_samples} render samples", flush=True)
     overheads, speedups = [], []
+    cpu_ms: dict[str, list[float]] = {row: [] for row in ROWS}
     for round_ in range(args.repeat):
         fps = {}
         for row in ROWS:
@@ -106,8 +121,9 @@ def main(argv=None) -> int:
                 raise SystemExit(f"row {row!r} failed (exit {out.returncode})")
             r = json.loads(out.stdout.strip().splitlines()[-1])
             fps[row] = r["frames"] / r["seconds"]
+            cpu_ms[row].append(1000 * r["cpu_seconds"] / r["frames"])
             print(f"  round {round_ + 1}: {row:10s} {r['frames']:6d} frames {r['seconds']:7.1f} s "
-                  f"{fps[row]:7.1f} frames/s", flush=True)
+                  f"{fps[row]:7.1f} frames/s {cpu_ms[row][-1]:5.1f} CPU-ms/frame", flush=True)
         overheads.append(100 * (1 - fps["record"] / fps["bare"]))
         speedups.append(fps["record x2"] / fps["record"])
         print(f"  round {round_ + 1}: recorder overhead {overheads[-1]:.1f}%, 2 workers {speedups[-1]:.2f}x",
@@ -118,6 +134,11 @@ def main(argv=None) -> int:
           f"(rounds: {', '.join(f'{o:.1f}' for o in overheads)})")
     print(f"speed-up with 2 workers: median {statistics.median(speedups):.2f}x "
           f"(rounds: {', '.join(f'{x:.2f}' for x in speedups)})")
+    # Two workers keep every core busy: their frames/s cannot exceed cores / CPU time per frame.
+    cores = len(os.sched_getaffinity(0))
+    bound = cores * 1000 / statistics.median(cpu_ms["record x2"])
+    print(f"CPU per frame: median {', '.join(f'{row} {statistics.median(v):.1f} ms' for row, v in cpu_ms.items())}; "
+          f"{cores} cores bound 2 workers to {bound:.1f} frames/s")
     return 0
 
 

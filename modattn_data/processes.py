@@ -74,6 +74,20 @@ def helper_init() -> None:
     logging.getLogger().setLevel(logging.WARNING)  # a forked helper inherits the parent's level
 
 
+# Niceness of background helpers (part writers, the shard merger): they only need to keep up on
+# average, while a render thread that waits for a core stalls the whole frame (docs/record.md).
+BACKGROUND_NICENESS = 19
+
+
+def lower_priority() -> None:
+    """Run the caller at BACKGROUND_NICENESS. On Linux niceness belongs to a thread: this sets the
+    calling thread's and that of the threads it starts afterwards."""
+    try:
+        os.nice(BACKGROUND_NICENESS - os.nice(0))
+    except OSError as e:
+        logger.debug("could not lower the priority of a helper (%s)", e)
+
+
 def thread_budget(workers: int) -> int:
     """CPU threads each recording process may use: the machine's cores shared among the workers."""
     try:

@@ -40,7 +40,7 @@ from modattn_data.config import parse_config
 from modattn_data.instructions import SPLITS, generate
 from modattn_data.objects import OBJECT_NAMES
 from modattn_data.part_writer import PartWriter
-from modattn_data.processes import helper_init, process_context, thread_budget
+from modattn_data.processes import helper_init, lower_priority, process_context, thread_budget
 from modattn_data.robots import robot_info
 from modattn_data.scene import FLOOR_REFLECTANCE, RENDER_SAMPLES
 from modattn_data.tasks import TASK_NAMES
@@ -51,7 +51,8 @@ RECORDING_META = "modattn_recording.json"
 EPISODES_META = "modattn_episodes.jsonl"
 ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 MAX_ATTEMPTS = 20
-SHARD_EPISODES = 8  # finished parts merged into one shard in the background while recording
+SHARD_EPISODES = 8  # finished parts (then shards) merged into one shard in the background while recording
+SHARD_POLL_S = 1.0  # how often a recording with workers looks for parts to merge
 
 
 @dataclass
@@ -198,13 +199,14 @@ class EpisodeRecorder:
         self.cfg = cfg
         # Mesa's software rasteriser (llvmpipe, what EGL renders with on a machine without a GPU) and
         # the video encoder each start one thread per core by default. Each recorder gets its share
-        # of the cores for encoding, and one core less for rendering: its part writer encodes beside
-        # it (with 0 render samples, a second render thread gains little: docs/record.md).
+        # of the cores for both. With more than one core to itself, its part writer runs in the
+        # background and fills the cores the renderer leaves idle while the physics runs
+        # (docs/record.md: where the recorder spends its time).
         share = thread_budget(processes)
         self.encoder_threads = share
-        render_threads = max(1, share - 1)
+        render_threads = share
         # Before the scene exists, so that the writer process can be forked (see processes.can_fork).
-        self.writer = PartWriter()
+        self.writer = PartWriter(background=share > 1)
         try:
             if start_helpers is not None:
                 start_helpers()
@@ -442,11 +444,12 @@ def finished_units(parts: Path) -> list[tuple[int, int, Path]]:
 
 
 def _drop_parts_inside_shards(parts: Path) -> None:
-    """A run killed between writing a shard and deleting its parts leaves both: keep the shard."""
+    """A run killed between writing a shard and deleting its sources leaves both: keep the shard
+    (parts or smaller shards inside a larger shard are dropped)."""
     units = finished_units(parts)
-    shards = [(a, b) for a, b, d in units if d.name.startswith("shard_")]
-    for a, _, d in units:
-        if d.name.startswith("episode_") and any(lo <= a <= hi for lo, hi in shards):
+    shards = [(a, b, d) for a, b, d in units if d.name.startswith("shard_")]
+    for a, b, d in units:
+        if any(lo <= a and b <= hi and s != d for lo, hi, s in shards):
             shutil.rmtree(d, ignore_errors=True)
 
 
@@ -474,17 +477,44 @@ def _aggregate(cfg: RecordConfig, sources: list[Path], out: Path, reindex: bool)
     shutil.copy(sources[-1] / "meta" / RECORDING_META, out / "meta" / RECORDING_META)
 
 
-def make_shard(cfg: RecordConfig, part_dirs: list[Path]) -> Path:
-    """Merge consecutive finished parts into one shard (atomically), then delete the parts.
+def _next_merge(units: list[tuple[int, int, Path]], final_stretch: bool) -> list[Path]:
+    """The sources of the next background merge among the finished `units` (sorted), or []."""
+    runs: list[list[tuple[int, int, Path]]] = []  # maximal runs of consecutive episodes
+    for unit in units:
+        if runs and unit[0] == runs[-1][-1][1] + 1:
+            runs[-1].append(unit)
+        else:
+            runs.append([unit])
+    if final_stretch:
+        longest = max(runs, key=len, default=[])
+        return [d for _, _, d in longest] if len(longest) > 1 else []
+    for run in runs:
+        same: list[tuple[int, int, Path]] = []  # consecutive units of one size
+        for unit in run:
+            if same and unit[1] - unit[0] != same[-1][1] - same[-1][0]:
+                same = []
+            same.append(unit)
+            if len(same) == SHARD_EPISODES:
+                return [d for _, _, d in same]
+    return []
+
+
+def _unit_range(d: Path) -> tuple[int, int]:
+    m = re.fullmatch(r"episode_(\d{6})|shard_(\d{6})_(\d{6})", d.name)
+    return (int(m[1]), int(m[1])) if m[1] else (int(m[2]), int(m[3]))
+
+
+def make_shard(cfg: RecordConfig, sources: list[Path]) -> Path:
+    """Merge consecutive finished parts and shards into one shard (atomically), then delete them.
 
     Run in the background while recording goes on, so that the final merge reads a few shards
-    instead of one part per episode (each source costs LeRobot ~0.5 s of metadata loading)."""
-    first, last = (int(re.fullmatch(r"episode_(\d{6})", d.name)[1]) for d in (part_dirs[0], part_dirs[-1]))
-    shard = part_dirs[0].with_name(_shard_name(first, last))
+    instead of one part per episode (each source costs LeRobot ~0.25 s of metadata loading)."""
+    first, last = _unit_range(sources[0])[0], _unit_range(sources[-1])[1]
+    shard = sources[0].with_name(_shard_name(first, last))
     tmp = shard.with_name(shard.name + ".tmp")
-    _aggregate(cfg, part_dirs, tmp, reindex=False)
+    _aggregate(cfg, sources, tmp, reindex=False)
     os.replace(tmp, shard)
-    for d in part_dirs:
+    for d in sources:
         shutil.rmtree(d, ignore_errors=True)
     return shard
 
@@ -513,6 +543,7 @@ class ShardMaker:
         self.cfg, self.parts = cfg, parts
         self.pool: Executor | None = None
         self.future = None
+        self.stretched = False  # the final-stretch merge has been considered
 
     def start(self, kind: str) -> "ShardMaker":
         if kind == "process":
@@ -524,22 +555,22 @@ class ShardMaker:
             raise ValueError(f"unknown ShardMaker kind {kind!r}")
         return self
 
-    def poll(self) -> None:
+    def poll(self, final_stretch: bool = False) -> None:
+        """Start the next merge, unless one is running: SHARD_EPISODES consecutive units of the same
+        size (parts, then shards of 8, of 64, ...), so that a long recording ends with few sources
+        for the final merge. `final_stretch` (no episode left to start): merge every consecutive
+        finished unit now, while the last episodes are recorded."""
         if self.future is not None:
             if not self.future.done():
                 return
             self._collect()
-        run: list[Path] = []
-        for first, last, d in finished_units(self.parts):
-            if first != last or (run and first != int(run[-1].name[-6:]) + 1):
-                run = []
-            if first == last:
-                run.append(d)
-            if len(run) == SHARD_EPISODES:
-                if self.pool is None:
-                    self.start("thread")
-                self.future = self.pool.submit(make_shard, self.cfg, run)
-                return
+        # one merge of everything in the final stretch: a later one could still run at the end
+        run = _next_merge(finished_units(self.parts), final_stretch and not self.stretched)
+        self.stretched |= final_stretch
+        if run:
+            if self.pool is None:
+                self.start("thread")
+            self.future = self.pool.submit(make_shard, self.cfg, run)
 
     def _collect(self) -> None:
         try:
@@ -563,6 +594,7 @@ def _merger_init() -> None:
 
     datasets.disable_progress_bars()
     helper_init()
+    lower_priority()
 
 
 def _record_episodes(cfg: RecordConfig, parts: Path, todo: list[int], recorder: EpisodeRecorder | None,
@@ -580,19 +612,23 @@ def _record_episodes(cfg: RecordConfig, parts: Path, todo: list[int], recorder: 
         fps = stats["frames"] / max(time.time() - stats["t0"], 1e-9)
         bar.set_postfix(success=f"{100 * rate:.0f}%", failed=stats["failed"], fps=f"{fps:.1f}")
         bar.update(1)
-        shards.poll()
 
     try:
         if pool is None:
-            for i in todo:
+            for n, i in enumerate(todo):
                 account(recorder.record(i, parts / _part_name(i)))
+                if n < len(todo) - 1:  # after the last episode, the final merge takes over
+                    shards.poll(final_stretch=n == len(todo) - 2)  # the next episode is the last
         else:
             pending = {pool.submit(_worker_record, i, str(parts / _part_name(i))) for i in todo}
             try:
                 while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    # parts land on disk after their episode returns: look for merges now and then
+                    finished, pending = wait(pending, timeout=SHARD_POLL_S, return_when=FIRST_COMPLETED)
                     for fut in finished:
                         account(fut.result())
+                    if pending:  # once all are done, the final merge takes over
+                        shards.poll(final_stretch=len(pending) <= cfg.workers)  # none left to start
             except BaseException:
                 for fut in pending:
                     fut.cancel()

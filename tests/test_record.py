@@ -103,6 +103,38 @@ def test_part_writer_reports_a_failed_episode(tmp_path):
         writer.close()
 
 
+def test_image_embedding_is_skipped_only_when_nothing_needs_it(tmp_path, monkeypatch):
+    import datasets
+    import lerobot.datasets.dataset_writer as dataset_writer
+    from PIL import Image
+
+    from modattn_data.part_writer import skip_needless_image_embedding
+
+    lerobot_embed_images = dataset_writer.embed_images
+    monkeypatch.setattr(dataset_writer, "embed_images", lerobot_embed_images)  # restored after the test
+    skip_needless_image_embedding()
+    skip_needless_image_embedding()  # twice wraps LeRobot's function once
+    ours = dataset_writer.embed_images
+    assert ours is not lerobot_embed_images and ours.__wrapped__ is lerobot_embed_images
+
+    # Videos are not columns: without image features the table LeRobot would rebuild is the same.
+    plain = datasets.Dataset.from_dict(
+        {"action": [[0.5, 1.0]] * 3, "index": [0, 1, 2]},
+        features=datasets.Features({"action": datasets.Sequence(datasets.Value("float32"), length=2),
+                                    "index": datasets.Value("int64")}),
+    )
+    assert ours(plain) is plain
+    assert lerobot_embed_images(plain).with_format("arrow")[:].equals(plain.with_format("arrow")[:])
+
+    # With an image column LeRobot's function runs: the file's bytes end up in the table.
+    Image.new("RGB", (4, 4), (255, 0, 0)).save(tmp_path / "red.png")
+    images = datasets.Dataset.from_dict({"image": [str(tmp_path / "red.png")]},
+                                        features=datasets.Features({"image": datasets.Image()}))
+    embedded = ours(images).with_format("arrow")[:]
+    assert embedded.column("image")[0]["bytes"].as_py() == (tmp_path / "red.png").read_bytes()
+    assert embedded.equals(lerobot_embed_images(images).with_format("arrow")[:])
+
+
 def test_camera_sees_the_table_upright():
     env = make_env("panda", camera_size=64)
     env.layout_rng = np.random.default_rng(0)
@@ -302,3 +334,30 @@ def test_bad_inputs_give_clear_errors(args, message, tmp_path, capsys):
 def test_existing_dataset_is_not_overwritten(recorded):
     with pytest.raises(CLIError, match="already holds a dataset with 2 episodes"):
         record(RecordConfig(robot="panda", task="all", episodes=3, root=str(recorded["panda"]), camera_size=SIZE, quiet=True))
+
+
+def test_background_merges_grow_in_tiers_and_take_all_in_the_final_stretch(tmp_path, monkeypatch):
+    import modattn_data.record as rec
+
+    monkeypatch.setattr(rec, "SHARD_EPISODES", 2)
+
+    def units(*names):
+        return [(*rec._unit_range(tmp_path / n), tmp_path / n) for n in names]
+
+    def merge(names, final_stretch=False):
+        return [d.name for d in rec._next_merge(units(*names), final_stretch)]
+
+    # two parts make a shard, two shards of the same size a larger one; gaps split runs
+    assert merge(["episode_000000", "episode_000001"]) == ["episode_000000", "episode_000001"]
+    assert merge(["shard_000000_000001", "episode_000002", "episode_000004"]) == []
+    assert merge(["shard_000000_000001", "shard_000002_000003", "episode_000004"]) == [
+        "shard_000000_000001", "shard_000002_000003"]
+    # the final stretch merges the longest run of consecutive units at once
+    assert merge(["shard_000000_000003", "episode_000004", "episode_000006"], final_stretch=True) == [
+        "shard_000000_000003", "episode_000004"]
+    assert merge(["shard_000000_000003"], final_stretch=True) == []
+    # a shard inside a larger one (a run killed before deleting its sources) is dropped
+    for name in ("shard_000000_000001", "shard_000000_000003", "episode_000003", "episode_000004"):
+        (tmp_path / name).mkdir()
+    rec._drop_parts_inside_shards(tmp_path)
+    assert [d.name for _, _, d in rec.finished_units(tmp_path)] == ["shard_000000_000003", "episode_000004"]
