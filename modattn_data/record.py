@@ -532,8 +532,8 @@ def merge_parts(cfg: RecordConfig, root: Path, sources: list[Path]) -> None:
 
 
 class ShardMaker:
-    """Turns runs of SHARD_EPISODES consecutive finished parts into shards in the background, one
-    merge at a time. A failed merge only leaves its parts as they were.
+    """Merges finished parts into shards in the background, one merge at a time (see `poll`). A
+    failed merge only leaves its sources as they were.
 
     `start("process")` starts a helper process now (forked on Linux: call it before this process
     renders); `start("thread")` merges in a thread of this process, for when the recording runs in
@@ -547,7 +547,9 @@ class ShardMaker:
 
     def start(self, kind: str) -> "ShardMaker":
         if kind == "process":
-            self.pool = ProcessPoolExecutor(1, mp_context=process_context(), initializer=_merger_init)
+            # beside a one-worker recording: in the background when that has a core to spare (as its writer)
+            self.pool = ProcessPoolExecutor(1, mp_context=process_context(), initializer=_merger_init,
+                                            initargs=(thread_budget(1) > 1,))
             self.pool.submit(int).result()  # start the process now, before any rendering context exists
         elif kind == "thread":
             self.pool = ThreadPoolExecutor(1, thread_name_prefix="modattn-shards")
@@ -589,12 +591,13 @@ class ShardMaker:
             self.pool = None
 
 
-def _merger_init() -> None:
+def _merger_init(background: bool) -> None:
     import datasets
 
     datasets.disable_progress_bars()
     helper_init()
-    lower_priority()
+    if background:
+        lower_priority()
 
 
 def _record_episodes(cfg: RecordConfig, parts: Path, todo: list[int], recorder: EpisodeRecorder | None,
