@@ -547,7 +547,7 @@ class ShardMaker:
 
     def start(self, kind: str) -> "ShardMaker":
         if kind == "process":
-            # beside a one-worker recording: in the background when that has a core to spare (as its writer)
+            # beside a one-worker recording; at low priority when it has a core to spare, like its writer
             self.pool = ProcessPoolExecutor(1, mp_context=process_context(), initializer=_merger_init,
                                             initargs=(thread_budget(1) > 1,))
             self.pool.submit(int).result()  # start the process now, before any rendering context exists
