@@ -7,6 +7,7 @@
    the streaming encoder), `save_episode`, `finalize`, `clear_episode_buffer` (a failed attempt).
    These run in the recorder's part-writer process; the simulating process's side is timed too:
    queueing a frame (`PartWriter.add_frame`) and waiting for the previous part (`PartWriter.save`).
+   Also the CPU time per frame of the simulating process and of the part writer (all its threads).
    `--lerobot-embed-images` keeps LeRobot's row-by-row image embedding in `save_episode`, which the
    recorder skips for datasets without image columns (part_writer.skip_needless_image_embedding).
 2. Times the final merge of `--merge-sources` one-episode parts (copies of the recorded ones): all
@@ -25,6 +26,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import psutil
 
 
 def _timed(log_dir: Path, owner, name: str, label: str | None = None) -> None:
@@ -100,6 +103,8 @@ def main(argv=None) -> int:
     parts = work / "parts"
     parts.mkdir()
     recorder = rec.EpisodeRecorder(cfg)
+    writer = psutil.Process(recorder.writer._process.pid)
+    cpu_sim0, cpu_writer0 = time.process_time(), sum(writer.cpu_times()[:2])
     t0 = time.perf_counter()
     frames = failed = 0
     for i in range(args.episodes):
@@ -108,10 +113,13 @@ def main(argv=None) -> int:
         failed += meta["failed_attempts"]
     recorder.flush()
     wall = time.perf_counter() - t0
+    cpu_sim, cpu_writer = time.process_time() - cpu_sim0, sum(writer.cpu_times()[:2]) - cpu_writer0
     recorder.close()
     calls = _read_calls(log_dir)
     print(f"{args.robot}, {args.episodes} episodes ({frames} frames, {failed} failed attempts), "
           f"{args.camera_size}x{args.camera_size} camera, {wall:.1f} s")
+    print(f"  CPU per frame: simulating process {1000 * cpu_sim / frames:.1f} ms, part writer (all its "
+          f"threads) {1000 * cpu_writer / frames:.1f} ms")
     print("  (wall time; the part writer runs at low priority beside the simulation, so its calls also "
           "wait for a core: CPU is the calling thread's own time)")
     for name, ts in calls.items():
