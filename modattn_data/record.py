@@ -436,11 +436,17 @@ def finished_units(parts: Path) -> list[tuple[int, int, Path]]:
     units = []
     if parts.exists():
         for d in parts.iterdir():
-            if m := re.fullmatch(r"episode_(\d{6})", d.name):
-                units.append((int(m[1]), int(m[1]), d))
-            elif m := re.fullmatch(r"shard_(\d{6})_(\d{6})", d.name):
-                units.append((int(m[1]), int(m[2]), d))
+            if (episodes := _unit_range(d)) is not None:
+                units.append((*episodes, d))
     return sorted(units)
+
+
+def _unit_range(d: Path) -> tuple[int, int] | None:
+    """(first, last) episode of a part or shard folder, None for any other name."""
+    m = re.fullmatch(r"episode_(\d{6})|shard_(\d{6})_(\d{6})", d.name)
+    if m is None:
+        return None
+    return (int(m[1]), int(m[1])) if m[1] else (int(m[2]), int(m[3]))
 
 
 def _drop_parts_inside_shards(parts: Path) -> None:
@@ -497,11 +503,6 @@ def _next_merge(units: list[tuple[int, int, Path]], final_stretch: bool) -> list
             if len(same) == SHARD_EPISODES:
                 return [d for _, _, d in same]
     return []
-
-
-def _unit_range(d: Path) -> tuple[int, int]:
-    m = re.fullmatch(r"episode_(\d{6})|shard_(\d{6})_(\d{6})", d.name)
-    return (int(m[1]), int(m[1])) if m[1] else (int(m[2]), int(m[3]))
 
 
 def make_shard(cfg: RecordConfig, sources: list[Path]) -> Path:
