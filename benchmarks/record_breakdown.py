@@ -9,10 +9,15 @@
    queueing a frame (`PartWriter.add_frame`) and waiting for the previous part (`PartWriter.save`).
    Also the CPU time per frame of the simulating process and of the part writer (all its threads).
    `--lerobot-embed-images` keeps LeRobot's row-by-row image embedding in `save_episode`, which the
-   recorder skips for datasets without image columns (part_writer.skip_needless_image_embedding).
+   recorder skips for datasets without image columns (lerobot_speedups.skip_needless_image_embedding).
+   `--lerobot-image-stats` keeps LeRobot's per-pixel image statistics in the streaming encoder, which
+   the recorder computes from level counts (lerobot_speedups.count_image_statistics).
 2. Times the final merge of `--merge-sources` one-episode parts (copies of the recorded ones): all
    parts at once, as the recorder did before shards, and as it does now (the first 8 merged into a
    shard beforehand, in the background while recording, then one shard + the rest).
+3. Times the streaming encoder's image statistics on the first part's frames (decoded from its
+   video): LeRobot's `RunningQuantileStats` against `CountingQuantileStats`, CPU per frame, and
+   whether their histograms are identical.
 """
 
 from __future__ import annotations
@@ -59,6 +64,37 @@ def _read_calls(log_dir: Path) -> dict[str, list[tuple[float, float]]]:
     return calls
 
 
+def _time_image_statistics(part: Path, speedups) -> None:
+    """The streaming encoder's per-frame statistics update, on one part's decoded frames."""
+    import numpy as np
+    from lerobot.datasets.compute_stats import RunningQuantileStats
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    lerobot_stats = getattr(RunningQuantileStats, "__wrapped__", RunningQuantileStats)
+    counting = speedups._running_stats_class()
+    ds = LeRobotDataset(part.name, root=part, video_backend="pyav")
+    key = ds.meta.camera_keys[0]
+    # As the encoder thread passes them: (pixels, channels) uint8, a view of a height-width-channel
+    # frame. The layout matters: LeRobot's reductions along the pixel axis are several times faster
+    # on channel-major memory.
+    frames = [np.ascontiguousarray((ds[i][key].numpy() * 255).round().astype(np.uint8).transpose(1, 2, 0))
+              .reshape(-1, 3) for i in range(len(ds))]
+    per_frame = {}
+    trackers = {}
+    for name, cls in (("LeRobot's RunningQuantileStats", lerobot_stats), ("CountingQuantileStats", counting)):
+        tracker = cls()
+        cpu = time.process_time()
+        for frame in frames:
+            tracker.update(frame)
+        per_frame[name] = 1000 * (time.process_time() - cpu) / len(frames)
+        trackers[name] = tracker
+    a, b = trackers.values()
+    same = all(np.array_equal(x, y) for x, y in zip(a._histograms, b._histograms, strict=True))
+    print(f"  image statistics of {key} ({len(frames)} frames of {part.name}), CPU per frame: "
+          + ", ".join(f"{name} {ms:.2f} ms" for name, ms in per_frame.items())
+          + f"; identical histograms: {'yes' if same else 'NO'}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--robot", default="panda")
@@ -67,17 +103,23 @@ def main(argv=None) -> int:
     p.add_argument("--merge-sources", type=int, default=12)
     p.add_argument("--lerobot-embed-images", action="store_true",
                    help="let save_episode run LeRobot's embed_images (the recorder skips it without image columns)")
+    p.add_argument("--lerobot-image-stats", action="store_true",
+                   help="let the streaming encoder compute image statistics with LeRobot's own code")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
 
     import lerobot.datasets.video_utils as video_utils
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    import modattn_data.lerobot_speedups as speedups
     import modattn_data.part_writer as part_writer
     import modattn_data.record as rec
 
-    if args.lerobot_embed_images:  # the writer process is forked from this one and looks this up
-        part_writer.skip_needless_image_embedding = lambda: None
+    # The writer process is forked from this one and looks these up when it starts.
+    if args.lerobot_embed_images:
+        speedups.skip_needless_image_embedding = lambda: None
+    if args.lerobot_image_stats:
+        speedups.count_image_statistics = lambda: None
     work = Path(tempfile.mkdtemp(prefix="modattn_breakdown_"))
     log_dir = work / "calls"
     log_dir.mkdir()
@@ -149,6 +191,7 @@ def main(argv=None) -> int:
     print(f"  final merge of {len(sources)} one-episode parts: {all_parts:.1f} s")
     print(f"  with a shard of the first {n} (made beforehand in {shard_s:.1f} s, in the background when "
           f"recording): final merge of 1 shard + {len(sources) - n} parts {final:.1f} s")
+    _time_image_statistics(recorded[0], speedups)
     shutil.rmtree(work, ignore_errors=True)
     return 0
 

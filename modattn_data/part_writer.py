@@ -20,6 +20,7 @@ import shutil
 import traceback
 from pathlib import Path
 
+from modattn_data import lerobot_speedups
 from modattn_data.processes import helper_init, lower_priority, process_context
 
 logger = logging.getLogger(__name__)
@@ -30,28 +31,6 @@ SAVES_IN_FLIGHT = 1  # episodes being written while the next one is simulated
 
 class PartWriterError(RuntimeError):
     pass
-
-
-def skip_needless_image_embedding() -> None:
-    """Make LeRobot's `save_episode` skip `embed_images` when no column holds images.
-
-    `embed_images` runs a row-by-row `datasets.map` of `embed_table_storage` over each episode, which
-    for a dataset without image features (cameras stored as videos) rebuilds every row unchanged:
-    most of `save_episode`'s time for such an episode (docs/record.md). With any image feature,
-    LeRobot's function runs as before. Applies to this process only.
-    """
-    import lerobot.datasets.dataset_writer as dataset_writer
-    from datasets.features.features import require_storage_embed
-
-    lerobot_embed_images = getattr(dataset_writer.embed_images, "__wrapped__", dataset_writer.embed_images)
-
-    def embed_images(dataset):
-        if any(require_storage_embed(feature) for feature in dataset.features.values()):
-            return lerobot_embed_images(dataset)
-        return dataset
-
-    embed_images.__wrapped__ = lerobot_embed_images
-    dataset_writer.embed_images = embed_images
 
 
 def discard_episode(ds) -> None:
@@ -159,7 +138,7 @@ def _serve(requests, replies, background: bool) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     datasets.disable_progress_bars()  # LeRobot's per-episode `map` bars would break up the recorder's bar
-    skip_needless_image_embedding()
+    lerobot_speedups.install()
     if background:
         lower_priority()  # frames wait in the queue; the simulation and its renderer go first
     ds = None

@@ -112,7 +112,7 @@ def test_image_embedding_is_skipped_only_when_nothing_needs_it(tmp_path, monkeyp
     import lerobot.datasets.dataset_writer as dataset_writer
     from PIL import Image
 
-    from modattn_data.part_writer import skip_needless_image_embedding
+    from modattn_data.lerobot_speedups import skip_needless_image_embedding
 
     lerobot_embed_images = dataset_writer.embed_images
     monkeypatch.setattr(dataset_writer, "embed_images", lerobot_embed_images)  # restored after the test
@@ -137,6 +137,50 @@ def test_image_embedding_is_skipped_only_when_nothing_needs_it(tmp_path, monkeyp
     embedded = ours(images).with_format("arrow")[:]
     assert embedded.column("image")[0]["bytes"].as_py() == (tmp_path / "red.png").read_bytes()
     assert embedded.equals(lerobot_embed_images(images).with_format("arrow")[:])
+
+
+def test_image_statistics_from_level_counts_match_lerobot(monkeypatch):
+    import lerobot.datasets.compute_stats as compute_stats
+
+    from modattn_data.lerobot_speedups import count_image_statistics
+
+    lerobot_stats = compute_stats.RunningQuantileStats
+    monkeypatch.setattr(compute_stats, "RunningQuantileStats", lerobot_stats)  # restored after the test
+    count_image_statistics()
+    count_image_statistics()  # twice installs once
+    ours = compute_stats.RunningQuantileStats
+    assert ours is not lerobot_stats and ours.__wrapped__ is lerobot_stats
+
+    rng = np.random.default_rng(3)
+    # Frames as the encoder thread passes them, (pixels, channels) uint8; later frames widen the
+    # range in both directions, so the histograms are re-binned on the way.
+    frames = [rng.integers(100 - 20 * i, 130 + 25 * i, size=(64 * 48, 3)).astype(np.uint8) for i in range(5)]
+    frames[2][:, 1] = 7  # a constant channel in one frame
+    theirs_tracker, ours_tracker = lerobot_stats(), ours()
+    for frame in frames:
+        theirs_tracker.update(frame)
+        ours_tracker.update(frame)
+    for h_theirs, h_ours in zip(theirs_tracker._histograms, ours_tracker._histograms, strict=True):
+        np.testing.assert_array_equal(h_theirs, h_ours)
+    theirs, got = theirs_tracker.get_statistics(), ours_tracker.get_statistics()
+    assert theirs.keys() == got.keys()
+    for key in theirs:
+        assert got[key].dtype == theirs[key].dtype and got[key].shape == theirs[key].shape, key
+        if key in ("mean", "std"):  # LeRobot sums float32 squares: its std is off by about 1e-4
+            np.testing.assert_allclose(got[key], theirs[key], rtol=1e-3, err_msg=key)
+        else:
+            np.testing.assert_array_equal(got[key], theirs[key], err_msg=key)
+    exact = np.concatenate(frames).astype(np.float64)
+    np.testing.assert_allclose(got["mean"], exact.mean(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(got["std"], exact.std(axis=0), rtol=1e-5)
+
+    # Anything but uint8 goes through LeRobot's code: bit for bit the same.
+    values = rng.normal(size=(200, 4)).astype(np.float32)
+    a, b = lerobot_stats(), ours()
+    a.update(values)
+    b.update(values)
+    for key, value in a.get_statistics().items():
+        np.testing.assert_array_equal(b.get_statistics()[key], value, err_msg=key)
 
 
 def test_camera_sees_the_table_upright():
