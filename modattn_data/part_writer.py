@@ -58,15 +58,16 @@ class PartWriter:
     `close()` flushes first. A failed save is raised by the next `save`, `abandon` or `flush`.
     """
 
-    def __init__(self, background: bool = False):
+    def __init__(self, background: bool = False, core: int | None = None):
         """`background`: run the writer at the lowest CPU priority, for a recorder with a core to
         spare. It then writes while the simulation leaves a core idle (while the physics runs, the
         renderer's threads wait) and never delays a render thread. When the simulations keep every
-        core busy it would only put its work off to the end of the recording."""
+        core busy it would only put its work off to the end of the recording. `core`: keep a
+        background writer on that core (processes.helper_core)."""
         ctx = process_context()
         self._requests = ctx.Queue()
         self._replies = ctx.Queue()
-        self._process = ctx.Process(target=_serve, args=(self._requests, self._replies, background),
+        self._process = ctx.Process(target=_serve, args=(self._requests, self._replies, background, core),
                                     name="modattn-part-writer", daemon=True)
         self._process.start()
         self._in_flight = 0
@@ -132,7 +133,7 @@ class PartWriter:
         self._replies.close()
 
 
-def _serve(requests, replies, background: bool) -> None:
+def _serve(requests, replies, background: bool, core: int | None) -> None:
     helper_init()
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -140,7 +141,7 @@ def _serve(requests, replies, background: bool) -> None:
     datasets.disable_progress_bars()  # LeRobot's per-episode `map` bars would break up the recorder's bar
     lerobot_speedups.install()
     if background:
-        lower_priority()  # frames wait in the queue; the simulation and its renderer go first
+        lower_priority(core)  # frames wait in the queue; the simulation and its renderer go first
     ds = None
     error: str | None = None  # the first failure of the current episode, reported at save/abandon
     while True:

@@ -79,13 +79,35 @@ def helper_init() -> None:
 BACKGROUND_NICENESS = 19
 
 
-def lower_priority() -> None:
-    """Run the caller at BACKGROUND_NICENESS. On Linux niceness belongs to a thread: this sets the
-    calling thread's and that of the threads it starts afterwards."""
+def lower_priority(core: int | None = None) -> None:
+    """Run the caller at BACKGROUND_NICENESS and, given a `core`, on that core only. On Linux both
+    belong to a thread: this sets the calling thread's and that of the threads it starts afterwards."""
     try:
         os.nice(BACKGROUND_NICENESS - os.nice(0))
     except OSError as e:
         logger.debug("could not lower the priority of a helper (%s)", e)
+    if core is not None:
+        try:
+            os.sched_setaffinity(0, {core})
+        except (OSError, AttributeError) as e:
+            logger.debug("could not keep a helper on core %d (%s)", core, e)
+
+
+def helper_core() -> int | None:
+    """The core that a recording alone on the machine keeps its helpers on (part writer, shard
+    merger): the last of this process's cores, or None with a single core or off Linux.
+
+    Niceness alone leaves the scheduler free to run a background helper on any core, and a
+    simulation thread that wakes on that core can wait for the helper's time slice to end. Kept on
+    one core, the helpers leave the others to the simulation's Python thread; the renderer's threads
+    still use every core. In alternating runs of one recorder (docs/record.md) this was faster in
+    each pair. With several recorders on the machine no core is kept: their writers would share it.
+    """
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return None
+    return cores[-1] if len(cores) > 1 else None
 
 
 def thread_budget(workers: int) -> int:

@@ -40,7 +40,7 @@ from modattn_data.config import parse_config
 from modattn_data.instructions import SPLITS, generate
 from modattn_data.objects import OBJECT_NAMES
 from modattn_data.part_writer import PartWriter
-from modattn_data.processes import helper_init, lower_priority, process_context, thread_budget
+from modattn_data.processes import helper_core, helper_init, lower_priority, process_context, thread_budget
 from modattn_data.robots import robot_info
 from modattn_data.scene import FLOOR_REFLECTANCE, RENDER_SAMPLES
 from modattn_data.tasks import TASK_NAMES
@@ -201,12 +201,14 @@ class EpisodeRecorder:
         # the video encoder each start one thread per core by default. Each recorder gets its share
         # of the cores for both. With more than one core to itself, its part writer runs in the
         # background and fills the cores the renderer leaves idle while the physics runs
-        # (docs/record.md: where the recorder spends its time).
+        # (docs/record.md: where the recorder spends its time). Alone on the machine, the writer
+        # keeps to one core (processes.helper_core), and its encoder to one thread there.
         share = thread_budget(processes)
-        self.encoder_threads = share
+        core = helper_core() if processes == 1 and share > 1 else None
+        self.encoder_threads = 1 if core is not None else share
         render_threads = share
         # Before the scene exists, so that the writer process can be forked (see processes.can_fork).
-        self.writer = PartWriter(background=share > 1)
+        self.writer = PartWriter(background=share > 1, core=core)
         try:
             if start_helpers is not None:
                 start_helpers()
@@ -548,9 +550,9 @@ class ShardMaker:
 
     def start(self, kind: str) -> "ShardMaker":
         if kind == "process":
-            # beside a one-worker recording; at low priority when it has a core to spare, like its writer
+            # beside a one-worker recording; at low priority on its writer's core, when it has one
             self.pool = ProcessPoolExecutor(1, mp_context=process_context(), initializer=_merger_init,
-                                            initargs=(thread_budget(1) > 1,))
+                                            initargs=(thread_budget(1) > 1, helper_core()))
             self.pool.submit(int).result()  # start the process now, before any rendering context exists
         elif kind == "thread":
             self.pool = ThreadPoolExecutor(1, thread_name_prefix="modattn-shards")
@@ -592,13 +594,13 @@ class ShardMaker:
             self.pool = None
 
 
-def _merger_init(background: bool) -> None:
+def _merger_init(background: bool, core: int | None) -> None:
     import datasets
 
     datasets.disable_progress_bars()
     helper_init()
     if background:
-        lower_priority()
+        lower_priority(core)
 
 
 def _record_episodes(cfg: RecordConfig, parts: Path, todo: list[int], recorder: EpisodeRecorder | None,

@@ -84,7 +84,8 @@ def test_render_settings_reach_the_model_and_forking_stops_after_rendering():
 def test_part_writer_reports_a_failed_episode(tmp_path):
     from modattn_data.part_writer import PartWriter, PartWriterError
 
-    writer = PartWriter(background=True)
+    core = max(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    writer = PartWriter(background=True, core=core)
     try:
         tmp, part = tmp_path / "episode_000000.tmp", tmp_path / "episode_000000"
         features = {"x": {"dtype": "float32", "shape": (2,), "names": None}}
@@ -98,6 +99,7 @@ def test_part_writer_reports_a_failed_episode(tmp_path):
             from modattn_data.processes import BACKGROUND_NICENESS
 
             assert os.getpriority(os.PRIO_PROCESS, writer._process.pid) == BACKGROUND_NICENESS
+            assert os.sched_getaffinity(writer._process.pid) == {core}  # and keeps to its core
         writer.begin(tmp, dict(repo_id="t/t", fps=20, features=features, use_videos=False))
         writer.add_frame({"x": np.ones(2, np.float32), "task": "t"})
         writer.save(tmp, part, {"note.txt": "ok"})

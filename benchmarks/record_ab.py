@@ -1,0 +1,105 @@
+"""One recorder setting on and off, in alternating runs of `record()` with one worker.
+
+    python benchmarks/record_ab.py --change helper-core --episodes 6 --pairs 4
+
+`--change` names what the "off" runs undo:
+
+* helper-core:  the part writer and the shard merger keep to one core (processes.helper_core); off,
+                they run at low priority on any core.
+* image-stats:  the streaming encoder's image statistics from level counts
+                (lerobot_speedups.count_image_statistics); off, LeRobot's own per-pixel code.
+
+Each run is a fresh process, like a row of record_throughput.py (imports before the timing, the
+same episodes in every run). The runs alternate on, off, on, off, ..., so that the machine's drift
+(large here: see docs/record.md) reaches both alike; the pairs are reported one by one, then how
+many the "on" runs won and the median ratio of their frames/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+CHANGES = ("helper-core", "image-stats")
+
+
+def _undo(change: str) -> None:
+    """Patch this (child) process so that its recording runs without `change`."""
+    if change == "helper-core":
+        import modattn_data.record as record
+
+        record.helper_core = lambda: None
+    elif change == "image-stats":
+        import modattn_data.lerobot_speedups as speedups
+
+        speedups.count_image_statistics = lambda: None  # the forked writer looks this up
+
+
+def _child(args) -> None:
+    from record_throughput import cpu_seconds, timed_record
+
+    import lerobot.datasets.aggregate  # noqa: F401  (imports outside the timing)
+    import lerobot.datasets.lerobot_dataset  # noqa: F401
+    from modattn_data.record import RecordConfig
+
+    if args.child == "off":
+        _undo(args.change)
+    cfg = RecordConfig(robot=args.robot, task="all", episodes=args.episodes, camera_size=args.camera_size,
+                       root=str(Path(args.workdir) / "ds"), workers=1, quiet=True)
+    cpu0 = cpu_seconds()
+    frames, seconds = timed_record(cfg)
+    print(json.dumps({"frames": frames, "seconds": seconds, "cpu_seconds": cpu_seconds() - cpu0}))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--change", choices=CHANGES, required=True)
+    p.add_argument("--robot", default="panda")
+    p.add_argument("--episodes", type=int, default=6)
+    p.add_argument("--camera-size", type=int, default=224)
+    p.add_argument("--pairs", type=int, default=4)
+    p.add_argument("--child", choices=("on", "off"), default=None, help=argparse.SUPPRESS)
+    p.add_argument("--workdir", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    if args.child:
+        _child(args)
+        return 0
+
+    print(f"{args.robot}, {args.episodes} episodes, {args.camera_size}x{args.camera_size} camera, "
+          f"one worker; on/off: {args.change}", flush=True)
+    ratios = []
+    for pair in range(args.pairs):
+        fps = {}
+        for side in ("on", "off"):
+            work = Path(tempfile.mkdtemp(prefix="modattn_ab_"))
+            cmd = [sys.executable, __file__, "--child", side, "--change", args.change, "--workdir", str(work),
+                   "--robot", args.robot, "--episodes", str(args.episodes),
+                   "--camera-size", str(args.camera_size)]
+            try:
+                out = subprocess.run(cmd, capture_output=True, text=True)
+            finally:
+                shutil.rmtree(work, ignore_errors=True)
+            if out.returncode:
+                sys.stderr.write(out.stderr[-3000:])
+                raise SystemExit(f"the {side!r} run failed (exit {out.returncode})")
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            fps[side] = r["frames"] / r["seconds"]
+            print(f"  pair {pair + 1}: {side:3s} {r['frames']:5d} frames {r['seconds']:6.1f} s {fps[side]:6.1f} frames/s "
+                  f"{1000 * r['cpu_seconds'] / r['frames']:5.1f} CPU-ms/frame", flush=True)
+        ratios.append(fps["on"] / fps["off"])
+    won = sum(r > 1 for r in ratios)
+    print(f"{args.change} on: faster in {won} of {len(ratios)} pairs; frames/s on / off: median "
+          f"{statistics.median(ratios):.3f} (pairs: {', '.join(f'{r:.3f}' for r in ratios)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
