@@ -52,6 +52,7 @@ def _running_stats_class():
         """
 
         _LEVELS = np.arange(256, dtype=np.float32)
+        _LEVELS_F64 = _LEVELS.astype(np.float64)
 
         def update(self, batch: np.ndarray) -> None:
             if batch.dtype != np.uint8 or batch.size == 0:
@@ -64,9 +65,8 @@ def _running_stats_class():
             present = counts > 0
             new_min = np.array([self._LEVELS[p][0] for p in present], dtype=np.float32)
             new_max = np.array([self._LEVELS[p][-1] for p in present], dtype=np.float32)
-            levels = self._LEVELS.astype(np.float64)
-            batch_mean = (counts @ levels / num_elements).astype(np.float32)
-            batch_mean_of_squares = (counts @ levels**2 / num_elements).astype(np.float32)
+            batch_mean = (counts @ self._LEVELS_F64 / num_elements).astype(np.float32)
+            batch_mean_of_squares = (counts @ self._LEVELS_F64**2 / num_elements).astype(np.float32)
 
             if self._count == 0:
                 self._mean = batch_mean.copy()

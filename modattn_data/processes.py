@@ -97,11 +97,12 @@ def helper_core() -> int | None:
     """The core that a recording alone on the machine keeps its helpers on (part writer, shard
     merger): the last of this process's cores, or None with a single core or off Linux.
 
-    Niceness alone leaves the scheduler free to run a background helper on any core, and a
-    simulation thread that wakes on that core can wait for the helper's time slice to end. Kept on
-    one core, the helpers leave the others to the simulation's Python thread; the renderer's threads
-    still use every core. In alternating runs of one recorder (docs/record.md) this was faster in
-    each pair. With several recorders on the machine no core is kept: their writers would share it.
+    Niceness alone leaves the scheduler free to run a background helper on any core, where a
+    simulation thread that wakes may have to wait for it. Kept on one core, the helpers leave the
+    others to the simulation's Python thread; the renderer's threads still use every core. In
+    alternating runs of one recorder this was faster in most pairs (benchmarks/record_ab.py,
+    docs/record.md). With several recorders on the machine no core is kept: their writers would
+    share it.
     """
     try:
         cores = sorted(os.sched_getaffinity(0))
