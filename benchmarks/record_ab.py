@@ -8,6 +8,10 @@
                 they run at low priority on any core.
 * image-stats:  the streaming encoder's image statistics from level counts
                 (lerobot_speedups.count_image_statistics); off, LeRobot's own per-pixel code.
+* video-codec:  the default codec (video_codecs.DEFAULT_VIDEO_CODEC, h264); off, LeRobot's default
+                (libsvtav1).
+* merge-metadata: the merges load the parts' episode metadata with pyarrow
+                (lerobot_speedups.episode_metadata_from_arrow); off, with LeRobot's loader.
 
 Each run is a fresh process, like a row of record_throughput.py (imports before the timing, the
 same episodes in every run). The runs alternate on, off, on, off, ..., so that the machine's drift
@@ -27,7 +31,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-CHANGES = ("helper-core", "image-stats")
+CHANGES = ("helper-core", "image-stats", "video-codec", "merge-metadata")
 
 
 def _undo(change: str) -> None:
@@ -40,6 +44,12 @@ def _undo(change: str) -> None:
         import modattn_data.lerobot_speedups as speedups
 
         speedups.count_image_statistics = lambda: None  # the forked writer looks this up
+    elif change == "merge-metadata":
+        import contextlib
+
+        import modattn_data.lerobot_speedups as speedups
+
+        speedups.episode_metadata_from_arrow = contextlib.nullcontext
 
 
 def _child(args) -> None:
@@ -51,8 +61,9 @@ def _child(args) -> None:
 
     if args.child == "off":
         _undo(args.change)
+    codec = {"video_codec": "libsvtav1"} if args.child == "off" and args.change == "video-codec" else {}
     cfg = RecordConfig(robot=args.robot, task="all", episodes=args.episodes, camera_size=args.camera_size,
-                       root=str(Path(args.workdir) / "ds"), workers=1, quiet=True)
+                       root=str(Path(args.workdir) / "ds"), workers=1, quiet=True, **codec)
     cpu0 = cpu_seconds()
     frames, seconds = timed_record(cfg)
     print(json.dumps({"frames": frames, "seconds": seconds, "cpu_seconds": cpu_seconds() - cpu0}))

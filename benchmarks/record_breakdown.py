@@ -15,6 +15,8 @@
 2. Times the final merge of `--merge-sources` one-episode parts (copies of the recorded ones): all
    parts at once, as the recorder did before shards, and as it does now (the first 8 merged into a
    shard beforehand, in the background while recording, then one shard + the rest).
+   `--lerobot-episode-metadata` lets the merges load each source's episode metadata with LeRobot's
+   loader, which the recorder replaces (lerobot_speedups.episode_metadata_from_arrow).
 3. Times the streaming encoder's image statistics on the first part's frames (decoded from its
    video): LeRobot's `RunningQuantileStats` against `CountingQuantileStats`, CPU per frame, and
    whether their histograms are identical.
@@ -23,6 +25,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -86,10 +89,11 @@ def _time_image_statistics(part: Path, speedups) -> None:
         cpu = time.process_time()
         for frame in frames:
             tracker.update(frame)
+        tracker.get_statistics()  # what the encoder reads at the end (the counting class bins then)
         per_frame[name] = 1000 * (time.process_time() - cpu) / len(frames)
         trackers[name] = tracker
     a, b = trackers.values()
-    same = all(np.array_equal(x, y) for x, y in zip(a._histograms, b._histograms, strict=True))
+    same = all(np.array_equal(x, y) for x, y in zip(a._histograms, b.histograms, strict=True))
     print(f"  image statistics of {key} ({len(frames)} frames of {part.name}), CPU per frame: "
           + ", ".join(f"{name} {ms:.2f} ms" for name, ms in per_frame.items())
           + f"; identical histograms: {'yes' if same else 'NO'}")
@@ -105,6 +109,8 @@ def main(argv=None) -> int:
                    help="let save_episode run LeRobot's embed_images (the recorder skips it without image columns)")
     p.add_argument("--lerobot-image-stats", action="store_true",
                    help="let the streaming encoder compute image statistics with LeRobot's own code")
+    p.add_argument("--lerobot-episode-metadata", action="store_true",
+                   help="let the merges load episode metadata with LeRobot's own loader")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
 
@@ -120,6 +126,8 @@ def main(argv=None) -> int:
         speedups.skip_needless_image_embedding = lambda: None
     if args.lerobot_image_stats:
         speedups.count_image_statistics = lambda: None
+    if args.lerobot_episode_metadata:
+        speedups.episode_metadata_from_arrow = contextlib.nullcontext
     work = Path(tempfile.mkdtemp(prefix="modattn_breakdown_"))
     log_dir = work / "calls"
     log_dir.mkdir()
@@ -178,9 +186,9 @@ def main(argv=None) -> int:
         d = many / f"episode_{j:06d}"
         shutil.copytree(recorded[j % len(recorded)], d)
         sources.append(d)
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     rec.merge_parts(cfg, work / "merged_all", sources)
-    all_parts = time.perf_counter() - t
+    all_parts, all_cpu = time.perf_counter() - t, time.process_time() - cpu
     n = min(rec.SHARD_EPISODES, len(sources))
     t = time.perf_counter()
     shard = rec.make_shard(cfg, sources[:n])
@@ -188,9 +196,9 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     rec.merge_parts(cfg, work / "merged_shards", [shard] + sources[n:])
     final = time.perf_counter() - t
-    print(f"  final merge of {len(sources)} one-episode parts: {all_parts:.1f} s")
-    print(f"  with a shard of the first {n} (made beforehand in {shard_s:.1f} s, in the background when "
-          f"recording): final merge of 1 shard + {len(sources) - n} parts {final:.1f} s")
+    print(f"  final merge of {len(sources)} one-episode parts: {all_parts:.2f} s ({all_cpu:.2f} s of CPU)")
+    print(f"  with a shard of the first {n} (made beforehand in {shard_s:.2f} s, in the background when "
+          f"recording): final merge of 1 shard + {len(sources) - n} parts {final:.2f} s")
     _time_image_statistics(recorded[0], speedups)
     shutil.rmtree(work, ignore_errors=True)
     return 0

@@ -35,6 +35,7 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
+from modattn_data import lerobot_speedups
 from modattn_data.cli import CLIError, echo
 from modattn_data.config import parse_config
 from modattn_data.instructions import SPLITS, generate
@@ -44,6 +45,7 @@ from modattn_data.processes import helper_core, helper_init, lower_priority, pro
 from modattn_data.robots import robot_info
 from modattn_data.scene import FLOOR_REFLECTANCE, RENDER_SAMPLES
 from modattn_data.tasks import TASK_NAMES
+from modattn_data.video_codecs import DEFAULT_VIDEO_CODEC, VIDEO_CODECS, rgb_encoder
 
 logger = logging.getLogger(__name__)
 
@@ -78,6 +80,9 @@ class RecordConfig:
     # Anti-aliasing samples per pixel of the camera images (0, 2, 4, 8). 0 renders ~1.8x faster
     # without a GPU (benchmarks/render_threads.py, docs/record.md); 4 is MuJoCo's default.
     render_samples: int = 0
+    # Video codec of the camera streams: h264 (fast to encode and decode) or libsvtav1 (LeRobot's
+    # default, smaller files); see modattn_data/video_codecs.py.
+    video_codec: str = DEFAULT_VIDEO_CODEC
     # Parallel recording processes.
     workers: int = 1
     # Continue an existing (or interrupted) dataset to `episodes` episodes.
@@ -107,6 +112,8 @@ class RecordConfig:
             raise CLIError(f"--workers must be >= 1, got {self.workers}")
         if self.render_samples not in RENDER_SAMPLES:
             raise CLIError(f"--render-samples must be one of {', '.join(map(str, RENDER_SAMPLES))}, got {self.render_samples}")
+        if self.video_codec not in VIDEO_CODECS:
+            raise CLIError(f"--video-codec must be one of {', '.join(VIDEO_CODECS)}, got {self.video_codec!r}")
         if self.instructions not in SPLITS:
             raise CLIError(f"--instructions must be one of {', '.join(SPLITS)}, got {self.instructions!r}")
         if not self.cameras:
@@ -236,6 +243,7 @@ class EpisodeRecorder:
             # how the images were rendered; datasets without this entry predate it (MuJoCo's 4
             # samples and robosuite's 1%-reflective floor)
             "render": cfg.render_meta,
+            "video_codec": cfg.video_codec,
             "fps": int(env.control_freq),
             "tasks": list(cfg.tasks),
             "objects": list(OBJECT_NAMES),
@@ -326,6 +334,7 @@ class EpisodeRecorder:
             # save_episode (docs/record.md: where the recorder spends its time).
             streaming_encoding=True,
             encoder_threads=self.encoder_threads,
+            rgb_encoder=rgb_encoder(self.cfg.video_codec),
         )
 
     def flush(self) -> None:
@@ -400,7 +409,7 @@ def _check_compatible(cfg: RecordConfig, meta_path: Path, features: dict) -> Non
         raise CLIError(f"{meta_path.parent.parent} is not a modattn recording ({meta_path.name} missing); choose another --root")
     old = json.loads(meta_path.read_text())
     problems = []
-    for key, new in (
+    for check in (
         ("robot", cfg.robot),
         ("cameras", list(cfg.cameras)),
         ("camera_size", [cfg.camera_size, cfg.camera_size]),
@@ -408,9 +417,13 @@ def _check_compatible(cfg: RecordConfig, meta_path: Path, features: dict) -> Non
         ("seed", cfg.seed),
         ("instructions", cfg.instructions),
         ("render", cfg.render_meta),
+        # recordings without this entry predate the option and were written with LeRobot's default
+        ("video_codec", cfg.video_codec, "libsvtav1"),
     ):
-        if old.get(key) != new:
-            problems.append(f"{key}: dataset has {old.get(key)!r}, this run asks for {new!r}")
+        key, new, *missing = check
+        had = old.get(key, *missing)
+        if had != new:
+            problems.append(f"{key}: dataset has {had!r}, this run asks for {new!r}")
     info_path = meta_path.parent / "info.json"
     if info_path.exists():
         info = json.loads(info_path.read_text())
@@ -472,9 +485,10 @@ def _aggregate(cfg: RecordConfig, sources: list[Path], out: Path, reindex: bool)
     if len(sources) == 1:
         shutil.copytree(sources[0], out)
     else:
-        aggregate_datasets(
-            repo_ids=[cfg.repo_id] * len(sources), aggr_repo_id=cfg.repo_id, roots=sources, aggr_root=out
-        )
+        with lerobot_speedups.episode_metadata_from_arrow():
+            aggregate_datasets(
+                repo_ids=[cfg.repo_id] * len(sources), aggr_repo_id=cfg.repo_id, roots=sources, aggr_root=out
+            )
     episodes = []
     for p in sources:
         episodes += [json.loads(line) for line in (p / "meta" / EPISODES_META).read_text().splitlines() if line]

@@ -154,17 +154,22 @@ def test_image_statistics_from_level_counts_match_lerobot(monkeypatch):
     assert ours is not lerobot_stats and ours.__wrapped__ is lerobot_stats
 
     rng = np.random.default_rng(3)
-    # Frames as the encoder thread passes them, (pixels, channels) uint8; later frames widen the
-    # range in both directions, so the histograms are re-binned on the way.
-    frames = [rng.integers(100 - 20 * i, 130 + 25 * i, size=(64 * 48, 3)).astype(np.uint8) for i in range(5)]
+    # Frames as the encoder thread passes them, (pixels, channels) uint8. Some stay inside the range
+    # seen so far (their counts wait), others widen it in either direction (the histograms are
+    # re-binned on the way).
+    widths = [0, 0, 0, 1, 0, 2, 2, 4, 3]
+    frames = [rng.integers(100 - 20 * w, 130 + 25 * w, size=(64 * 48, 3)).astype(np.uint8) for w in widths]
     frames[2][:, 1] = 7  # a constant channel in one frame
     theirs_tracker, ours_tracker = lerobot_stats(), ours()
-    for frame in frames:
+    for i, frame in enumerate(frames):
         theirs_tracker.update(frame)
         ours_tracker.update(frame)
-    for h_theirs, h_ours in zip(theirs_tracker._histograms, ours_tracker._histograms, strict=True):
-        np.testing.assert_array_equal(h_theirs, h_ours)
+        if i == 4:  # read on the way: binning what is pending early changes nothing
+            for h_theirs, h_ours in zip(theirs_tracker._histograms, ours_tracker.histograms, strict=True):
+                np.testing.assert_array_equal(h_theirs, h_ours)
     theirs, got = theirs_tracker.get_statistics(), ours_tracker.get_statistics()
+    for h_theirs, h_ours in zip(theirs_tracker._histograms, ours_tracker.histograms, strict=True):
+        np.testing.assert_array_equal(h_theirs, h_ours)
     assert theirs.keys() == got.keys()
     for key in theirs:
         assert got[key].dtype == theirs[key].dtype and got[key].shape == theirs[key].shape, key
@@ -183,6 +188,18 @@ def test_image_statistics_from_level_counts_match_lerobot(monkeypatch):
     b.update(values)
     for key, value in a.get_statistics().items():
         np.testing.assert_array_equal(b.get_statistics()[key], value, err_msg=key)
+    # A float batch after 8-bit ones: the pending counts are binned before LeRobot's update.
+    a, b = lerobot_stats(), ours()
+    for tracker in (a, b):
+        tracker.update(frames[0])
+        tracker.update(frames[5].astype(np.float32))
+    for h_theirs, h_ours in zip(a._histograms, b.histograms, strict=True):
+        np.testing.assert_array_equal(h_theirs, h_ours)
+    for key, value in a.get_statistics().items():
+        if key in ("mean", "std"):
+            np.testing.assert_allclose(b.get_statistics()[key], value, rtol=1e-3, err_msg=key)
+        else:
+            np.testing.assert_array_equal(b.get_statistics()[key], value, err_msg=key)
 
 
 def test_camera_sees_the_table_upright():
@@ -246,7 +263,9 @@ def test_recording_loads_with_stock_lerobot(recorded, robot):
     assert [e["task"] for e in episodes] == ["pick", "push"]
     assert item["task"] == episodes[0]["instruction"]
     assert {"robot", "target", "seed", "layout", "expert_success"} <= set(episodes[0])
-    assert json.loads((root / "meta" / RECORDING_META).read_text())["robot"] == robot
+    recording = json.loads((root / "meta" / RECORDING_META).read_text())
+    assert recording["robot"] == robot and recording["video_codec"] == "h264"
+    assert feats["observation.images.workspace"]["info"]["video.codec"] == "h264"
     # Ground truth is consistent: the target position is the target's entry in the object list.
     obj = item["sim.object_pos"].reshape(-1, 3)[int(item["sim.target_index"])]
     np.testing.assert_allclose(obj.numpy(), item["sim.target_pos"].numpy(), atol=1e-6)
@@ -373,12 +392,57 @@ def test_background_shards_and_resume_give_the_same_dataset(recorded, tmp_path, 
         (["--robot", "panda"], "--root is required"),
         (["--robot", "panda", "--render-samples", "3", "--root", "X"], "--render-samples must be one of 0, 2, 4, 8"),
         (["--robot", "panda", "--root", "/proc/modattn/x"], "cannot write"),
+        (["--robot", "panda", "--video-codec", "vp9", "--root", "X"], "--video-codec must be one of h264, libsvtav1"),
     ],
 )
 def test_bad_inputs_give_clear_errors(args, message, tmp_path, capsys):
     args = [str(tmp_path / a) if a == "X" else a for a in args]
     assert cli_main(["record", *args]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_lerobot_default_codec_records_and_resumes_only_with_it(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "av1"
+    record(RecordConfig(robot="panda", task="pick", episodes=1, root=str(root), camera_size=SIZE,
+                        video_codec="libsvtav1", quiet=True))
+    ds = LeRobotDataset("modattn/panda_pick", root=root, video_backend="pyav")
+    assert ds.meta.features["observation.images.workspace"]["info"]["video.codec"] == "av1"
+    assert tuple(ds[0]["observation.images.workspace"].shape) == (3, SIZE, SIZE)
+    with pytest.raises(CLIError, match="video_codec: dataset has 'libsvtav1', this run asks for 'h264'"):
+        record(RecordConfig(robot="panda", task="pick", episodes=2, root=str(root), camera_size=SIZE, resume=True,
+                            quiet=True))
+    # recordings from before the option were written with LeRobot's default
+    meta = root / "meta" / RECORDING_META
+    old = json.loads(meta.read_text())
+    del old["video_codec"]
+    meta.write_text(json.dumps(old))
+    with pytest.raises(CLIError, match="video_codec: dataset has 'libsvtav1'"):
+        record(RecordConfig(robot="panda", task="pick", episodes=2, root=str(root), camera_size=SIZE, resume=True,
+                            quiet=True))
+
+
+def test_episode_metadata_from_arrow_matches_lerobot(recorded, tmp_path):
+    import lerobot.datasets.dataset_metadata as dataset_metadata
+    from lerobot.datasets.io_utils import load_episodes
+
+    from modattn_data import lerobot_speedups
+
+    lerobot_loader = dataset_metadata.load_episodes
+    with lerobot_speedups.episode_metadata_from_arrow():
+        with lerobot_speedups.episode_metadata_from_arrow():  # nested, as concurrent merges do
+            pass
+        assert dataset_metadata.load_episodes is not lerobot_loader
+        for root in recorded.values():
+            ours, theirs = dataset_metadata.load_episodes(root), load_episodes(root)
+            assert ours.column_names == theirs.column_names and ours.features == theirs.features
+            assert ours.data.table.equals(theirs.data.table)
+            assert not any(c.startswith("stats/") for c in ours.column_names)
+            assert ours[-1] == theirs[-1]
+        with pytest.raises(FileNotFoundError, match="does not contain any parquet file"):
+            dataset_metadata.load_episodes(tmp_path)
+    assert dataset_metadata.load_episodes is lerobot_loader
 
 
 def test_existing_dataset_is_not_overwritten(recorded):

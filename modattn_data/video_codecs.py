@@ -1,0 +1,29 @@
+"""The video codecs `modattn-data record` writes camera streams with, as LeRobot encoder settings.
+
+* `h264` (the default): libx264 at its `ultrafast` preset, constant quality 20, a keyframe every 2
+  frames. On this scene's 224 px frames (`benchmarks/video_codecs.py`, figures in docs/record.md)
+  its quality is at least that of LeRobot's default (PSNR against the rendered frames); it encodes
+  about 12 times faster, a training sample's random frame decodes in about half the time, and the
+  files are about 1.4 times larger.
+* `libsvtav1`: LeRobot's own default (SVT-AV1, preset 12, quality 30, a keyframe every 2 frames),
+  the smallest files, as most datasets on the Hugging Face hub are stored.
+
+Both keep LeRobot's keyframe interval of 2, so that a training sample decodes at most two frames.
+"""
+
+from __future__ import annotations
+
+VIDEO_CODECS: dict[str, dict] = {
+    "h264": {"vcodec": "h264", "preset": "ultrafast", "crf": 20, "g": 2},
+    "libsvtav1": {"vcodec": "libsvtav1"},  # LeRobot's defaults for the rest
+}
+DEFAULT_VIDEO_CODEC = "h264"
+
+
+def rgb_encoder(name: str):
+    """LeRobot's `RGBEncoderConfig` for codec `name` (a key of VIDEO_CODECS)."""
+    from lerobot.configs.video import RGBEncoderConfig
+
+    if name not in VIDEO_CODECS:
+        raise ValueError(f"unknown video codec {name!r}; valid codecs: {', '.join(VIDEO_CODECS)}")
+    return RGBEncoderConfig(**VIDEO_CODECS[name])
