@@ -7,7 +7,8 @@ if not _os.environ.get("DISPLAY"):
     _os.environ.setdefault("MUJOCO_GL", "egl")
     _os.environ.setdefault("PYOPENGL_PLATFORM", _os.environ["MUJOCO_GL"])
 
-# LeRobot encodes videos with SVT-AV1, which prints a page of "Svt[info]" per episode: errors only.
+# SVT-AV1 (LeRobot's default codec, `record --video-codec libsvtav1`) prints a page of "Svt[info]" per
+# episode: errors only.
 _os.environ.setdefault("SVT_LOG", "1")
 
 __version__ = "0.1.0"

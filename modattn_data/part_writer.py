@@ -22,6 +22,7 @@ from pathlib import Path
 
 from modattn_data import lerobot_speedups
 from modattn_data.processes import helper_init, lower_priority, process_context
+from modattn_data.video_codecs import quiet_ffmpeg_log
 
 logger = logging.getLogger(__name__)
 
@@ -140,6 +141,7 @@ def _serve(requests, replies, background: bool, core: int | None) -> None:
 
     datasets.disable_progress_bars()  # LeRobot's per-episode `map` bars would break up the recorder's bar
     lerobot_speedups.install()
+    quiet_ffmpeg_log()
     if background:
         lower_priority(core)  # frames wait in the queue; the simulation and its renderer go first
     ds = None

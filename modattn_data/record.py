@@ -45,7 +45,7 @@ from modattn_data.processes import helper_core, helper_init, lower_priority, pro
 from modattn_data.robots import robot_info
 from modattn_data.scene import FLOOR_REFLECTANCE, RENDER_SAMPLES
 from modattn_data.tasks import TASK_NAMES
-from modattn_data.video_codecs import DEFAULT_VIDEO_CODEC, VIDEO_CODECS, rgb_encoder
+from modattn_data.video_codecs import DEFAULT_VIDEO_CODEC, VIDEO_CODECS, quiet_ffmpeg_log, rgb_encoder
 
 logger = logging.getLogger(__name__)
 
@@ -613,6 +613,7 @@ def _merger_init(background: bool, core: int | None) -> None:
 
     datasets.disable_progress_bars()
     helper_init()
+    quiet_ffmpeg_log()
     if background:
         lower_priority(core)
 
@@ -740,6 +741,7 @@ def record(cfg: RecordConfig) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(RecordConfig, argv, prog="modattn-data record")
+    quiet_ffmpeg_log()  # the final merge's muxer notes
     try:
         root = record(cfg)
     except KeyboardInterrupt:

@@ -13,6 +13,14 @@ Both keep LeRobot's keyframe interval of 2, so that a training sample decodes at
 
 from __future__ import annotations
 
+import ctypes
+import logging
+from pathlib import Path
+
+logger = logging.getLogger(__name__)
+
+AV_LOG_ERROR = 16  # libavutil/log.h
+
 VIDEO_CODECS: dict[str, dict] = {
     "h264": {"vcodec": "h264", "preset": "ultrafast", "crf": 20, "g": 2},
     "libsvtav1": {"vcodec": "libsvtav1"},  # LeRobot's defaults for the rest
@@ -27,3 +35,26 @@ def rgb_encoder(name: str):
     if name not in VIDEO_CODECS:
         raise ValueError(f"unknown video codec {name!r}; valid codecs: {', '.join(VIDEO_CODECS)}")
     return RGBEncoderConfig(**VIDEO_CODECS[name])
+
+
+def quiet_ffmpeg_log() -> None:
+    """Keep FFmpeg's own messages below errors off stderr in this process.
+
+    LeRobot's streaming encoder hands FFmpeg's log back to FFmpeg's default printer after each
+    episode (`av.logging.restore_default_callback`), which prints at FFmpeg's default level: x264's
+    per-episode summary and the MP4 muxer's notes, a dozen lines per episode. PyAV's `set_level`
+    only filters what PyAV itself forwards, so this sets the level in the libavutil that PyAV
+    loaded (`av_log_set_level`). Without it (no such library mapped) nothing changes.
+    """
+    import av  # noqa: F401  (maps PyAV's libavutil)
+
+    try:
+        maps = Path("/proc/self/maps").read_text()
+    except OSError:
+        return
+    paths = {line.split()[-1] for line in maps.splitlines() if "/libavutil" in line}
+    for path in paths:
+        try:
+            ctypes.CDLL(path).av_log_set_level(AV_LOG_ERROR)
+        except (OSError, AttributeError) as e:
+            logger.debug("could not set FFmpeg's log level in %s (%s)", path, e)

@@ -423,6 +423,32 @@ def test_lerobot_default_codec_records_and_resumes_only_with_it(tmp_path):
                             quiet=True))
 
 
+def test_ffmpeg_messages_stay_off_stderr():
+    """LeRobot hands FFmpeg's log back to FFmpeg's printer after each episode; x264 then prints a
+    summary per video unless the recorder's processes lower FFmpeg's level."""
+    script = """
+import sys, av, numpy as np
+from modattn_data.video_codecs import quiet_ffmpeg_log, rgb_encoder
+if sys.argv[1] == "quiet":
+    quiet_ffmpeg_log()
+av.logging.restore_default_callback()
+encoder = rgb_encoder("h264")
+with av.open(sys.argv[2], "w") as container:
+    stream = container.add_stream(encoder.vcodec, 20, options=encoder.get_codec_options(1, as_strings=True))
+    stream.pix_fmt, stream.width, stream.height = encoder.pix_fmt, 32, 32
+    for i in range(4):
+        container.mux(stream.encode(av.VideoFrame.from_ndarray(np.full((32, 32, 3), 40 * i, np.uint8), format="rgb24")))
+    container.mux(stream.encode())
+"""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        runs = {mode: subprocess.run([sys.executable, "-c", script, mode, f"{d}/{mode}.mp4"], capture_output=True,
+                                     text=True, check=True) for mode in ("loud", "quiet")}
+    assert "[libx264" in runs["loud"].stderr  # the check can fail: without it x264 talks
+    assert "[libx264" not in runs["quiet"].stderr
+
+
 def test_episode_metadata_from_arrow_matches_lerobot(recorded, tmp_path):
     import lerobot.datasets.dataset_metadata as dataset_metadata
     from lerobot.datasets.io_utils import load_episodes
