@@ -1,8 +1,9 @@
-"""Cheaper ways for LeRobot's writer to compute what it already computes, for the part writer.
+"""Cheaper ways for LeRobot to compute what it already computes, for the part writer and the merges.
 
 Each function here replaces one LeRobot internal, in the calling process only, with a version that
-gives the same result at less cost; both are measured in docs/record.md
-(`benchmarks/record_breakdown.py`). Calling one twice installs it once.
+gives the same result at less cost; each is measured in docs/record.md
+(`benchmarks/record_breakdown.py`). Calling one twice installs it once; the context manager
+`episode_metadata_from_arrow` puts LeRobot's function back when it ends.
 """
 
 from __future__ import annotations
@@ -194,6 +195,7 @@ def episode_metadata_from_arrow():
 
 
 def install() -> None:
-    """Both of the above: what the part-writer process runs before it writes anything."""
+    """The writer's two (image embedding and image statistics): what the part-writer process runs
+    before it writes anything. The merges use `episode_metadata_from_arrow` where they run."""
     skip_needless_image_embedding()
     count_image_statistics()

@@ -3,10 +3,11 @@
 * `h264` (the default): libx264 at its `ultrafast` preset, constant quality 20, a keyframe every 2
   frames. On this scene's 224 px frames (`benchmarks/video_codecs.py`, figures in docs/record.md)
   its quality is at least that of LeRobot's default (PSNR against the rendered frames); it encodes
-  about 12 times faster, a training sample's random frame decodes in about half the time, and the
-  files are about 1.4 times larger.
+  about 10 times faster, LeRobot's decoder reads one random frame in about half the time (a
+  training sample's video decoding, `benchmarks/data_breakdown.py`: 10-25% less), and the files
+  are about 1.4 times larger.
 * `libsvtav1`: LeRobot's own default (SVT-AV1, preset 12, quality 30, a keyframe every 2 frames),
-  the smallest files, as most datasets on the Hugging Face hub are stored.
+  for the smaller files.
 
 Both keep LeRobot's keyframe interval of 2, so that a training sample decodes at most two frames.
 """
