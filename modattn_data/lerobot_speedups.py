@@ -156,6 +156,7 @@ def _load_episodes_from_arrow(local_dir: Path):
     import datasets
     import pyarrow as pa
     import pyarrow.parquet as pq
+    from datasets.fingerprint import Hasher
     from datasets.table import InMemoryTable
     from lerobot.datasets.utils import EPISODES_DIR
 
@@ -165,7 +166,10 @@ def _load_episodes_from_arrow(local_dir: Path):
         raise FileNotFoundError(f"Provided directory does not contain any parquet file: {pq_dir}")
     columns = [name for name in pq.read_schema(paths[0]).names if not name.startswith("stats/")]
     table = pa.concat_tables([pq.read_table(path, columns=columns) for path in paths])
-    return datasets.Dataset(InMemoryTable(table))
+    # Without a fingerprint `datasets` makes one by pickling the whole table, which took longer than
+    # reading it; the files' paths, sizes and modification times identify the table as well.
+    fingerprint = Hasher.hash([(str(path), path.stat().st_size, path.stat().st_mtime_ns) for path in paths])
+    return datasets.Dataset(InMemoryTable(table), fingerprint=fingerprint)
 
 
 _metadata_lock = threading.Lock()

@@ -18,6 +18,8 @@ retried on a fresh layout.
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import json
 import logging
 import multiprocessing.util
@@ -25,6 +27,7 @@ import os
 import re
 import shutil
 import sys
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Executor, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from contextlib import contextmanager
@@ -55,6 +58,7 @@ ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 MAX_ATTEMPTS = 20
 SHARD_EPISODES = 8  # finished parts (then shards) merged into one shard in the background while recording
 SHARD_POLL_S = 1.0  # how often a recording with workers looks for parts to merge
+PARTS_POLL_S = 0.02  # how often a recording whose workers are stopping looks for their last parts
 
 
 @dataclass
@@ -371,8 +375,10 @@ def _worker_init(cfg: RecordConfig) -> None:
     _WORKER = EpisodeRecorder(cfg, processes=cfg.workers)
     # The last episode's part is still being written when the pool stops this worker: flush it first.
     # multiprocessing runs finalizers by exit priority when the worker exits; this one must run before
-    # the writer queues' own (priority 10), which stop the threads that send the requests.
-    multiprocessing.util.Finalize(_WORKER, _WORKER.close, exitpriority=100)
+    # the writer queues' own (priority 10), which stop the threads that send the requests. The scene
+    # is freed with the process: robosuite's `close` would run a full garbage collection of the
+    # worker's heap, CPU taken from the final merge, which runs meanwhile.
+    multiprocessing.util.Finalize(_WORKER, _WORKER.writer.close, exitpriority=100)
 
 
 def _worker_features() -> dict:
@@ -536,6 +542,16 @@ def make_shard(cfg: RecordConfig, sources: list[Path]) -> Path:
     return shard
 
 
+def _await_parts(parts: Path, episodes: list[int], while_: Callable[[], bool]) -> None:
+    """Wait until `parts` holds every episode of `episodes` (as parts or shards), for as long as
+    `while_()` is true (the workers that write them are running)."""
+    wanted = set(episodes)
+    while while_():
+        if wanted <= {i for a, b, _ in finished_units(parts) for i in range(a, b + 1)}:
+            return
+        time.sleep(PARTS_POLL_S)
+
+
 def merge_parts(cfg: RecordConfig, root: Path, sources: list[Path]) -> None:
     """Merge `root` (if it holds episodes) and the parts and shards `sources` into `root`, in order."""
     sources = ([root] if _existing_episodes(root) else []) + list(sources)
@@ -618,6 +634,68 @@ def _merger_init(background: bool, core: int | None) -> None:
         lower_priority(core)
 
 
+class EpisodeOrder:
+    """Which episode a worker that is free records next.
+
+    By index, so that consecutive parts can be merged into shards while recording goes on, except
+    for the last `final_window` episodes: each worker takes the next episode when it finishes one,
+    so the recording ends when the last episode does, while the other workers may have nothing left
+    to do. For those, the free worker gets the first episode of the order that would end them all
+    soonest (every order of the remaining ones is tried; each goes to the worker free first), given
+    when the running episodes are expected to end.
+
+    An episode's expected length in frames is the mean of this run's finished episodes of its task
+    (of all finished episodes while none of that task has); seconds per frame are those of the
+    finished episodes, failed attempts included. Until an episode has finished the order stays by
+    index. Which worker records an episode never changes it (it depends on the seed and its index).
+    """
+
+    MAX_SEARCH = 6  # remaining episodes whose every order is tried (6! = 720)
+
+    def __init__(self, cfg: RecordConfig, todo: list[int], final_window: int):
+        self._remaining = sorted(todo)
+        self._task = {i: EpisodeSpec.make(cfg, i).task for i in todo}
+        self._final_window = min(final_window, self.MAX_SEARCH)
+        self._frames: dict[str, list[int]] = {}
+        self._seconds = 0.0  # of the finished episodes
+        self._running: dict[int, float] = {}  # episode -> when it was handed out
+
+    def __len__(self) -> int:
+        return len(self._remaining)
+
+    def finished(self, meta: dict, now: float) -> None:
+        """Note that the episode of `meta` (from `EpisodeRecorder.record`) ended at time `now`."""
+        self._frames.setdefault(meta["task"], []).append(meta["num_frames"])
+        self._seconds += now - self._running.pop(meta["episode_index"], now)
+
+    def expected_frames(self, index: int) -> float:
+        lengths = self._frames.get(self._task[index]) or [n for ns in self._frames.values() for n in ns]
+        return float(np.mean(lengths)) if lengths else 0.0
+
+    def pop(self, now: float) -> int:
+        """The episode for a worker that is free at time `now` (it counts as started then)."""
+        frames = sum(n for ns in self._frames.values() for n in ns)
+        if len(self._remaining) > self._final_window or not frames:
+            chosen = self._remaining[0]
+        else:
+            per_frame = self._seconds / frames
+            seconds = {i: self.expected_frames(i) * per_frame for i in self._remaining}
+            # when each worker is free: this one now, the others when their episode should end
+            free = [now] + [max(start + self.expected_frames(i) * per_frame, now) for i, start in self._running.items()]
+
+            def end_of_all(order: tuple[int, ...]) -> float:
+                ends = sorted(free)
+                for i in order:
+                    heapq.heappush(ends, heapq.heappop(ends) + seconds[i])
+                return max(ends)
+
+            # min keeps the first of equal orders: the one by index
+            chosen = min(itertools.permutations(self._remaining), key=end_of_all)[0]
+        self._remaining.remove(chosen)
+        self._running[chosen] = now
+        return chosen
+
+
 def _record_episodes(cfg: RecordConfig, parts: Path, todo: list[int], recorder: EpisodeRecorder | None,
                      pool: ProcessPoolExecutor | None, shards: ShardMaker) -> dict:
     """Record the episodes `todo` as parts, in this process (`recorder`) or in the pool's workers."""
@@ -641,15 +719,26 @@ def _record_episodes(cfg: RecordConfig, parts: Path, todo: list[int], recorder: 
                 if n < len(todo) - 1:  # after the last episode, the final merge takes over
                     shards.poll(final_stretch=n == len(todo) - 2)  # the next episode is the last
         else:
-            pending = {pool.submit(_worker_record, i, str(parts / _part_name(i))) for i in todo}
+            order = EpisodeOrder(cfg, todo, final_window=2 * cfg.workers)
+            pending: set = set()
+
+            def submit() -> None:  # an episode for each free worker
+                while order and len(pending) < cfg.workers:
+                    i = order.pop(time.monotonic())
+                    pending.add(pool.submit(_worker_record, i, str(parts / _part_name(i))))
+
             try:
+                submit()
                 while pending:
                     # parts land on disk after their episode returns: look for merges now and then
                     finished, pending = wait(pending, timeout=SHARD_POLL_S, return_when=FIRST_COMPLETED)
                     for fut in finished:
-                        account(fut.result())
+                        meta = fut.result()
+                        order.finished(meta, time.monotonic())
+                        account(meta)
+                    submit()
                     if pending:  # once all are done, the final merge takes over
-                        shards.poll(final_stretch=len(pending) <= cfg.workers)  # none left to start
+                        shards.poll(final_stretch=not order)  # none left to start
             except BaseException:
                 for fut in pending:
                     fut.cancel()
@@ -687,6 +776,7 @@ def record(cfg: RecordConfig) -> Path:
 
     recorder: EpisodeRecorder | None = None
     pool: ProcessPoolExecutor | None = None
+    closing: threading.Thread | None = None  # the workers' pool, stopping
     try:
         # The scene's features decide compatibility with what is on disk. With workers, the first
         # worker to start reports them, so that the main process builds no scene of its own.
@@ -710,6 +800,12 @@ def record(cfg: RecordConfig) -> Path:
             cfg.robot, cfg.task, cfg.episodes, have, cfg.episodes - have - len(todo), len(todo),
         )
         stats = _record_episodes(cfg, parts, todo, recorder, pool, shards)
+        if pool is not None:
+            # Each worker writes its last part as it stops: merge as soon as the parts are on disk,
+            # while the workers go on closing their scenes and part writers.
+            closing = threading.Thread(target=pool.shutdown, name="modattn-workers-stop", daemon=True)
+            closing.start()
+            pool = None
     except KeyboardInterrupt:
         n = sum(last - first + 1 for first, last, _ in finished_units(parts))
         logger.warning("interrupted: %d finished episodes are kept in %s; rerun with --resume to continue", have + n, parts)
@@ -721,16 +817,27 @@ def record(cfg: RecordConfig) -> Path:
             recorder.close()
         shards.close()
 
-    units = [(a, b, d) for a, b, d in finished_units(parts) if a >= have]
-    got = [i for a, b, _ in units for i in range(a, b + 1)]
-    if got != list(range(have, cfg.episodes)):
-        raise RuntimeError(f"internal error: {parts} holds episodes {got}, expected {have}..{cfg.episodes - 1}")
-    if units:
-        t = time.time()
-        merge_parts(cfg, root, [d for _, _, d in units])
-        logger.info("merged %d episodes (%d parts and shards) into %s in %.1fs", len(got), len(units), root,
-                    time.time() - t)
-    shutil.rmtree(parts, ignore_errors=True)
+    try:
+        if closing is not None:
+            _await_parts(parts, todo, while_=closing.is_alive)
+        units = [(a, b, d) for a, b, d in finished_units(parts) if a >= have]
+        got = [i for a, b, _ in units for i in range(a, b + 1)]
+        if missing := sorted(set(range(have, cfg.episodes)) - set(got)):
+            raise RuntimeError(
+                f"episodes {missing} were recorded but their parts are not in {parts}: a part writer failed "
+                "(its error is above); rerun with --resume to record them again"
+            )
+        if got != list(range(have, cfg.episodes)):
+            raise RuntimeError(f"internal error: {parts} holds episodes {got}, expected {have}..{cfg.episodes - 1}")
+        if units:
+            t = time.time()
+            merge_parts(cfg, root, [d for _, _, d in units])
+            logger.info("merged %d episodes (%d parts and shards) into %s in %.1fs", len(got), len(units), root,
+                        time.time() - t)
+        shutil.rmtree(parts, ignore_errors=True)
+    finally:
+        if closing is not None:
+            closing.join()
     elapsed = time.time() - stats["t0"]
     logger.info(
         "%s: %d episodes (%d recorded now, %d failed attempts discarded), %d frames in %.0fs",

@@ -305,6 +305,41 @@ def test_workers_give_the_same_episodes(recorded, tmp_path):
     assert list(one["episode_index"]) == list(two["episode_index"])
 
 
+def test_workers_get_the_last_episodes_in_the_order_that_ends_soonest(tmp_path):
+    """Episodes go to free workers by index; the last few in the order expected to end the
+    recording soonest, from the lengths of finished episodes of the same task (else of all)."""
+    from modattn_data.record import EpisodeOrder, EpisodeSpec
+
+    cfg = RecordConfig(robot="panda", task="all", episodes=12, root=str(tmp_path / "ds"))
+    assert [EpisodeSpec.make(cfg, i).task for i in (0, 1, 2, 8, 9, 10, 11)] == [
+        "pick", "push", "putdown", "putdown", "pick", "push", "putdown"]
+
+    def done(i, frames, now):
+        order.finished({"episode_index": i, "task": EpisodeSpec.make(cfg, i).task, "num_frames": frames}, now)
+
+    # Two workers A and B, 0.1 s per frame: a pick is 40 frames, a push 50, a putdown 70.
+    order = EpisodeOrder(cfg, [0, 1, 2, 8, 9, 10, 11], final_window=3)
+    assert [order.pop(0.0), order.pop(0.0)] == [0, 1]  # A, B
+    assert order.expected_frames(2) == 0.0  # nothing finished yet
+    done(0, 40, 4.0)
+    assert order.expected_frames(2) == 40.0  # no putdown finished: the mean of all
+    assert order.pop(4.0) == 2  # A; five left, more than the final window: by index
+    done(1, 50, 5.0)
+    assert order.pop(5.0) == 8  # B, a putdown expected to end at 12 s
+    done(2, 70, 11.0)
+    assert order.expected_frames(11) == 70.0
+    # A is free at 11 s with a pick (4 s), a push (5 s) and a putdown (7 s) left. The putdown first
+    # (longest first) would end the recording at 21 s; the pick first lets it end at 20 s.
+    assert order.pop(11.0) == 9
+    done(8, 70, 12.0)
+    assert order.pop(12.0) == 11  # B: the putdown now ends at 19 s, A's push at 20 s
+    assert order.pop(15.0) == 10 and not order
+
+    # With nothing finished, the last ones keep their index order.
+    fresh = EpisodeOrder(cfg, [3, 1, 2], final_window=4)
+    assert [fresh.pop(0.0) for _ in range(3)] == [1, 2, 3]
+
+
 def test_resume_after_kill_keeps_finished_episodes(tmp_path):
     root = tmp_path / "killed"
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
