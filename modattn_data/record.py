@@ -6,7 +6,8 @@ How it stays safe and parallel:
   `<root>.parts/`, under a temporary name that is renamed once complete. An interrupted run loses at
   most the episode in progress; `--resume` records only the missing episodes.
 * Episode `i` depends only on `(seed, i)`: its task, target, instruction and layout seeds are
-  derived from them, so `--workers K` gives the same episodes whatever K.
+  derived from them, so `--workers K` gives the same episodes whatever K. Workers take episodes by
+  index, the last few in the order expected to end the recording soonest (`EpisodeOrder`).
 * While recording goes on, a background process merges each run of `SHARD_EPISODES` consecutive
   finished parts into a *shard* (written under a temporary name, renamed, then its parts deleted).
 * When all episodes exist they are merged, in episode order, with LeRobot's dataset aggregation
