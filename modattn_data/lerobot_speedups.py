@@ -37,6 +37,29 @@ def skip_needless_image_embedding() -> None:
     dataset_writer.embed_images = embed_images
 
 
+# OpenCV counts exactly in float32 up to 2**24 pixels per level; it takes at most 4 channels from a
+# NumPy array (more would be read as extra columns).
+_CV_MAX_PIXELS = 2**24
+_CV_MAX_CHANNELS = 4
+
+
+def level_counts(batch: np.ndarray) -> np.ndarray:
+    """How many pixels of a (pixels, channels) `uint8` batch have each level: (channels, 256) int64.
+
+    `cv2.calcHist` reads the interleaved channels in one pass, where `np.bincount` of each channel's
+    strided view takes about six times as long on a 224 px frame (benchmarks/record_breakdown.py
+    times the whole statistics). Called from the part writer, which runs OpenCV on one thread
+    (part_writer._serve): its default pool of one thread per core spins between calls.
+    """
+    pixels, channels = batch.shape
+    if pixels >= _CV_MAX_PIXELS or channels > _CV_MAX_CHANNELS:
+        return np.stack([np.bincount(batch[:, i], minlength=256) for i in range(channels)])
+    import cv2
+
+    image = np.ascontiguousarray(batch).reshape(1, pixels, channels)
+    return np.stack([cv2.calcHist([image], [i], None, [256], [0, 256]).ravel() for i in range(channels)]).astype(np.int64)
+
+
 def _running_stats_class():
     from lerobot.datasets.compute_stats import RunningQuantileStats
 
@@ -48,7 +71,7 @@ def _running_stats_class():
         update converts that to float32, squares it and reduces it along the pixel axis (mean, mean
         of squares, minimum, maximum: slow strided reductions on this memory layout), then sorts
         each channel into its 5000-bin histogram. For a `uint8` batch this counts the 256 possible
-        values of each channel (`np.bincount`) and takes the minimum, maximum and moments from the
+        values of each channel (`level_counts`) and takes the minimum, maximum and moments from the
         counts. The counts pile up until the histograms are needed: when the range widens (LeRobot
         then re-bins its histograms; the pending counts are binned with the old edges first, as
         LeRobot binned those frames) and when the statistics are read. So the histograms, minimum
@@ -73,7 +96,7 @@ def _running_stats_class():
             num_elements, vector_length = batch.shape
             if self._count > 0 and vector_length != self._mean.size:
                 raise ValueError("The length of new vectors does not match the initialized vector length.")
-            counts = np.stack([np.bincount(batch[:, i], minlength=256) for i in range(vector_length)])
+            counts = level_counts(batch)
             present = counts > 0
             new_min = np.array([self._LEVELS[p][0] for p in present], dtype=np.float32)
             new_max = np.array([self._LEVELS[p][-1] for p in present], dtype=np.float32)
@@ -143,6 +166,98 @@ def count_image_statistics() -> None:
     compute_stats.RunningQuantileStats = _running_stats_class()
 
 
+class _ArrayImage:
+    """What `Image.fromarray` gives LeRobot's encoder thread for an RGB frame: the frame itself."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, array: np.ndarray):
+        self.array = array
+
+
+class _PILImage:
+    """`PIL.Image` as LeRobot's video_utils sees it, but `fromarray` of an RGB `uint8` frame."""
+
+    def __init__(self, real):
+        self._real = real
+
+    def fromarray(self, obj, *args, **kwargs):
+        if not args and not kwargs and isinstance(obj, np.ndarray) and obj.dtype == np.uint8 and obj.ndim == 3 \
+                and obj.shape[2] == 3:
+            return _ArrayImage(obj)
+        return self._real.fromarray(obj, *args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+
+class _VideoFrame:
+    """`av.VideoFrame`, but `from_image` of an `_ArrayImage` straight from the array."""
+
+    def __init__(self, real):
+        self._real = real
+
+    def from_image(self, image):
+        if isinstance(image, _ArrayImage):
+            return self._real.from_ndarray(np.ascontiguousarray(image.array), format="rgb24")
+        return self._real.from_image(image)
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+
+class _AV:
+    """The `av` module as LeRobot's video_utils sees it, with `_VideoFrame`."""
+
+    def __init__(self, real):
+        self._real = real
+        self.VideoFrame = _VideoFrame(real.VideoFrame)
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+
+def encode_frames_from_arrays() -> None:
+    """Make LeRobot's streaming encoder hand each RGB frame to PyAV without PIL.
+
+    Its encoder thread turns every frame into a PIL image (`Image.fromarray`, a copy) and that into
+    a PyAV frame (`VideoFrame.from_image`, which copies the image's bytes out again and then into
+    the frame): about 0.3 ms of the writer's CPU per 224 px frame (a profile, not timed by a command
+    here). `VideoFrame.from_ndarray(frame, format="rgb24")` gives the same rgb24 frame in one copy,
+    so the encoded video is the same (tests/test_record.py compares the packets). Only RGB `uint8`
+    frames take the short way; anything else, and the rest of `PIL.Image` and `av`, is LeRobot's.
+    """
+    import lerobot.datasets.video_utils as video_utils
+
+    if isinstance(video_utils.Image, _PILImage):
+        return
+    video_utils.Image = _PILImage(video_utils.Image)
+    video_utils.av = _AV(video_utils.av)
+
+
+def random_dataset_fingerprints() -> None:
+    """Give each `datasets.Dataset` made in this process a random fingerprint instead of a hash.
+
+    LeRobot's `save_episode` turns each episode's frames into a `datasets.Dataset`, whose fingerprint
+    `datasets` makes by pickling the whole table with dill: about 15 ms per episode here (a profile
+    of `save_episode`, not timed by a command here). A fingerprint only names the cache files of
+    transforms (`map`, `filter`) so that they can be found again; the part writer runs none, and
+    `datasets` itself falls back to a random fingerprint when hashing fails. For the part-writer
+    process only.
+    """
+    import datasets.arrow_dataset as arrow_dataset
+
+    if getattr(arrow_dataset.generate_fingerprint, "__wrapped__", None) is not None:
+        return
+    hashed = arrow_dataset.generate_fingerprint
+
+    def generate_fingerprint(dataset) -> str:
+        return arrow_dataset.generate_random_fingerprint()
+
+    generate_fingerprint.__wrapped__ = hashed
+    arrow_dataset.generate_fingerprint = generate_fingerprint
+
+
 def _load_episodes_from_arrow(local_dir: Path):
     """LeRobot's `load_episodes` (io_utils), read with pyarrow instead of `Dataset.from_parquet`.
 
@@ -199,7 +314,10 @@ def episode_metadata_from_arrow():
 
 
 def install() -> None:
-    """The writer's two (image embedding and image statistics): what the part-writer process runs
-    before it writes anything. The merges use `episode_metadata_from_arrow` where they run."""
+    """The writer's (image embedding, image statistics, frames to the encoder, fingerprints): what
+    the part-writer process runs before it writes anything. The merges use
+    `episode_metadata_from_arrow` where they run."""
     skip_needless_image_embedding()
     count_image_statistics()
+    encode_frames_from_arrays()
+    random_dataset_fingerprints()

@@ -136,11 +136,15 @@ class PartWriter:
 
 def _serve(requests, replies, background: bool, core: int | None) -> None:
     helper_init()
+    import cv2
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     datasets.disable_progress_bars()  # LeRobot's per-episode `map` bars would break up the recorder's bar
     lerobot_speedups.install()
+    # The image statistics count levels with OpenCV (lerobot_speedups.level_counts). Its default pool
+    # of one thread per core spins after each call, CPU taken from the simulation: one thread here.
+    cv2.setNumThreads(1)
     quiet_ffmpeg_log()
     if background:
         lower_priority(core)  # frames wait in the queue; the simulation and its renderer go first

@@ -141,6 +141,85 @@ def test_image_embedding_is_skipped_only_when_nothing_needs_it(tmp_path, monkeyp
     assert embedded.equals(lerobot_embed_images(images).with_format("arrow")[:])
 
 
+def _encode_small_video(root: Path, frames: list[np.ndarray]) -> list[bytes]:
+    """Frames through LeRobot's streaming encoder (as the part writer runs it); the video's packets."""
+    import av
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from modattn_data.video_codecs import rgb_encoder
+
+    size = frames[0].shape[0]
+    features = {"observation.images.cam": {"dtype": "video", "shape": (size, size, 3),
+                                           "names": ["height", "width", "channels"]}}
+    ds = LeRobotDataset.create(repo_id="test/enc", root=root, fps=20, features=features, use_videos=True,
+                               video_backend="pyav", streaming_encoding=True, encoder_threads=1,
+                               rgb_encoder=rgb_encoder("h264"))
+    for frame in frames:
+        ds.add_frame({"observation.images.cam": frame, "task": "t"})
+    ds.save_episode()
+    ds.finalize()
+    (video,) = sorted(root.glob("videos/**/*.mp4"))
+    with av.open(str(video)) as container:
+        return [bytes(packet) for packet in container.demux(video=0) if packet.size]
+
+
+def test_frames_reach_the_encoder_without_pil_and_encode_the_same(tmp_path, monkeypatch):
+    import lerobot.datasets.video_utils as video_utils
+
+    from modattn_data.lerobot_speedups import encode_frames_from_arrays
+
+    monkeypatch.setattr(video_utils, "Image", video_utils.Image)  # restored after the test
+    monkeypatch.setattr(video_utils, "av", video_utils.av)
+    rng = np.random.default_rng(4)
+    base = rng.integers(0, 256, size=(48, 48, 3)).astype(np.uint8)
+    # contiguous frames and flipped views (robosuite's images can be views of the rendered buffer)
+    frames = [np.roll(base, i, axis=1) for i in range(6)] + [np.roll(base, i, axis=0)[::-1] for i in range(6)]
+    theirs = _encode_small_video(tmp_path / "lerobot", frames)
+    encode_frames_from_arrays()
+    encode_frames_from_arrays()  # twice installs once
+    assert not isinstance(video_utils.Image._real, type(video_utils.Image))
+    assert type(video_utils.Image.fromarray(frames[-1])).__name__ == "_ArrayImage"  # the short way is taken
+    ours = _encode_small_video(tmp_path / "ours", frames)
+    assert len(ours) == len(frames) and ours == theirs
+    # Anything but an RGB uint8 array is PIL's and PyAV's as before.
+    gray = video_utils.Image.fromarray(base[..., 0])
+    assert gray.mode == "L" and video_utils.av.VideoFrame.from_image(gray.convert("RGB")).format.name == "rgb24"
+    assert video_utils.av.open is __import__("av").open
+
+
+def test_datasets_in_the_part_writer_get_random_fingerprints(monkeypatch):
+    import datasets
+    import datasets.arrow_dataset as arrow_dataset
+
+    from modattn_data.lerobot_speedups import random_dataset_fingerprints
+
+    monkeypatch.setattr(arrow_dataset, "generate_fingerprint", arrow_dataset.generate_fingerprint)
+    table = {"index": list(range(50))}
+    hashed = datasets.Dataset.from_dict(table)._fingerprint
+    assert datasets.Dataset.from_dict(table)._fingerprint == hashed  # datasets hashes the table
+    random_dataset_fingerprints()
+    random_dataset_fingerprints()
+    a, b = datasets.Dataset.from_dict(table), datasets.Dataset.from_dict(table)
+    assert len({a._fingerprint, b._fingerprint, hashed}) == 3
+    assert a.with_format("arrow")[:].equals(b.with_format("arrow")[:])
+
+
+def test_level_counts_equal_bincount_for_any_channel_count():
+    from modattn_data.lerobot_speedups import level_counts
+
+    rng = np.random.default_rng(5)
+    for channels in (1, 3, 4, 6):  # 6: more than OpenCV takes, counted with NumPy
+        batch = rng.integers(0, 256, size=(5000, channels)).astype(np.uint8)
+        batch[:100] = 255  # the top level
+        expected = np.stack([np.bincount(batch[:, i], minlength=256) for i in range(channels)])
+        got = level_counts(batch)
+        assert got.dtype == np.int64 and got.shape == (channels, 256)
+        np.testing.assert_array_equal(got, expected)
+    frame = rng.integers(0, 256, size=(24, 32, 3)).astype(np.uint8)  # a strided (pixels, channels) view
+    view = frame.transpose(2, 0, 1).transpose(1, 2, 0).reshape(-1, 3)[::2]
+    np.testing.assert_array_equal(level_counts(view), np.stack([np.bincount(view[:, i], minlength=256) for i in range(3)]))
+
+
 def test_image_statistics_from_level_counts_match_lerobot(monkeypatch):
     import lerobot.datasets.compute_stats as compute_stats
 
