@@ -12,6 +12,9 @@
    recorder skips for datasets without image columns (lerobot_speedups.skip_needless_image_embedding).
    `--lerobot-image-stats` keeps LeRobot's per-pixel image statistics in the streaming encoder, which
    the recorder computes from level counts (lerobot_speedups.count_image_statistics).
+   `--lerobot-frame-conversion` keeps LeRobot's PIL detour for each frame on its way to the encoder
+   (lerobot_speedups.encode_frames_from_arrays); `--lerobot-fingerprints` lets `datasets` hash each
+   episode's table in `save_episode` (lerobot_speedups.random_dataset_fingerprints).
 2. Times the final merge of `--merge-sources` one-episode parts (copies of the recorded ones): all
    parts at once, as the recorder did before shards, and as it does now (the first 8 merged into a
    shard beforehand, in the background while recording, then one shard + the rest).
@@ -111,6 +114,10 @@ def main(argv=None) -> int:
                    help="let the streaming encoder compute image statistics with LeRobot's own code")
     p.add_argument("--lerobot-episode-metadata", action="store_true",
                    help="let the merges load episode metadata with LeRobot's own loader")
+    p.add_argument("--lerobot-frame-conversion", action="store_true",
+                   help="let the streaming encoder pass each frame through PIL, as LeRobot does")
+    p.add_argument("--lerobot-fingerprints", action="store_true",
+                   help="let datasets hash each episode's table for its fingerprint, as it does by default")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
 
@@ -128,6 +135,10 @@ def main(argv=None) -> int:
         speedups.count_image_statistics = lambda: None
     if args.lerobot_episode_metadata:
         speedups.episode_metadata_from_arrow = contextlib.nullcontext
+    if args.lerobot_frame_conversion:
+        speedups.encode_frames_from_arrays = lambda: None
+    if args.lerobot_fingerprints:
+        speedups.random_dataset_fingerprints = lambda: None
     work = Path(tempfile.mkdtemp(prefix="modattn_breakdown_"))
     log_dir = work / "calls"
     log_dir.mkdir()

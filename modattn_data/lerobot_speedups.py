@@ -222,8 +222,8 @@ def encode_frames_from_arrays() -> None:
 
     Its encoder thread turns every frame into a PIL image (`Image.fromarray`, a copy) and that into
     a PyAV frame (`VideoFrame.from_image`, which copies the image's bytes out again and then into
-    the frame): about 0.3 ms of the writer's CPU per 224 px frame (a profile, not timed by a command
-    here). `VideoFrame.from_ndarray(frame, format="rgb24")` gives the same rgb24 frame in one copy,
+    the frame), a visible share of the writer's CPU in a profile. `VideoFrame.from_ndarray(frame,
+    format="rgb24")` gives the same rgb24 frame in one copy,
     so the encoded video is the same (tests/test_record.py compares the packets). Only RGB `uint8`
     frames take the short way; anything else, and the rest of `PIL.Image` and `av`, is LeRobot's.
     """
@@ -239,8 +239,8 @@ def random_dataset_fingerprints() -> None:
     """Give each `datasets.Dataset` made in this process a random fingerprint instead of a hash.
 
     LeRobot's `save_episode` turns each episode's frames into a `datasets.Dataset`, whose fingerprint
-    `datasets` makes by pickling the whole table with dill: about 15 ms per episode here (a profile
-    of `save_episode`, not timed by a command here). A fingerprint only names the cache files of
+    `datasets` makes by pickling the whole table with dill, a sixth of `save_episode`'s CPU in a
+    profile. A fingerprint only names the cache files of
     transforms (`map`, `filter`) so that they can be found again; the part writer runs none, and
     `datasets` itself falls back to a random fingerprint when hashing fails. For the part-writer
     process only.

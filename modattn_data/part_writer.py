@@ -5,7 +5,9 @@ thread shares Python's interpreter lock with the simulation loop (robosuite's co
 Python at every physics substep) and slowed it by about a sixth here (docs/record.md). A
 `PartWriter` owns the `LeRobotDataset` in its own process instead: the simulating process only
 queues each frame (a pickle and a pipe write), and the writer calls `add_frame`, `save_episode` and
-`finalize` exactly as the recorder did in-process.
+`finalize` exactly as the recorder did in-process. Camera images travel through shared memory
+(`FrameSlots`) when the writer is forked: the simulating process copies each image into a free slot
+and queues only the rest of the frame.
 
 Each episode is written to `<part>.tmp` and renamed to `<part>` once complete, so a killed recording
 never leaves a half-written part under a finished name.
@@ -14,11 +16,14 @@ never leaves a half-written part under a finished name.
 from __future__ import annotations
 
 import logging
+import mmap
 import os
 import queue
 import shutil
 import traceback
 from pathlib import Path
+
+import numpy as np
 
 from modattn_data import lerobot_speedups
 from modattn_data.processes import helper_init, lower_priority, process_context
@@ -30,8 +35,88 @@ REPLY_POLL_S = 1.0  # how often a waiting recorder checks that its writer is sti
 SAVES_IN_FLIGHT = 1  # episodes being written while the next one is simulated
 
 
+SLOTS_BYTES = 64 * 2**20  # shared memory for camera images queued to one part writer
+MIN_SLOTS, MAX_SLOTS = 8, 512  # frames that can wait for the writer (a 224 px camera gets 445)
+
+
 class PartWriterError(RuntimeError):
     pass
+
+
+class _InSlot:
+    """Stands in a queued frame for an image that waits in shared-memory slot `slot`."""
+
+    __slots__ = ("slot",)
+
+    def __init__(self, slot: int):
+        self.slot = slot
+
+    def __reduce__(self):
+        return _InSlot, (self.slot,)
+
+
+class FrameSlots:
+    """A ring of shared-memory slots that carry camera images from the simulating process to its
+    part writer, instead of pickling them through the writer's pipe.
+
+    Sent through a `multiprocessing.Queue`, a 224 px image is pickled by the queue's feeder thread
+    in the simulating process (a copy, under the interpreter lock the simulation needs), written to
+    a pipe in pieces the writer must wake up to read, and unpickled there. Here the simulating
+    process copies each image into the next free slot (`put`) and queues only the slot's number;
+    the writer copies it out and frees the slot (`take`).
+    A semaphore counts the free slots, so a simulation that gets more than the ring's frames ahead of
+    its writer waits for it.
+
+    The memory is an anonymous shared mapping inherited by a forked writer: nothing is left behind
+    when either process dies. A writer that is spawned gets the images pickled as before.
+    """
+
+    def __init__(self, ctx, shapes: dict[str, tuple[int, ...]]):
+        self.shapes = {key: tuple(int(n) for n in shape) for key, shape in shapes.items()}
+        self._offsets, offset = {}, 0
+        for key, shape in self.shapes.items():
+            self._offsets[key] = offset
+            offset += int(np.prod(shape))
+        self.frame_bytes = max(offset, 1)
+        self.slots = int(np.clip(SLOTS_BYTES // self.frame_bytes, MIN_SLOTS, MAX_SLOTS))
+        self._memory = mmap.mmap(-1, self.frame_bytes * self.slots)
+        self._free = ctx.Semaphore(self.slots)
+        self._next = 0
+
+    def _view(self, slot: int, key: str) -> np.ndarray:
+        start = slot * self.frame_bytes + self._offsets[key]
+        return np.ndarray(self.shapes[key], dtype=np.uint8, buffer=self._memory, offset=start)
+
+    def put(self, frame: dict, writer_alive) -> dict:
+        """The frame to queue: its images (`uint8`, of the slots' shapes) copied into the next slot,
+        replaced by that slot's number. Waits for a free slot while `writer_alive()`."""
+        keys = [k for k, shape in self.shapes.items()
+                if isinstance(frame.get(k), np.ndarray) and frame[k].dtype == np.uint8 and frame[k].shape == shape]
+        if not keys:
+            return frame
+        while not self._free.acquire(timeout=REPLY_POLL_S):
+            if not writer_alive():
+                raise PartWriterError("the part writer process died; finished episodes are kept, rerun with --resume")
+        slot, self._next = self._next, (self._next + 1) % self.slots
+        frame = dict(frame)
+        for key in keys:
+            np.copyto(self._view(slot, key), frame[key])
+            frame[key] = _InSlot(slot)
+        return frame
+
+    def take(self, frame: dict) -> dict:
+        """The frame with its images copied out of their slot, which is then free again."""
+        slot = None
+        for key, value in frame.items():
+            if isinstance(value, _InSlot):
+                slot = value.slot
+                frame[key] = self._view(slot, key).copy()
+        if slot is not None:
+            self._free.release()
+        return frame
+
+    def close(self) -> None:
+        self._memory.close()
 
 
 def discard_episode(ds) -> None:
@@ -59,16 +144,21 @@ class PartWriter:
     `close()` flushes first. A failed save is raised by the next `save`, `abandon` or `flush`.
     """
 
-    def __init__(self, background: bool = False, core: int | None = None):
+    def __init__(self, background: bool = False, core: int | None = None,
+                 image_shapes: dict[str, tuple[int, ...]] | None = None):
         """`background`: run the writer at the lowest CPU priority, for a recorder with a core to
         spare. It then writes while the simulation leaves a core idle (while the physics runs, the
         renderer's threads wait) and never delays a render thread. When the simulations keep every
         core busy it would only put its work off to the end of the recording. `core`: keep a
-        background writer on that core (processes.helper_core)."""
+        background writer on that core (processes.helper_core). `image_shapes`: the frames' camera
+        images ({feature: (height, width, channels)}), sent through `FrameSlots` when the writer
+        is forked."""
         ctx = process_context()
         self._requests = ctx.Queue()
         self._replies = ctx.Queue()
-        self._process = ctx.Process(target=_serve, args=(self._requests, self._replies, background, core),
+        forked = ctx.get_start_method() == "fork"
+        self._slots = FrameSlots(ctx, image_shapes) if image_shapes and forked else None
+        self._process = ctx.Process(target=_serve, args=(self._requests, self._replies, background, core, self._slots),
                                     name="modattn-part-writer", daemon=True)
         self._process.start()
         self._in_flight = 0
@@ -77,6 +167,8 @@ class PartWriter:
         self._requests.put(("begin", str(tmp), create_kwargs))
 
     def add_frame(self, frame: dict) -> None:
+        if self._slots is not None:
+            frame = self._slots.put(frame, self._process.is_alive)
         self._requests.put(("frame", frame))
 
     def discard(self) -> None:
@@ -132,9 +224,11 @@ class PartWriter:
             self._process.join()
         self._requests.close()
         self._replies.close()
+        if self._slots is not None:
+            self._slots.close()
 
 
-def _serve(requests, replies, background: bool, core: int | None) -> None:
+def _serve(requests, replies, background: bool, core: int | None, slots: FrameSlots | None = None) -> None:
     helper_init()
     import cv2
     import datasets
@@ -153,6 +247,8 @@ def _serve(requests, replies, background: bool, core: int | None) -> None:
     while True:
         request = requests.get()
         kind = request[0]
+        if kind == "frame" and slots is not None:
+            request = (kind, slots.take(request[1]))  # frees its slot, whatever happens to the frame
         if kind == "close":
             # Every reply is sent: leave without the interpreter's exit handlers, which can wait
             # on threads that libraries (the video codec, thread pools) leave behind.

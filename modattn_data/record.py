@@ -220,7 +220,8 @@ class EpisodeRecorder:
         self.encoder_threads = 1 if core is not None else share
         render_threads = share
         # Before the scene exists, so that the writer process can be forked (see processes.can_fork).
-        self.writer = PartWriter(background=share > 1, core=core)
+        images = {f"observation.images.{cam}": (cfg.camera_size, cfg.camera_size, 3) for cam in cfg.cameras}
+        self.writer = PartWriter(background=share > 1, core=core, image_shapes=images)
         try:
             if start_helpers is not None:
                 start_helpers()

@@ -109,6 +109,53 @@ def test_part_writer_reports_a_failed_episode(tmp_path):
         writer.close()
 
 
+_SLOTS_ROUNDTRIP = """
+import sys
+from pathlib import Path
+import numpy as np
+import modattn_data.part_writer as part_writer
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+part_writer.SLOTS_BYTES = 1  # the smallest ring: 8 slots, reused
+key, shape = "observation.images.cam", (8, 6, 3)
+tmp_path = Path(sys.argv[1])
+writer = part_writer.PartWriter(image_shapes={key: shape})
+try:
+    assert writer._slots is not None and writer._slots.slots == part_writer.MIN_SLOTS
+    rng = np.random.default_rng(6)
+    images = [rng.integers(0, 256, size=shape).astype(np.uint8) for _ in range(30)]
+    features = {key: {"dtype": "image", "shape": shape, "names": ["height", "width", "channels"]},
+                "x": {"dtype": "float32", "shape": (1,), "names": None}}
+    tmp, part = tmp_path / "episode_000000.tmp", tmp_path / "episode_000000"
+    writer.begin(tmp, dict(repo_id="t/t", fps=20, features=features, use_videos=False))
+    for i, image in enumerate(images):
+        frame = {key: image, "x": np.array([i], np.float32), "task": "t"}
+        writer.add_frame(frame)
+        assert frame[key] is image  # the caller's frame is left alone
+        image[:] = 0  # the slot holds a copy: changing the frame afterwards changes nothing
+    writer.save(tmp, part, {})
+    writer.flush()
+finally:
+    writer.close()
+rng = np.random.default_rng(6)
+ds = LeRobotDataset("t/t", root=part)
+for i in range(30):  # PNG in the parquet file: lossless, in order
+    expected = rng.integers(0, 256, size=shape).astype(np.uint8)
+    got = (ds[i][key].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
+    np.testing.assert_array_equal(got, expected, err_msg=f"frame {i}")
+    assert ds[i]["x"].item() == i
+print("ok")
+"""
+
+
+def test_images_reach_the_part_writer_through_a_ring_of_shared_slots(tmp_path):
+    # In a fresh process: this one may have rendered already, and then its helpers are spawned,
+    # which send images through the pipe instead (part_writer.FrameSlots).
+    out = subprocess.run([sys.executable, "-c", _SLOTS_ROUNDTRIP, str(tmp_path)], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
+
+
 def test_image_embedding_is_skipped_only_when_nothing_needs_it(tmp_path, monkeypatch):
     import datasets
     import lerobot.datasets.dataset_writer as dataset_writer
