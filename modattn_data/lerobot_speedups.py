@@ -47,9 +47,10 @@ def level_counts(batch: np.ndarray) -> np.ndarray:
     """How many pixels of a (pixels, channels) `uint8` batch have each level: (channels, 256) int64.
 
     `cv2.calcHist` reads the interleaved channels in one pass, where `np.bincount` of each channel's
-    strided view takes about six times as long on a 224 px frame (benchmarks/record_breakdown.py
-    times the whole statistics). Called from the part writer, which runs OpenCV on one thread
-    (part_writer._serve): its default pool of one thread per core spins between calls.
+    strided view is slower: the whole statistics took 0.22 ms of CPU per 224 px frame against
+    0.52 ms (benchmarks/record_breakdown.py, docs/record.md). Called from the part writer, which
+    runs OpenCV on one thread (part_writer._serve): its default pool of one thread per core spins
+    between calls.
     """
     pixels, channels = batch.shape
     if pixels >= _CV_MAX_PIXELS or channels > _CV_MAX_CHANNELS:

@@ -166,8 +166,9 @@ class EpisodeSpec:
         return int(np.random.SeedSequence([cfg.seed, self.index, attempt]).generate_state(1)[0])
 
 
-def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str]) -> dict:
-    feats = {
+def camera_features(camera_size: int, cameras: list[str]) -> dict:
+    """The recording's camera streams, one video feature per camera."""
+    return {
         f"observation.images.{cam}": {
             "dtype": "video",
             "shape": (camera_size, camera_size, 3),
@@ -175,6 +176,10 @@ def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str
         }
         for cam in cameras
     }
+
+
+def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str]) -> dict:
+    feats = camera_features(camera_size, cameras)
     feats.update(
         {
             "observation.state": {"dtype": "float32", "shape": (len(joint_names) + 1,), "names": joint_names + ["gripper"]},
@@ -220,7 +225,7 @@ class EpisodeRecorder:
         self.encoder_threads = 1 if core is not None else share
         render_threads = share
         # Before the scene exists, so that the writer process can be forked (see processes.can_fork).
-        images = {f"observation.images.{cam}": (cfg.camera_size, cfg.camera_size, 3) for cam in cfg.cameras}
+        images = {key: f["shape"] for key, f in camera_features(cfg.camera_size, cfg.cameras).items()}
         self.writer = PartWriter(background=share > 1, core=core, image_shapes=images)
         try:
             if start_helpers is not None:
