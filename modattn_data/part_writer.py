@@ -4,10 +4,10 @@ LeRobot encodes a streamed episode's video in a thread of the process that calls
 thread shares Python's interpreter lock with the simulation loop (robosuite's controllers run in
 Python at every physics substep) and slowed it by about a sixth here (docs/record.md). A
 `PartWriter` owns the `LeRobotDataset` in its own process instead: the simulating process only
-queues each frame (a pickle and a pipe write), and the writer calls `add_frame`, `save_episode` and
-`finalize` exactly as the recorder did in-process. Camera images travel through shared memory
-(`FrameSlots`) when the writer is forked: the simulating process copies each image into a free slot
-and queues only the rest of the frame.
+queues the frames, `FRAMES_PER_REQUEST` at a time (a pickle and a pipe write), and the writer calls
+`add_frame`, `save_episode` and `finalize` exactly as the recorder did in-process. Camera images
+travel through shared memory (`FrameSlots`) when the writer is forked: the simulating process copies
+each image into a free slot and queues only the rest of the frame.
 
 Each episode is written to `<part>.tmp` and renamed to `<part>` once complete, so a killed recording
 never leaves a half-written part under a finished name.
@@ -37,6 +37,10 @@ SAVES_IN_FLIGHT = 1  # episodes being written while the next one is simulated
 
 SLOTS_BYTES = 64 * 2**20  # shared memory for camera images queued to one part writer
 MIN_SLOTS, MAX_SLOTS = 8, 512  # frames that can wait for the writer (a 224 px camera gets 445)
+# Frames sent to the writer per request. A writer woken for every frame spent 1.45 ms of CPU per
+# frame on frames 16 ms apart against 0.89 ms on the same frames sent at once (docs/record.md):
+# each wake-up of the writer and of LeRobot's encoder thread costs CPU the simulation shares.
+FRAMES_PER_REQUEST = 32
 
 
 class PartWriterError(RuntimeError):
@@ -162,27 +166,43 @@ class PartWriter:
                                     name="modattn-part-writer", daemon=True)
         self._process.start()
         self._in_flight = 0
+        # frames not sent yet; never more than the ring's slots, which they hold until the writer reads them
+        self._frames: list[dict] = []
+        self._frames_per_request = min(FRAMES_PER_REQUEST, self._slots.slots) if self._slots else FRAMES_PER_REQUEST
+
+    def _send(self, request: tuple) -> None:
+        """Queue `request` after the frames that came before it."""
+        self._send_frames()
+        self._requests.put(request)
+
+    def _send_frames(self) -> None:
+        if self._frames:
+            self._requests.put(("frames", self._frames))
+            self._frames = []
 
     def begin(self, tmp: Path, create_kwargs: dict) -> None:
-        self._requests.put(("begin", str(tmp), create_kwargs))
+        self._send(("begin", str(tmp), create_kwargs))
 
     def add_frame(self, frame: dict) -> None:
+        """Queue a frame; frames are sent FRAMES_PER_REQUEST at a time, and before any other request."""
         if self._slots is not None:
             frame = self._slots.put(frame, self._process.is_alive)
-        self._requests.put(("frame", frame))
+        self._frames.append(frame)
+        if len(self._frames) >= self._frames_per_request:
+            self._send_frames()
 
     def discard(self) -> None:
-        self._requests.put(("discard",))
+        self._send(("discard",))
 
     def save(self, tmp: Path, part: Path, extra_meta: dict[str, str]) -> None:
         """Save the episode, write `extra_meta` ({file name in meta/: text}) and rename tmp → part."""
-        self._requests.put(("save", str(tmp), str(part), extra_meta))
+        self._send(("save", str(tmp), str(part), extra_meta))
         self._in_flight += 1
         while self._in_flight > SAVES_IN_FLIGHT:
             self._wait()
 
     def abandon(self, tmp: Path) -> None:
-        self._requests.put(("abandon", str(tmp)))
+        self._send(("abandon", str(tmp)))
         self._in_flight += 1
         self.flush()
 
@@ -217,7 +237,7 @@ class PartWriter:
 
     def _stop(self, timeout: float) -> None:
         if self._process.is_alive():
-            self._requests.put(("close",))
+            self._send(("close",))
             self._process.join(timeout)
         if self._process.is_alive():
             self._process.kill()
@@ -247,8 +267,8 @@ def _serve(requests, replies, background: bool, core: int | None, slots: FrameSl
     while True:
         request = requests.get()
         kind = request[0]
-        if kind == "frame" and slots is not None:
-            request = (kind, slots.take(request[1]))  # frees its slot, whatever happens to the frame
+        if kind == "frames" and slots is not None:
+            request = (kind, [slots.take(frame) for frame in request[1]])  # frees their slots, whatever happens to the frames
         if kind == "close":
             # Every reply is sent: leave without the interpreter's exit handlers, which can wait
             # on threads that libraries (the video codec, thread pools) leave behind.
@@ -265,8 +285,9 @@ def _serve(requests, replies, background: bool, core: int | None, slots: FrameSl
                 if kind in ("save", "abandon"):
                     replies.put(("error", error))
                     ds = None
-            elif kind == "frame":
-                ds.add_frame(request[1])
+            elif kind == "frames":
+                for frame in request[1]:
+                    ds.add_frame(frame)
             elif kind == "discard":
                 discard_episode(ds)
             elif kind == "save":

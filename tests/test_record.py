@@ -109,6 +109,37 @@ def test_part_writer_reports_a_failed_episode(tmp_path):
         writer.close()
 
 
+def test_part_writer_sends_frames_in_batches_and_in_order(tmp_path):
+    from modattn_data.part_writer import FRAMES_PER_REQUEST, PartWriter
+
+    writer = PartWriter()
+    sent: list[tuple] = []
+    put = writer._requests.put
+    writer._requests.put = lambda request: (sent.append(request), put(request))
+    try:
+        tmp, part = tmp_path / "episode_000000.tmp", tmp_path / "episode_000000"
+        features = {"x": {"dtype": "float32", "shape": (1,), "names": None}}
+        writer.begin(tmp, dict(repo_id="t/t", fps=20, features=features, use_videos=False))
+        for i in range(FRAMES_PER_REQUEST + 3):  # a failed attempt: its frames go before the discard
+            writer.add_frame({"x": np.array([-1.0], np.float32), "task": "t"})
+        writer.discard()
+        n = 2 * FRAMES_PER_REQUEST + 5
+        for i in range(n):
+            writer.add_frame({"x": np.array([i], np.float32), "task": "t"})
+        writer.save(tmp, part, {})
+        writer.flush()
+    finally:
+        writer.close()
+    kinds = [(r[0], len(r[1])) if r[0] == "frames" else r[0] for r in sent]
+    k = FRAMES_PER_REQUEST
+    assert kinds == ["begin", ("frames", k), ("frames", 3), "discard", ("frames", k), ("frames", k), ("frames", 5),
+                     "save", "close"]
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("t/t", root=part)
+    assert [ds[i]["x"].item() for i in range(len(ds))] == list(range(n))
+
+
 _SLOTS_ROUNDTRIP = """
 import sys
 from pathlib import Path
