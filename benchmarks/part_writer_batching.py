@@ -77,7 +77,8 @@ def measure(frames: list[dict], camera_size: int, episodes: int, pace_s: float, 
     process = psutil.Process(writer._process.pid)
     try:
         for ep in range(episodes):
-            if ep == 1:  # the first episode includes the writer's start
+            if ep == 1:  # the first episode includes the writer's start: measured from its end
+                writer.flush()
                 w0, s0 = process.cpu_times(), time.process_time()
             part = work / f"episode_{ep:06d}"
             tmp = part.with_name(part.name + ".tmp")

@@ -1,6 +1,7 @@
-"""One recorder setting on and off, in alternating runs of `record()` with one worker.
+"""One recorder setting on and off, in alternating runs of `record()` (one worker unless `--workers`).
 
     python benchmarks/record_ab.py --change helper-core --episodes 6 --pairs 4
+    python benchmarks/record_ab.py --change frame-batches --workers 2 --episodes 12 --pairs 4
 
 `--change` names what the "off" runs undo:
 
@@ -12,6 +13,8 @@
                 (libsvtav1).
 * merge-metadata: the merges load the parts' episode metadata with pyarrow
                 (lerobot_speedups.episode_metadata_from_arrow); off, with LeRobot's loader.
+* frame-batches: frames go to the part writer part_writer.FRAMES_PER_REQUEST at a time; off, one
+                request per frame.
 
 Each run is a fresh process, like a row of record_throughput.py (imports before the timing, the
 same episodes in every run). The runs alternate on, off, on, off, ..., so that the machine's drift
@@ -31,7 +34,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-CHANGES = ("helper-core", "image-stats", "video-codec", "merge-metadata")
+CHANGES = ("helper-core", "image-stats", "video-codec", "merge-metadata", "frame-batches")
 
 
 def _undo(change: str) -> None:
@@ -50,6 +53,10 @@ def _undo(change: str) -> None:
         import modattn_data.lerobot_speedups as speedups
 
         speedups.episode_metadata_from_arrow = contextlib.nullcontext
+    elif change == "frame-batches":
+        import modattn_data.part_writer as part_writer
+
+        part_writer.FRAMES_PER_REQUEST = 1  # read by each PartWriter when it is made (in forked workers too)
 
 
 def _child(args) -> None:
@@ -63,7 +70,7 @@ def _child(args) -> None:
         _undo(args.change)
     codec = {"video_codec": "libsvtav1"} if args.child == "off" and args.change == "video-codec" else {}
     cfg = RecordConfig(robot=args.robot, task="all", episodes=args.episodes, camera_size=args.camera_size,
-                       root=str(Path(args.workdir) / "ds"), workers=1, quiet=True, **codec)
+                       root=str(Path(args.workdir) / "ds"), workers=args.workers, quiet=True, **codec)
     cpu0 = cpu_seconds()
     frames, seconds = timed_record(cfg)
     print(json.dumps({"frames": frames, "seconds": seconds, "cpu_seconds": cpu_seconds() - cpu0}))
@@ -76,6 +83,7 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=6)
     p.add_argument("--camera-size", type=int, default=224)
     p.add_argument("--pairs", type=int, default=4)
+    p.add_argument("--workers", type=int, default=1)
     p.add_argument("--child", choices=("on", "off"), default=None, help=argparse.SUPPRESS)
     p.add_argument("--workdir", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -85,7 +93,7 @@ def main(argv=None) -> int:
         return 0
 
     print(f"{args.robot}, {args.episodes} episodes, {args.camera_size}x{args.camera_size} camera, "
-          f"one worker; on/off: {args.change}", flush=True)
+          f"{args.workers} worker(s); on/off: {args.change}", flush=True)
     ratios = []
     for pair in range(args.pairs):
         fps = {}
@@ -93,7 +101,7 @@ def main(argv=None) -> int:
             work = Path(tempfile.mkdtemp(prefix="modattn_ab_"))
             cmd = [sys.executable, __file__, "--child", side, "--change", args.change, "--workdir", str(work),
                    "--robot", args.robot, "--episodes", str(args.episodes),
-                   "--camera-size", str(args.camera_size)]
+                   "--camera-size", str(args.camera_size), "--workers", str(args.workers)]
             try:
                 out = subprocess.run(cmd, capture_output=True, text=True)
             finally:

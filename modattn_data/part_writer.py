@@ -37,9 +37,10 @@ SAVES_IN_FLIGHT = 1  # episodes being written while the next one is simulated
 
 SLOTS_BYTES = 64 * 2**20  # shared memory for camera images queued to one part writer
 MIN_SLOTS, MAX_SLOTS = 8, 512  # frames that can wait for the writer (a 224 px camera gets 445)
-# Frames sent to the writer per request. A writer woken for every frame spent 1.45 ms of CPU per
-# frame on frames 16 ms apart against 0.89 ms on the same frames sent at once (docs/record.md):
-# each wake-up of the writer and of LeRobot's encoder thread costs CPU the simulation shares.
+# Frames sent to the writer per request. Each wake-up of the writer and of LeRobot's encoder thread
+# costs CPU that the simulation shares: on frames 16 ms apart (a worker of two on two cores), a
+# writer sent one frame per request spent 0.96-1.33 ms of CPU per frame, sent 32 at a time
+# 0.83-0.86 ms (benchmarks/part_writer_batching.py, docs/record.md).
 FRAMES_PER_REQUEST = 32
 
 
