@@ -26,32 +26,23 @@ import psutil
 
 
 def record_frames(camera_size: int) -> list[dict]:
-    """One pick episode's frames, as EpisodeRecorder queues them."""
+    """One pick episode's frames, as EpisodeRecorder queues them (`record.step_frame`)."""
     from modattn_data.episode import run_expert_episode
     from modattn_data.objects import OBJECT_NAMES
-    from modattn_data.record import RecordConfig, EpisodeSpec
+    from modattn_data.record import EpisodeSpec, RecordConfig, step_frame
     from modattn_data.scene import make_env
+    from modattn_data.tasks import TASK_NAMES
 
     cfg = RecordConfig(root="unused", robot="panda", task="pick", episodes=1, camera_size=camera_size)
     spec = EpisodeSpec.make(cfg, 0)
     env = make_env("panda", camera_size=camera_size)
     env.reset()
-    target = OBJECT_NAMES.index(spec.target)
+    target, task = OBJECT_NAMES.index(spec.target), TASK_NAMES.index(spec.task)
     frames: list[dict] = []
 
     def on_step(obs: dict, goal: np.ndarray) -> None:
-        objects = env.world_to_base(env.object_pos_world())
-        frames.append({
-            "observation.images.workspace": obs["workspace_image"].copy(),
-            "observation.state": np.concatenate([env.arm_qpos(), [env.gripper_opening()]]).astype(np.float32),
-            "action": goal.astype(np.float32),
-            "sim.ee_pos": env.world_to_base(env.grip_site_pos_world()).astype(np.float32),
-            "sim.object_pos": objects.reshape(-1).astype(np.float32),
-            "sim.target_pos": objects[target].astype(np.float32),
-            "sim.target_index": np.array([target], dtype=np.int64),
-            "sim.task_index": np.array([0], dtype=np.int64),
-            "task": spec.instruction,
-        })
+        frame = step_frame(env, cfg.cameras, obs, goal, target, task, spec.instruction)
+        frames.append({key: value.copy() if isinstance(value, np.ndarray) else value for key, value in frame.items()})
 
     for attempt in range(20):
         frames.clear()

@@ -198,6 +198,27 @@ def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str
     return feats
 
 
+def step_frame(env, cameras: list[str], obs: dict, goal: np.ndarray, target_index: int, task_index: int,
+               instruction: str) -> dict:
+    """The dataset frame (`dataset_features`) of one control step: `obs` from `env.step`, `goal` the
+    expert's absolute pose target."""
+    objects = env.world_to_base(env.object_pos_world())
+    frame = {f"observation.images.{cam}": obs[f"{cam}_image"] for cam in cameras}
+    frame.update(
+        {
+            "observation.state": np.concatenate([env.arm_qpos(), [env.gripper_opening()]]).astype(np.float32),
+            "action": goal.astype(np.float32),
+            "sim.ee_pos": env.world_to_base(env.grip_site_pos_world()).astype(np.float32),
+            "sim.object_pos": objects.reshape(-1).astype(np.float32),
+            "sim.target_pos": objects[target_index].astype(np.float32),
+            "sim.target_index": np.array([target_index], dtype=np.int64),
+            "sim.task_index": np.array([task_index], dtype=np.int64),
+            "task": instruction,
+        }
+    )
+    return frame
+
+
 # ----------------------------------------------------------------------------------------------
 # One episode -> one part dataset
 # ----------------------------------------------------------------------------------------------
@@ -277,23 +298,7 @@ class EpisodeRecorder:
         task_index = TASK_NAMES.index(spec.task)
 
         def on_step(obs: dict, goal: np.ndarray) -> None:
-            objects = env.world_to_base(env.object_pos_world())
-            frame = {
-                f"observation.images.{cam}": obs[f"{cam}_image"] for cam in cfg.cameras
-            }
-            frame.update(
-                {
-                    "observation.state": np.concatenate([env.arm_qpos(), [env.gripper_opening()]]).astype(np.float32),
-                    "action": goal.astype(np.float32),
-                    "sim.ee_pos": env.world_to_base(env.grip_site_pos_world()).astype(np.float32),
-                    "sim.object_pos": objects.reshape(-1).astype(np.float32),
-                    "sim.target_pos": objects[target_index].astype(np.float32),
-                    "sim.target_index": np.array([target_index], dtype=np.int64),
-                    "sim.task_index": np.array([task_index], dtype=np.int64),
-                    "task": spec.instruction,
-                }
-            )
-            writer.add_frame(frame)
+            writer.add_frame(step_frame(env, cfg.cameras, obs, goal, target_index, task_index, spec.instruction))
 
         failed = 0
         for attempt in range(MAX_ATTEMPTS):
