@@ -15,6 +15,9 @@
                 (lerobot_speedups.episode_metadata_from_arrow); off, with LeRobot's loader.
 * frame-batches: frames go to the part writer part_writer.FRAMES_PER_REQUEST at a time; off, one
                 request per frame.
+* helper-priority: with `--workers 2` or more, the part writers and the shard-merging thread run at
+                normal priority (the simulations keep every core busy); off, at niceness 19
+                (processes.BACKGROUND_NICENESS), as beside a one-worker recording.
 
 Each run is a fresh process, like a row of record_throughput.py (imports before the timing, the
 same episodes in every run). The runs alternate on, off, on, off, ..., so that the machine's drift
@@ -34,7 +37,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-CHANGES = ("helper-core", "image-stats", "video-codec", "merge-metadata", "frame-batches")
+CHANGES = ("helper-core", "image-stats", "video-codec", "merge-metadata", "frame-batches", "helper-priority")
 
 
 def _undo(change: str) -> None:
@@ -57,6 +60,27 @@ def _undo(change: str) -> None:
         import modattn_data.part_writer as part_writer
 
         part_writer.FRAMES_PER_REQUEST = 1  # read by each PartWriter when it is made (in forked workers too)
+    elif change == "helper-priority":
+        from concurrent.futures import ThreadPoolExecutor
+
+        import modattn_data.record as record
+        from modattn_data.processes import lower_priority
+
+        class LowPriorityPartWriter(record.PartWriter):  # made in the forked workers
+            def __init__(self, background: bool = False, **kwargs):
+                super().__init__(background=True, **kwargs)
+
+        record.PartWriter = LowPriorityPartWriter
+        start = record.ShardMaker.start
+
+        def start_low_priority(self, kind: str):
+            if kind != "thread":
+                return start(self, kind)
+            # niceness belongs to a thread on Linux: the merging thread lowers its own
+            self.pool = ThreadPoolExecutor(1, thread_name_prefix="modattn-shards", initializer=lower_priority)
+            return self
+
+        record.ShardMaker.start = start_low_priority
 
 
 def _child(args) -> None:
