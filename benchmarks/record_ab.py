@@ -13,6 +13,8 @@
                 (libsvtav1).
 * merge-metadata: the merges load the parts' episode metadata with pyarrow
                 (lerobot_speedups.episode_metadata_from_arrow); off, with LeRobot's loader.
+* merge-appends: the merges write each file once (lerobot_speedups.appends_written_once); off,
+                LeRobot rewrites a destination file for every source appended to it.
 * frame-batches: frames go to the part writer part_writer.FRAMES_PER_REQUEST at a time; off, one
                 request per frame.
 * helper-priority: with `--workers 2` or more, the part writers and the shard-merging thread run at
@@ -37,7 +39,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-CHANGES = ("helper-core", "image-stats", "video-codec", "merge-metadata", "frame-batches", "helper-priority")
+CHANGES = ("helper-core", "image-stats", "video-codec", "merge-metadata", "merge-appends", "frame-batches",
+           "helper-priority")
 
 
 def _undo(change: str) -> None:
@@ -56,6 +59,12 @@ def _undo(change: str) -> None:
         import modattn_data.lerobot_speedups as speedups
 
         speedups.episode_metadata_from_arrow = contextlib.nullcontext
+    elif change == "merge-appends":
+        import contextlib
+
+        import modattn_data.lerobot_speedups as speedups
+
+        speedups.appends_written_once = contextlib.nullcontext
     elif change == "frame-batches":
         import modattn_data.part_writer as part_writer
 

@@ -19,7 +19,9 @@
    parts at once, as the recorder did before shards, and as it does now (the first 8 merged into a
    shard beforehand, in the background while recording, then one shard + the rest).
    `--lerobot-episode-metadata` lets the merges load each source's episode metadata with LeRobot's
-   loader, which the recorder replaces (lerobot_speedups.episode_metadata_from_arrow).
+   loader, which the recorder replaces (lerobot_speedups.episode_metadata_from_arrow);
+   `--lerobot-appends` lets LeRobot rewrite a destination file for every source appended to it,
+   which the recorder's merges avoid (lerobot_speedups.appends_written_once).
 3. Times the streaming encoder's image statistics on the first part's frames (decoded from its
    video): LeRobot's `RunningQuantileStats` against `CountingQuantileStats`, CPU per frame, and
    whether their histograms are identical.
@@ -114,6 +116,8 @@ def main(argv=None) -> int:
                    help="let the streaming encoder compute image statistics with LeRobot's own code")
     p.add_argument("--lerobot-episode-metadata", action="store_true",
                    help="let the merges load episode metadata with LeRobot's own loader")
+    p.add_argument("--lerobot-appends", action="store_true",
+                   help="let the merges rewrite a destination file for every source, as LeRobot does")
     p.add_argument("--lerobot-frame-conversion", action="store_true",
                    help="let the streaming encoder pass each frame through PIL, as LeRobot does")
     p.add_argument("--lerobot-fingerprints", action="store_true",
@@ -135,6 +139,8 @@ def main(argv=None) -> int:
         speedups.count_image_statistics = lambda: None
     if args.lerobot_episode_metadata:
         speedups.episode_metadata_from_arrow = contextlib.nullcontext
+    if args.lerobot_appends:
+        speedups.appends_written_once = contextlib.nullcontext
     if args.lerobot_frame_conversion:
         speedups.encode_frames_from_arrays = lambda: None
     if args.lerobot_fingerprints:

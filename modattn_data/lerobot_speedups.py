@@ -3,7 +3,9 @@
 Each function here replaces one LeRobot internal, in the calling process only, with a version that
 gives the same result at less cost; each is measured in docs/record.md
 (`benchmarks/record_breakdown.py`). Calling one twice installs it once; the context manager
-`episode_metadata_from_arrow` puts LeRobot's function back when it ends.
+`episode_metadata_from_arrow` puts LeRobot's function back when it ends; inside
+`appends_written_once`, LeRobot's merge defers its appends (outside, and in other threads, LeRobot's
+own functions run).
 """
 
 from __future__ import annotations
@@ -314,10 +316,149 @@ def episode_metadata_from_arrow():
                 dataset_metadata.load_episodes = _load_episodes_from_arrow.__wrapped__
 
 
+class _PendingAppends(threading.local):
+    """The appends that `aggregate_datasets` asked for in this thread, not yet written: for each
+    destination file, the sources to add to it and their sizes as LeRobot measures them."""
+
+    def __init__(self):
+        self.active = False
+        self.videos: dict[Path, list[Path]] = {}
+        self.parquets: dict[Path, tuple[tuple, list]] = {}  # path -> (how to write it, data frames)
+        self.extra_mb: dict[Path, float] = {}
+
+
+_pending = _PendingAppends()
+_aggregate_originals: dict[str, object] = {}
+_aggregate_lock = threading.Lock()
+
+
+def _deferred_concatenate_video_files(input_video_paths, output_video_path, *args, **kwargs):
+    """`concatenate_video_files` as `aggregate_videos` calls it to append one source to a destination
+    file ([destination, source] into destination): noted, for one concatenation at the end."""
+    original = _aggregate_originals["concatenate_video_files"]
+    paths = [Path(p) for p in input_video_paths]
+    if not _pending.active or len(paths) != 2 or paths[0] != Path(output_video_path):
+        return original(input_video_paths, output_video_path, *args, **kwargs)
+    dst, src = paths
+    _pending.videos.setdefault(dst, []).append(src)
+    _pending.extra_mb[dst] = _pending.extra_mb.get(dst, 0.0) + _aggregate_originals["get_file_size_in_mb"](src)
+
+
+def _deferred_get_file_size_in_mb(file_path) -> float:
+    """A destination video's size with the appends noted for it (LeRobot decides by it when to start
+    a new file)."""
+    return _aggregate_originals["get_file_size_in_mb"](file_path) + _pending.extra_mb.get(Path(file_path), 0.0)
+
+
+def _write_parquet(df, path: Path, how: tuple) -> None:
+    """Write `df` as LeRobot's `append_or_create_parquet_file` writes the kind of file `how` names."""
+    from lerobot.datasets.io_utils import to_parquet_one_row_group_per_episode, to_parquet_with_hf_images
+
+    contains_images, hf_features, one_row_group_per_episode = how
+    if contains_images:
+        to_parquet_with_hf_images(df, path, features=hf_features)
+    elif one_row_group_per_episode:
+        to_parquet_one_row_group_per_episode(df, path)
+    else:
+        df.to_parquet(path)
+
+
+def _read_parquet(path: Path, how: tuple):
+    """Read `path` as LeRobot's `append_or_create_parquet_file` reads a destination before appending."""
+    import datasets
+    import pandas as pd
+
+    return datasets.Dataset.from_parquet(str(path)).to_pandas() if how[0] else pd.read_parquet(path)
+
+
+def _deferred_append_or_create_parquet_file(df, src_path, idx, max_mb, chunk_size, default_path,
+                                            contains_images=False, aggr_root=None, hf_features=None,
+                                            concatenate=True, one_row_group_per_episode=False):
+    """LeRobot's `append_or_create_parquet_file` (aggregate.py), except that an append to an
+    existing file is noted instead of read, concatenated and rewritten there and then; the file's
+    size for the rotation check counts the noted appends' sizes."""
+    from lerobot.datasets.io_utils import get_parquet_file_size_in_mb
+    from lerobot.datasets.utils import update_chunk_file_indices
+
+    if not _pending.active:
+        return _aggregate_originals["append_or_create_parquet_file"](
+            df, src_path, idx, max_mb, chunk_size, default_path, contains_images=contains_images,
+            aggr_root=aggr_root, hf_features=hf_features, concatenate=concatenate,
+            one_row_group_per_episode=one_row_group_per_episode)
+    if aggr_root is None:
+        raise ValueError("aggr_root must be provided.")
+    how = (contains_images, hf_features, one_row_group_per_episode)
+    dst_chunk, dst_file = idx["chunk"], idx["file"]
+    dst_path = Path(aggr_root) / default_path.format(chunk_index=dst_chunk, file_index=dst_file)
+    if not dst_path.exists():
+        dst_path.parent.mkdir(parents=True, exist_ok=True)
+        _write_parquet(df, dst_path, how)
+        return idx, (dst_chunk, dst_file)
+    src_size = get_parquet_file_size_in_mb(src_path)
+    dst_size = get_parquet_file_size_in_mb(dst_path) + _pending.extra_mb.get(dst_path, 0.0)
+    if not concatenate or dst_size + src_size >= max_mb:
+        idx["chunk"], idx["file"] = update_chunk_file_indices(idx["chunk"], idx["file"], chunk_size)
+        dst_chunk, dst_file = idx["chunk"], idx["file"]
+        new_path = Path(aggr_root) / default_path.format(chunk_index=dst_chunk, file_index=dst_file)
+        new_path.parent.mkdir(parents=True, exist_ok=True)
+        _write_parquet(df, new_path, how)
+    else:
+        _pending.parquets.setdefault(dst_path, (how, []))[1].append(df)
+        _pending.extra_mb[dst_path] = _pending.extra_mb.get(dst_path, 0.0) + src_size
+    return idx, (dst_chunk, dst_file)
+
+
+def _write_pending_appends() -> None:
+    """Write every noted append: one concatenation per destination file."""
+    import pandas as pd
+
+    for dst, sources in _pending.videos.items():
+        _aggregate_originals["concatenate_video_files"]([dst, *sources], dst, compatibility_check=True)
+    for dst, (how, frames) in _pending.parquets.items():
+        _write_parquet(pd.concat([_read_parquet(dst, how), *frames], ignore_index=True), dst, how)
+
+
+@contextmanager
+def appends_written_once():
+    """While inside, `aggregate_datasets` in this thread writes each destination file once, at the
+    end, instead of rewriting it for every source appended to it.
+
+    LeRobot appends a source to a destination video by concatenating the whole destination and the
+    source into a new file, and to a destination parquet file by reading it, concatenating and
+    writing it again: merging n sources into one file copies it about n²/2 times. Inside, the
+    appends are noted and, when the block ends without an error, each destination file is written
+    once from its first source and the noted ones, with LeRobot's own concatenation and writers: the
+    same rows and video packets (tests/test_record.py). The sizes that decide when LeRobot starts a
+    new file count a noted append as its source's size, not as the size of the file that would have
+    been written. After an error nothing noted is written (the destination is incomplete anyway).
+    For the recorder's merges; other threads, and this one outside, use LeRobot's functions."""
+    import lerobot.datasets.aggregate as aggregate
+
+    replacements = {
+        "concatenate_video_files": _deferred_concatenate_video_files,
+        "get_file_size_in_mb": _deferred_get_file_size_in_mb,
+        "append_or_create_parquet_file": _deferred_append_or_create_parquet_file,
+    }
+    with _aggregate_lock:
+        if not _aggregate_originals:  # installed once; inactive threads go through to LeRobot's
+            for name, replacement in replacements.items():
+                _aggregate_originals[name] = getattr(aggregate, name)
+                setattr(aggregate, name, replacement)
+    if _pending.active:
+        raise RuntimeError("appends_written_once does not nest")
+    _pending.active = True
+    try:
+        yield
+        _pending.active = False
+        _write_pending_appends()
+    finally:
+        _pending.__init__()
+
+
 def install() -> None:
     """The writer's (image embedding, image statistics, frames to the encoder, fingerprints): what
     the part-writer process runs before it writes anything. The merges use
-    `episode_metadata_from_arrow` where they run."""
+    `episode_metadata_from_arrow` and `appends_written_once` where they run."""
     skip_needless_image_embedding()
     count_image_statistics()
     encode_frames_from_arrays()

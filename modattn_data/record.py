@@ -496,14 +496,15 @@ def _aggregate(cfg: RecordConfig, sources: list[Path], out: Path, reindex: bool)
     """Write `sources` (datasets of this recording, in episode order) as one dataset at `out`."""
     # `aggregate_datasets` is what LeRobot's `merge_datasets` runs; called directly it works from the
     # sources' metadata alone, without opening every source as a LeRobotDataset and re-opening the
-    # result (docs/record.md).
+    # result; `appends_written_once` writes each of its files once instead of once per source
+    # (docs/record.md).
     from lerobot.datasets.aggregate import aggregate_datasets
 
     shutil.rmtree(out, ignore_errors=True)
     if len(sources) == 1:
         shutil.copytree(sources[0], out)
     else:
-        with lerobot_speedups.episode_metadata_from_arrow():
+        with lerobot_speedups.episode_metadata_from_arrow(), lerobot_speedups.appends_written_once():
             aggregate_datasets(
                 repo_ids=[cfg.repo_id] * len(sources), aggr_repo_id=cfg.repo_id, roots=sources, aggr_root=out
             )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -693,3 +694,54 @@ def test_background_merges_grow_in_tiers_and_take_all_in_the_final_stretch(tmp_p
         (tmp_path / name).mkdir()
     rec._drop_parts_inside_shards(tmp_path)
     assert [d.name for _, _, d in rec.finished_units(tmp_path)] == ["shard_000000_000003", "episode_000004"]
+
+
+def _dataset_files(root: Path) -> dict[str, object]:
+    """Every file of a dataset: parquet files as (table, row groups), videos as their packets, the
+    rest as bytes."""
+    import av
+    import pyarrow.parquet as pq
+
+    files = {}
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        name = str(path.relative_to(root))
+        if path.suffix == ".parquet":
+            files[name] = (pq.read_table(path), pq.read_metadata(path).num_row_groups)
+        elif path.suffix == ".mp4":
+            with av.open(str(path)) as container:
+                files[name] = [(p.pts, p.dts, p.duration, bytes(p)) for p in container.demux(video=0) if p.size]
+        else:
+            files[name] = path.read_bytes()
+    return files
+
+
+@pytest.mark.parametrize("rotate", [False, True], ids=["one-file", "new-files"])
+def test_merge_appends_written_once_match_lerobot(recorded, tmp_path, rotate):
+    import lerobot.datasets.aggregate as aggregate
+
+    from modattn_data import lerobot_speedups
+
+    source = recorded["panda"]
+    roots = [source] * 5
+    video = next(source.glob("videos/**/*.mp4")).stat().st_size / 2**20
+    data = aggregate.get_parquet_file_size_in_mb(next(source.glob("data/**/*.parquet")))
+    # new-files: LeRobot starts a new file after every two sources (a third would pass the size)
+    sizes = {"video_files_size_in_mb": 2.5 * video, "data_files_size_in_mb": 2.5 * data} if rotate else {}
+    merged = {}
+    for how in ("lerobot", "once"):
+        out = tmp_path / how
+        with lerobot_speedups.appends_written_once() if how == "once" else contextlib.nullcontext():
+            aggregate.aggregate_datasets(repo_ids=["t/m"] * len(roots), aggr_repo_id="t/m", roots=roots,
+                                         aggr_root=out, **sizes)
+        merged[how] = _dataset_files(out)
+    lerobot_files, once_files = merged["lerobot"], merged["once"]
+    assert list(once_files) == list(lerobot_files)
+    videos = [name for name in lerobot_files if name.endswith(".mp4")]
+    assert len(videos) == (3 if rotate else 1) and len(lerobot_files[videos[0]]) > 0
+    for name, content in lerobot_files.items():
+        if name.endswith(".parquet"):
+            assert once_files[name][0].equals(content[0]) and once_files[name][1] == content[1], name
+        else:
+            assert once_files[name] == content, name
+    # outside the block LeRobot's own appends run again
+    assert not lerobot_speedups._pending.active and not lerobot_speedups._pending.videos
