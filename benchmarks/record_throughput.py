@@ -1,6 +1,6 @@
 """Frames/s of `modattn-data record` against a bare robosuite loop on the same scene, in one run.
 
-    python benchmarks/record_throughput.py --robot panda --episodes 12 --camera-size 224 --repeat 3
+    python benchmarks/record_throughput.py --robot panda --episodes 48 --camera-size 224 --repeat 3 --bare-x2
 
 * bare:      the same episodes (same seeds, tasks, targets, failed attempts included), building the
              scene, then `env.step` + camera rendering only;
@@ -16,6 +16,10 @@
 Each row runs in a fresh process, as `modattn-data record` would: library imports (robosuite,
 LeRobot, torch) happen there before its timing starts (they are not per-frame work and the bare loop
 does not pay them either), and a recorder that has not rendered yet may fork its helper processes.
+The default, 48 episodes (a round of the four rows took 6–7 minutes on 2 cores), measures a
+recording's steady rate. Every row pays its scene's start-up once, and two processes rarely run out
+of episodes at the same moment; in a short run these fixed parts hold back the two-process rows
+most (at 12 episodes, 2.5 s of a 19 s two-worker run: record_timeline.py in docs/record.md).
 Overhead = 1 - record / bare frames/s. Each row also reports the CPU time it used per frame (all
 its processes and threads), which bounds what two workers can reach on this machine's cores. The
 figures go to docs/ with this command line.
@@ -140,7 +144,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--robot", default="panda")
     p.add_argument("--task", default="all")
-    p.add_argument("--episodes", type=int, default=6)
+    p.add_argument("--episodes", type=int, default=48, help="episodes per row (default 48: see above)")
     p.add_argument("--camera-size", type=int, default=224)
     p.add_argument("--render-samples", type=int, default=0, help="anti-aliasing samples (record --render-samples)")
     p.add_argument("--workdir", default=None)

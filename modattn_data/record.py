@@ -544,7 +544,8 @@ def make_shard(cfg: RecordConfig, sources: list[Path]) -> Path:
     """Merge consecutive finished parts and shards into one shard (atomically), then delete them.
 
     Run in the background while recording goes on, so that the final merge reads a few shards
-    instead of one part per episode (each source costs LeRobot ~0.25 s of metadata loading)."""
+    instead of one part per episode (each source costs LeRobot a metadata load and a file append;
+    docs/record.md)."""
     first, last = _unit_range(sources[0])[0], _unit_range(sources[-1])[1]
     shard = sources[0].with_name(_shard_name(first, last))
     tmp = shard.with_name(shard.name + ".tmp")
