@@ -425,12 +425,13 @@ def appends_written_once():
 
     LeRobot appends a source to a destination video by concatenating the whole destination and the
     source into a new file, and to a destination parquet file by reading it, concatenating and
-    writing it again: merging n sources into one file copies it about n²/2 times. Inside, the
-    appends are noted and, when the block ends without an error, each destination file is written
-    once from its first source and the noted ones, with LeRobot's own concatenation and writers: the
-    same rows and video packets (tests/test_record.py). The sizes that decide when LeRobot starts a
-    new file count a noted append as its source's size, not as the size of the file that would have
-    been written. After an error nothing noted is written (the destination is incomplete anyway).
+    writing it again: merging n sources into one file rewrites it n - 1 times, about n²/2 sources'
+    worth of copying. Inside, the appends are noted and, when the block ends without an error, each
+    destination file is written once from its first source and the noted ones, with LeRobot's own
+    concatenation and writers: the same rows and video packets (tests/test_record.py). The sizes
+    that decide when LeRobot starts a new file count a noted append as its source's size, not as the
+    size of the file that would have been written. After an error nothing noted is written (the
+    destination is incomplete anyway).
     For the recorder's merges; other threads, and this one outside, use LeRobot's functions."""
     import lerobot.datasets.aggregate as aggregate
 
