@@ -716,7 +716,7 @@ def _dataset_files(root: Path) -> dict[str, object]:
 
 
 @pytest.mark.parametrize("rotate", [False, True], ids=["one-file", "new-files"])
-def test_merge_appends_written_once_match_lerobot(recorded, tmp_path, rotate):
+def test_merge_appends_written_once_match_lerobot(recorded, tmp_path, monkeypatch, rotate):
     import lerobot.datasets.aggregate as aggregate
 
     from modattn_data import lerobot_speedups
@@ -725,10 +725,21 @@ def test_merge_appends_written_once_match_lerobot(recorded, tmp_path, rotate):
     roots = [source] * 5
     video = next(source.glob("videos/**/*.mp4")).stat().st_size / 2**20
     data = aggregate.get_parquet_file_size_in_mb(next(source.glob("data/**/*.parquet")))
-    # new-files: LeRobot starts a new file after every two sources (a third would pass the size)
-    sizes = {"video_files_size_in_mb": 2.5 * video, "data_files_size_in_mb": 2.5 * data} if rotate else {}
+    # new-files: LeRobot starts a new file after every three sources (a fourth would pass the size)
+    sizes = {"video_files_size_in_mb": 3.5 * video, "data_files_size_in_mb": 3.5 * data} if rotate else {}
+    with lerobot_speedups.appends_written_once():  # installs the deferring functions
+        pass
+    concatenate = lerobot_speedups._aggregate_originals["concatenate_video_files"]
+    concatenations = []  # the inputs of each concatenation LeRobot's function runs inside the block
+
+    def counted(inputs, *args, **kwargs):
+        concatenations.append(len(inputs))
+        return concatenate(inputs, *args, **kwargs)
+
     merged = {}
     for how in ("lerobot", "once"):
+        if how == "once":
+            monkeypatch.setitem(lerobot_speedups._aggregate_originals, "concatenate_video_files", counted)
         out = tmp_path / how
         with lerobot_speedups.appends_written_once() if how == "once" else contextlib.nullcontext():
             aggregate.aggregate_datasets(repo_ids=["t/m"] * len(roots), aggr_repo_id="t/m", roots=roots,
@@ -737,11 +748,13 @@ def test_merge_appends_written_once_match_lerobot(recorded, tmp_path, rotate):
     lerobot_files, once_files = merged["lerobot"], merged["once"]
     assert list(once_files) == list(lerobot_files)
     videos = [name for name in lerobot_files if name.endswith(".mp4")]
-    assert len(videos) == (3 if rotate else 1) and len(lerobot_files[videos[0]]) > 0
+    assert len(videos) == (2 if rotate else 1) and len(lerobot_files[videos[0]]) > 0
     for name, content in lerobot_files.items():
         if name.endswith(".parquet"):
             assert once_files[name][0].equals(content[0]) and once_files[name][1] == content[1], name
         else:
             assert once_files[name] == content, name
+    # one concatenation per destination file (LeRobot's appends: one per source after the first)
+    assert concatenations == ([3, 2] if rotate else [5])
     # outside the block LeRobot's own appends run again
     assert not lerobot_speedups._pending.active and not lerobot_speedups._pending.videos
