@@ -13,10 +13,10 @@ import time
 
 import numpy as np
 
-from modattn_data.episode import run_expert_episode
-from modattn_data.objects import OBJECT_NAMES
-from modattn_data.scene import make_env
-from modattn_data.tasks import TASK_NAMES
+from modattn_data.sim.episode import run_expert_episode
+from modattn_data.sim.objects import OBJECT_NAMES
+from modattn_data.sim.scene import make_env
+from modattn_data.sim.tasks import TASK_NAMES
 
 
 def main(argv=None) -> int:

@@ -24,10 +24,10 @@ import numpy as np
 
 
 def bench_fk(robot: str, n: int) -> dict:
-    from modattn_data.calibrate import sim_calibration
-    from modattn_data.kinematics import ArmKinematics
-    from modattn_data.labeling import project_normalised
-    from modattn_data.robots import robot_info
+    from modattn_data.label.calibrate import sim_calibration
+    from modattn_data.label.compute import project_normalised
+    from modattn_data.label.kinematics import ArmKinematics
+    from modattn_data.sim.robots import robot_info
 
     arm = ArmKinematics.for_robosuite(robot_info(robot).robosuite_name)
     calib = sim_calibration(robot, camera_size=224)
@@ -49,8 +49,8 @@ def bench_fk(robot: str, n: int) -> dict:
 def synthesise(root: Path, robot: str, frames: int, episodes: int, size: int) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from modattn_data.kinematics import ArmKinematics
-    from modattn_data.robots import robot_info
+    from modattn_data.label.kinematics import ArmKinematics
+    from modattn_data.sim.robots import robot_info
 
     arm = ArmKinematics.for_robosuite(robot_info(robot).robosuite_name)
     names = arm.joint_names + ["gripper"]
@@ -108,8 +108,8 @@ def main() -> int:
         t = time.perf_counter()
         synthesise(src, args.robot, args.frames, args.episodes, args.camera_size)
         print(f"synthesised {args.frames} frames / {args.episodes} episodes in {time.perf_counter() - t:.1f} s")
-        from modattn_data.calibrate import sim_calibration
-        from modattn_data.label import LabelConfig, label_dataset
+        from modattn_data.label.calibrate import sim_calibration
+        from modattn_data.label.labeler import LabelConfig, label_dataset
 
         calib_path = work / "calib.json"
         sim_calibration(args.robot, camera_size=args.camera_size).save(calib_path)

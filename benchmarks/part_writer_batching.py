@@ -27,11 +27,11 @@ import psutil
 
 def record_frames(camera_size: int) -> list[dict]:
     """One pick episode's frames, as EpisodeRecorder queues them (`record.step_frame`)."""
-    from modattn_data.episode import run_expert_episode
-    from modattn_data.objects import OBJECT_NAMES
-    from modattn_data.record import EpisodeSpec, RecordConfig, step_frame
-    from modattn_data.scene import make_env
-    from modattn_data.tasks import TASK_NAMES
+    from modattn_data.record.recorder import EpisodeSpec, RecordConfig, step_frame
+    from modattn_data.sim.episode import run_expert_episode
+    from modattn_data.sim.objects import OBJECT_NAMES
+    from modattn_data.sim.scene import make_env
+    from modattn_data.sim.tasks import TASK_NAMES
 
     cfg = RecordConfig(root="unused", robot="panda", task="pick", episodes=1, camera_size=camera_size)
     spec = EpisodeSpec.make(cfg, 0)
@@ -54,9 +54,9 @@ def record_frames(camera_size: int) -> list[dict]:
 
 def measure(frames: list[dict], camera_size: int, episodes: int, pace_s: float, per_request: int,
             work: Path) -> tuple[float, float]:
-    import modattn_data.part_writer as part_writer
-    from modattn_data.record import camera_features, dataset_features
-    from modattn_data.video_codecs import DEFAULT_VIDEO_CODEC, rgb_encoder
+    import modattn_data.record.part_writer as part_writer
+    from modattn_data.record.recorder import camera_features, dataset_features
+    from modattn_data.record.video_codecs import DEFAULT_VIDEO_CODEC, rgb_encoder
 
     part_writer.FRAMES_PER_REQUEST = per_request  # read when the writer is made
     features = dataset_features(camera_size, ["workspace"], [f"joint{i}" for i in range(7)])
@@ -101,13 +101,13 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.episodes < 2:
         p.error("--episodes must be at least 2 (the first one is left out)")
-    import lerobot.datasets.lerobot_dataset  # noqa: F401  (before any helper process is forked)
-
     # rendered in a child process: a process that has rendered would spawn its part writers (without
     # shared-memory slots) instead of forking them as the recorder does (modattn_data/processes.py)
     from concurrent.futures import ProcessPoolExecutor
 
-    from modattn_data.processes import process_context
+    import lerobot.datasets.lerobot_dataset  # noqa: F401  (before any helper process is forked)
+
+    from modattn_data.record.processes import process_context
 
     with ProcessPoolExecutor(1, mp_context=process_context()) as pool:
         frames = pool.submit(record_frames, args.camera_size).result()

@@ -46,34 +46,34 @@ CHANGES = ("helper-core", "image-stats", "video-codec", "merge-metadata", "merge
 def _undo(change: str) -> None:
     """Patch this (child) process so that its recording runs without `change`."""
     if change == "helper-core":
-        import modattn_data.record as record
+        import modattn_data.record.recorder as record
 
         record.helper_core = lambda: None
     elif change == "image-stats":
-        import modattn_data.lerobot_speedups as speedups
+        import modattn_data.record.lerobot_speedups as speedups
 
         speedups.count_image_statistics = lambda: None  # the forked writer looks this up
     elif change == "merge-metadata":
         import contextlib
 
-        import modattn_data.lerobot_speedups as speedups
+        import modattn_data.record.lerobot_speedups as speedups
 
         speedups.episode_metadata_from_arrow = contextlib.nullcontext
     elif change == "merge-appends":
         import contextlib
 
-        import modattn_data.lerobot_speedups as speedups
+        import modattn_data.record.lerobot_speedups as speedups
 
         speedups.appends_written_once = contextlib.nullcontext
     elif change == "frame-batches":
-        import modattn_data.part_writer as part_writer
+        import modattn_data.record.part_writer as part_writer
 
         part_writer.FRAMES_PER_REQUEST = 1  # read by each PartWriter when it is made (in forked workers too)
     elif change == "helper-priority":
         from concurrent.futures import ThreadPoolExecutor
 
-        import modattn_data.record as record
-        from modattn_data.processes import lower_priority
+        import modattn_data.record.recorder as record
+        from modattn_data.record.processes import lower_priority
 
         class LowPriorityPartWriter(record.PartWriter):  # made in the forked workers
             def __init__(self, background: bool = False, **kwargs):
@@ -93,11 +93,11 @@ def _undo(change: str) -> None:
 
 
 def _child(args) -> None:
-    from record_throughput import cpu_seconds, timed_record
-
     import lerobot.datasets.aggregate  # noqa: F401  (imports outside the timing)
     import lerobot.datasets.lerobot_dataset  # noqa: F401
-    from modattn_data.record import RecordConfig
+    from record_throughput import cpu_seconds, timed_record
+
+    from modattn_data.record.recorder import RecordConfig
 
     if args.child == "off":
         _undo(args.change)

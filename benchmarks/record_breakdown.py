@@ -128,9 +128,9 @@ def main(argv=None) -> int:
     import lerobot.datasets.video_utils as video_utils
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    import modattn_data.lerobot_speedups as speedups
-    import modattn_data.part_writer as part_writer
-    import modattn_data.record as rec
+    import modattn_data.record.lerobot_speedups as speedups
+    import modattn_data.record.part_writer as part_writer
+    import modattn_data.record.recorder as rec
 
     # The writer process is forked from this one and looks these up when it starts.
     if args.lerobot_embed_images:

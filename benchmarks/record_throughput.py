@@ -40,9 +40,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from modattn_data.episode import run_expert_episode
-from modattn_data.record import RecordConfig, EpisodeSpec, record
-from modattn_data.scene import make_env
+from modattn_data.record.recorder import EpisodeSpec, RecordConfig, record
+from modattn_data.sim.episode import run_expert_episode
+from modattn_data.sim.scene import make_env
 
 
 def bare_loop(cfg: RecordConfig) -> tuple[int, float]:
@@ -68,8 +68,8 @@ _BARE_ENV = None
 
 def _bare_worker_init(cfg: RecordConfig, render_threads: int) -> None:
     global _BARE_ENV
-    from modattn_data.processes import helper_init
-    from modattn_data.record import _llvmpipe_threads
+    from modattn_data.record.processes import helper_init
+    from modattn_data.record.recorder import _llvmpipe_threads
 
     helper_init()
     with _llvmpipe_threads(render_threads):
@@ -91,7 +91,7 @@ def bare_loop_x2(cfg: RecordConfig) -> tuple[int, float]:
     """The bare loop's episodes in two processes at once (see the module docstring)."""
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    from modattn_data.processes import process_context, thread_budget
+    from modattn_data.record.processes import process_context, thread_budget
 
     t0 = time.perf_counter()
     frames = 0

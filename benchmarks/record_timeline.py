@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     import lerobot.datasets.aggregate  # noqa: F401  (imports outside the timings)
     import lerobot.datasets.lerobot_dataset  # noqa: F401
 
-    import modattn_data.record as rec
+    import modattn_data.record.recorder as rec
 
     work = Path(tempfile.mkdtemp(prefix="modattn_timeline_"))
     log_dir = work / "events"

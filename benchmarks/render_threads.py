@@ -24,8 +24,8 @@ import time
 def measure(camera_size: int, samples: int, frames: int, episodes: int) -> dict:
     import numpy as np
 
-    from modattn_data.episode import run_expert_episode
-    from modattn_data.scene import make_env
+    from modattn_data.sim.episode import run_expert_episode
+    from modattn_data.sim.scene import make_env
 
     env = make_env("panda", camera_size=camera_size, render_samples=samples)
     env.reset()

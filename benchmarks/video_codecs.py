@@ -28,9 +28,9 @@ import numpy as np
 
 
 def render_frames(robot: str, episodes: int, camera_size: int) -> tuple[list[np.ndarray], int]:
-    from modattn_data.episode import run_expert_episode
-    from modattn_data.record import EpisodeSpec, RecordConfig
-    from modattn_data.scene import make_env
+    from modattn_data.record.recorder import EpisodeSpec, RecordConfig
+    from modattn_data.sim.episode import run_expert_episode
+    from modattn_data.sim.scene import make_env
 
     cfg = RecordConfig(robot=robot, root="unused", camera_size=camera_size)
     env = make_env(robot, camera_size=camera_size, cameras=tuple(cfg.cameras), render_samples=cfg.render_samples)
@@ -52,7 +52,7 @@ def encode(frames: list[np.ndarray], path: Path, fps: int, codec: str) -> float:
     """Encode as the part writer does; returns CPU seconds."""
     import av
 
-    from modattn_data.video_codecs import rgb_encoder
+    from modattn_data.record.video_codecs import rgb_encoder
 
     encoder = rgb_encoder(codec)
     options = encoder.get_codec_options(encoder_threads=1, as_strings=True)
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     p.add_argument("--random-samples", type=int, default=200, help="random-access decodes per codec")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    from modattn_data.video_codecs import DEFAULT_VIDEO_CODEC, VIDEO_CODECS
+    from modattn_data.record.video_codecs import DEFAULT_VIDEO_CODEC, VIDEO_CODECS
 
     frames, fps = render_frames(args.robot, args.episodes, args.camera_size)
     n = len(frames)

@@ -10,17 +10,15 @@ import importlib
 import logging
 import sys
 
+from modattn_data.errors import ModAttnError
+
 COMMANDS = {
-    "record": ("modattn_data.record", "record scripted demonstrations in the simulated scene"),
-    "calibrate": ("modattn_data.calibrate", "write a camera calibration (simulated camera or checkerboard images)"),
-    "label": ("modattn_data.label", "add attention-supervision labels to a LeRobot dataset"),
-    "eval": ("modattn_data.evaluate", "roll out a trained policy in the simulated scene"),
-    "render": ("modattn_train.introspect", "render an episode with the policy's module outputs overlaid"),
+    "record": ("modattn_data.record.recorder", "record scripted demonstrations in the simulated scene"),
+    "calibrate": ("modattn_data.label.calibrate", "write a camera calibration (simulated camera or checkerboard images)"),
+    "label": ("modattn_data.label.labeler", "add attention-supervision labels to a LeRobot dataset"),
+    "eval": ("modattn_data.eval.closed_loop", "roll out a trained policy in the simulated scene"),
+    "render": ("modattn_data.eval.overlay", "render an episode with the policy's module outputs overlaid"),
 }
-
-
-class CLIError(Exception):
-    """An error caused by the user's input: printed as one line, exit code 2."""
 
 
 def echo(message: str = "") -> None:
@@ -49,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(COMMANDS[name][0])
     try:
         return int(module.main(rest) or 0)
-    except CLIError as e:
+    except ModAttnError as e:
         print(f"modattn-data {name}: error: {e}", file=sys.stderr)
         return 2
 

@@ -23,12 +23,14 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from modattn_data.contract import HIERARCHY_META as SPEC_FILENAME
+from modattn_data.errors import ModAttnError
+
 TOKEN_INPUTS = ("language", "proprio")
 IMAGE_PREFIX = "image:"
-SPEC_FILENAME = "modattn_hierarchy.json"
 
 
-class HierarchySpecError(ValueError):
+class HierarchySpecError(ModAttnError, ValueError):
     """A hierarchy spec that is malformed or inconsistent."""
 
 

@@ -15,24 +15,15 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F  # noqa: N812
-from torch import Tensor
-
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor
+
 from modattn_data.hierarchy import IMAGE_PREFIX, SPEC_FILENAME, HierarchySpec
 
 from .configuration_modattn import ENCODER_GROUPS, ModAttnConfig
 from .curriculum import Curriculum
-from .labels import (
-    VALID_KEY,
-    LabelNormalizer,
-    LabelTable,
-    point_of_uv_target,
-    required_label_keys,
-    uv_key,
-    visible_key,
-)
 from .losses import (
     attention_on,
     masked_cross_entropy,
@@ -43,6 +34,15 @@ from .losses import (
     uv_to_patch,
 )
 from .network import ModAttnNet
+from .supervision import (
+    VALID_KEY,
+    LabelNormalizer,
+    LabelTable,
+    point_of_uv_target,
+    required_label_keys,
+    uv_key,
+    visible_key,
+)
 from .text_encoder import SentenceEncoder
 
 logger = logging.getLogger(__name__)
@@ -64,7 +64,7 @@ def _object_names_from_dataset(root: Path) -> list[str] | None:
 
 def _default_object_names() -> list[str] | None:
     try:
-        from modattn_data.objects import OBJECT_NAMES
+        from modattn_data.sim.objects import OBJECT_NAMES
     except Exception:  # robosuite missing or broken: names are cosmetic
         return None
     return list(OBJECT_NAMES)

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from modattn_data.labeling import LABEL_FEATURES
 from modattn_data.hierarchy import SPEC_FILENAME, HierarchySpec, default_hierarchy
+from modattn_data.label.compute import LABEL_FEATURES
 
 COLOURS = {"red": (220, 30, 30), "blue": (30, 60, 220), "green": (30, 180, 60)}
 NAMES = ("cube", "pepsi", "bottle")  # colour i <-> object i

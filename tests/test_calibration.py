@@ -9,15 +9,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
+import mujoco
 import numpy as np
 import pytest
 
 import modattn_data  # noqa: F401  (sets MUJOCO_GL=egl before MuJoCo picks a GL backend)
-import cv2
-import mujoco
-from modattn_data.calibrate import Board, calibrate_from_images, invert_pose, main as calibrate_main, parse_board
-from modattn_data.calibration import CalibrationError, CalibrationMismatch, CameraCalibration
-from modattn_data.cli import CLIError
+from modattn_data.errors import ConfigError
+from modattn_data.label.calibrate import Board, calibrate_from_images, invert_pose, parse_board
+from modattn_data.label.calibrate import main as calibrate_main
+from modattn_data.label.calibration import CalibrationError, CalibrationMismatch, CameraCalibration
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -153,7 +154,7 @@ def test_check_matches_names_both_sides():
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def panda_scene():
-    from modattn_data.scene import make_env
+    from modattn_data.sim.scene import make_env
 
     size = 128
     env = make_env("panda", camera_size=size, cameras=("workspace",), camera_segmentations="element")
@@ -164,8 +165,8 @@ def panda_scene():
 
 
 def test_sim_calibration_lands_on_segmentation(panda_scene):
-    from modattn_data.calibrate import calibration_from_sim
-    from modattn_data.objects import OBJECT_NAMES
+    from modattn_data.label.calibrate import calibration_from_sim
+    from modattn_data.sim.objects import OBJECT_NAMES
 
     env, obs, size = panda_scene
     seg = obs["workspace_segmentation_element"][..., 0]  # geom id per pixel, upright image
@@ -208,20 +209,20 @@ def test_sim_cli_writes_file(tmp_path, capsys):
     assert (c.width, c.height, c.robot, c.camera, c.source) == (64, 64, "panda", "workspace", "sim")
     assert (c.cx, c.cy) == (31.5, 31.5) and c.fx == c.fy
     assert "wrote" in capsys.readouterr().out
-    with pytest.raises(CLIError, match="no camera 'nope'; its cameras: .*workspace"):
+    with pytest.raises(ConfigError, match="no camera 'nope'; its cameras: .*workspace"):
         calibrate_main(["--sim", "--robot", "panda", "--camera", "nope", "--out", str(out)])
-    with pytest.raises(CLIError, match="mounted on body 'robot0_right_hand', which moves"):
+    with pytest.raises(ConfigError, match="mounted on body 'robot0_right_hand', which moves"):
         calibrate_main(["--sim", "--robot", "panda", "--camera", "robot0_eye_in_hand", "--out", str(out)])
-    with pytest.raises(CLIError, match="unknown robot 'r2d2'"):
+    with pytest.raises(ConfigError, match="unknown robot 'r2d2'"):
         calibrate_main(["--sim", "--robot", "r2d2", "--out", str(out)])
-    with pytest.raises(CLIError, match="--board is for --images"):
+    with pytest.raises(ConfigError, match="--board is for --images"):
         calibrate_main(["--sim", "--robot", "panda", "--board", "9x6", "--out", str(out)])
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("robot", ["panda", "ur5e", "kinova3"])
 def test_shipped_files_match_scene(robot):
-    from modattn_data.calibrate import sim_calibration
+    from modattn_data.label.calibrate import sim_calibration
 
     path = REPO / "calibration" / f"{robot}_workspace_224.json"
     shipped = CameraCalibration.load(path)
@@ -395,7 +396,7 @@ def test_checkerboard_hand_eye_matches_mujoco_camera(board_views, tmp_path):
 def test_canonical_corner_order_is_the_board_frame(board_views):
     """Corners come back in the board frame whatever order OpenCV found them in (checked against the
     true projection of each corner), including for a board image turned upside down."""
-    from modattn_data.calibrate import detect_corners
+    from modattn_data.label.calibrate import detect_corners
 
     folder, poses, K, T_base_cam = board_views
     T_world_cam = T_WORLD_BASE @ T_base_cam
@@ -418,7 +419,7 @@ def test_too_few_images_names_the_failures(board_views, tmp_path):
     cv2.imwrite(str(few / "blank.png"), np.full((H, W), 128, np.uint8))
     (few / "broken.jpg").write_bytes(b"not an image")
     board_pose = _write_board_pose(tmp_path, poses, "view_00.png")
-    with pytest.raises(CLIError) as e:
+    with pytest.raises(ConfigError) as e:
         calibrate_main(["--images", str(few), "--board", "7x6", "--square", "0.03", "--board-pose", str(board_pose),
                         "--robot", "panda", "--out", str(tmp_path / "c.json")])
     msg = str(e.value)
@@ -467,7 +468,7 @@ def test_image_cli_bad_inputs(board_views, tmp_path, args, message):
     for k, v in full.items():
         if k not in args:
             args += [k, v]
-    with pytest.raises(CLIError) as e:
+    with pytest.raises(ConfigError) as e:
         calibrate_main(args)
     assert message in str(e.value)
 
@@ -475,9 +476,9 @@ def test_image_cli_bad_inputs(board_views, tmp_path, args, message):
 def test_parse_board():
     assert parse_board("9x6", 0.025) == Board(9, 6, 0.025)
     assert parse_board(" 7 X 6 ", 0.03) == Board(7, 6, 0.03)
-    with pytest.raises(CLIError, match="> 0"):
+    with pytest.raises(ConfigError, match="> 0"):
         parse_board("9x6", 0.0)
-    with pytest.raises(CLIError, match="at least 3x2"):
+    with pytest.raises(ConfigError, match="at least 3x2"):
         parse_board("2x1", 0.02)
 
 
@@ -485,14 +486,14 @@ def test_hand_eye_needs_three_posed_images(board_views, tmp_path):
     folder, poses, _, _ = board_views
     images = {n: cv2.imread(str(folder / n), cv2.IMREAD_GRAYSCALE) for n in sorted(poses)[:7]}
     two = {n: np.eye(4) for n in sorted(poses)[:2]}
-    with pytest.raises(CLIError, match="at least 3 images with both a detected board and a robot pose, got 2"):
+    with pytest.raises(ConfigError, match="at least 3 images with both a detected board and a robot pose, got 2"):
         calibrate_from_images(images, BOARD, "panda", "workspace", robot_poses=two)
 
 
 def test_detects_on_large_images_through_downscaling(board_views, monkeypatch):
     """Images larger than DETECT_MAX_SIDE are searched downscaled and refined at full size."""
-    import modattn_data.calibrate as cal
-    from modattn_data.calibrate import detect_corners
+    import modattn_data.label.calibrate as cal
+    from modattn_data.label.calibrate import detect_corners
 
     folder, *_ = board_views
     gray = cv2.imread(str(folder / "view_03.png"), cv2.IMREAD_GRAYSCALE)
@@ -507,9 +508,9 @@ def test_hand_eye_refuses_rotation_free_poses(board_views):
     images = {n: cv2.imread(str(folder / n), cv2.IMREAD_GRAYSCALE) for n in sorted(poses)}
     # Translations only: the camera pose is unobservable.
     same_rotation = {n: _pose(np.eye(3), (invert_pose(T_WORLD_BASE) @ T)[:3, 3]) for n, T in poses.items()}
-    with pytest.raises(CLIError, match="hardly differ or all turn about one axis"):
+    with pytest.raises(ConfigError, match="hardly differ or all turn about one axis"):
         calibrate_from_images(images, BOARD, "panda", "workspace", robot_poses=same_rotation)
     # Rotations about one axis only: still degenerate.
     one_axis = {n: _pose(_rot([0, 0, 1], 0.1 * i), [0.1 * i, 0, 0]) for i, n in enumerate(sorted(poses))}
-    with pytest.raises(CLIError, match="hardly differ or all turn about one axis"):
+    with pytest.raises(ConfigError, match="hardly differ or all turn about one axis"):
         calibrate_from_images(images, BOARD, "panda", "workspace", robot_poses=one_axis)

@@ -82,11 +82,7 @@ def test_lerobot_eval_runs_the_scene(checkpoint, tmp_path):
 
 
 def test_env_config_rejects_bad_names():
-    from modattn_data import instructions, lerobot_env, scene, tasks
-    from modattn_data.lerobot_env import ModAttnEnvConfig
-
-    assert lerobot_env.TASK_NAMES == tasks.TASK_NAMES and lerobot_env.SPLITS == tuple(instructions.SPLITS)
-    assert lerobot_env.RENDER_SAMPLES == scene.RENDER_SAMPLES
+    from modattn_data.eval.lerobot_env import ModAttnEnvConfig
 
     with pytest.raises(ValueError, match="valid robots: panda"):
         ModAttnEnvConfig(robot="pandaa")
@@ -103,7 +99,7 @@ def test_gym_env_episodes_follow_the_seed():
     import gymnasium as gym
 
     from modattn_data import lerobot_env
-    from modattn_data.gym_env import GYM_ID, ModAttnGymEnv
+    from modattn_data.eval.gym_env import GYM_ID, ModAttnGymEnv
 
     assert lerobot_env.GYM_ID == GYM_ID and GYM_ID in gym.registry
 

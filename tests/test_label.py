@@ -1,6 +1,6 @@
 """Labelling: Pinocchio FK, projection, the target rule, and the `modattn-data label` command.
 
-Ground truth comes from the simulator: `sim.ee_pos` of datasets recorded by `modattn_data.record`,
+Ground truth comes from the simulator: `sim.ee_pos` of datasets recorded by `modattn_data.record.recorder`,
 and MuJoCo's instance segmentation + depth of the scene camera for the projection check.
 """
 
@@ -13,17 +13,16 @@ import logging
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 import modattn_data  # noqa: F401  (sets MUJOCO_GL=egl before MuJoCo picks a GL backend)
-import cv2
-from modattn_data.calibration import CameraCalibration
-from modattn_data.cli import CLIError
 from modattn_data.cli import main as cli_main
-from modattn_data.kinematics import ArmKinematics, KinematicsError, grip_site_offset
-from modattn_data.label import LabelConfig, label_dataset, parse_config
-from modattn_data.labeling import (
+from modattn_data.contract import ACTION_NAMES
+from modattn_data.errors import ConfigError
+from modattn_data.label.calibration import CameraCalibration
+from modattn_data.label.compute import (
     LABEL_FEATURES,
     LabelInputs,
     compute_labels,
@@ -34,11 +33,12 @@ from modattn_data.labeling import (
     patch_mask,
     project_normalised,
 )
-from modattn_data.robots import robot_info
+from modattn_data.label.kinematics import ArmKinematics, KinematicsError, grip_site_offset
+from modattn_data.label.labeler import LabelConfig, label_dataset, parse_config
+from modattn_data.sim.robots import robot_info
 
 SIM_ROBOTS = ("panda", "ur5e", "kinova3")
 CAMERA = 64
-ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -107,7 +107,7 @@ def synth_dataset(root: Path, *, n_ep=2, n_fr=12, sim=True, state=True, nan_fram
 @pytest.fixture(scope="module")
 def calibs(tmp_path_factory):
     """Exact calibrations of the simulated camera at 64 px, one per robot."""
-    from modattn_data.calibrate import sim_calibration
+    from modattn_data.label.calibrate import sim_calibration
 
     d = tmp_path_factory.mktemp("calib")
     return {r: sim_calibration(r, camera_size=CAMERA).save(d / f"{r}_{CAMERA}.json") for r in SIM_ROBOTS}
@@ -115,8 +115,8 @@ def calibs(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    """One pick episode per robot recorded by `modattn_data.record` at 64 px."""
-    from modattn_data.record import RecordConfig, record
+    """One pick episode per robot recorded by `modattn_data.record.recorder` at 64 px."""
+    from modattn_data.record.recorder import RecordConfig, record
 
     d = tmp_path_factory.mktemp("recorded")
     out = {}
@@ -182,9 +182,9 @@ def test_projection_lands_on_segmentation(robot):
     """
     from robosuite.utils.camera_utils import get_real_depth_map
 
-    from modattn_data.calibrate import calibration_from_sim
-    from modattn_data.objects import OBJECT_NAMES
-    from modattn_data.scene import make_env
+    from modattn_data.label.calibrate import calibration_from_sim
+    from modattn_data.sim.objects import OBJECT_NAMES
+    from modattn_data.sim.scene import make_env
 
     size, n_states = 96, 30
     env = make_env(robot, camera_size=size, camera_segmentations="instance", camera_depths=True)
@@ -301,7 +301,7 @@ def test_target_from_first_grasp(calibs):
 
 def test_nan_joints_flagged(calibs, tmp_path, caplog):
     src = synth_dataset(tmp_path / "nan", nan_frames=(3, 17))
-    with caplog.at_level(logging.WARNING, logger="modattn_data.label"):
+    with caplog.at_level(logging.WARNING, logger="modattn_data.label.labeler"):
         out = label_dataset(LabelConfig(root=src, calib=calibs["panda"]))
     assert any("2 of 24 frames have NaN/inf joint values" in r.getMessage() for r in caplog.records)
     df = read_table(out)
@@ -395,7 +395,7 @@ def test_real_data_rule_without_sim_features(recorded, calibs, tmp_path):
     d = ee[t] - col(truth, "sim.target_pos")[t]
     assert np.linalg.norm(d[:2]) < 0.02 and abs(d[2]) < 0.1, d
     target = json.loads((real / "meta" / "modattn_episodes.jsonl").read_text().splitlines()[0])["target"]
-    from modattn_data.objects import OBJECT_NAMES
+    from modattn_data.sim.objects import OBJECT_NAMES
 
     assert (col(df, "label.target_index") == OBJECT_NAMES.index(target)).all()
 
@@ -425,22 +425,22 @@ def _run(root, calib, *extra, tmp_path):
 def test_calibration_for_other_image_size(synth, calibs, tmp_path):
     c = CameraCalibration.load(calibs["panda"])
     big = dataclasses.replace(c, width=96, height=96, cx=47.5, cy=47.5).save(tmp_path / "c96.json")
-    with pytest.raises(CLIError, match=r"96x96.*64x64"):
+    with pytest.raises(ConfigError, match=r"96x96.*64x64"):
         _run(synth, big, tmp_path=tmp_path)
 
 
 def test_calibration_for_other_robot(synth, calibs, tmp_path):
-    with pytest.raises(CLIError, match=r"calibration is for robot 'ur5e'.*'panda'"):
+    with pytest.raises(ConfigError, match=r"calibration is for robot 'ur5e'.*'panda'"):
         _run(synth, calibs["ur5e"], tmp_path=tmp_path)
 
 
 def test_malformed_calibration(synth, tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"format_version": 1, "width": 64')
-    with pytest.raises(CLIError, match="bad calibration file.*not valid JSON"):
+    with pytest.raises(ConfigError, match="bad calibration file.*not valid JSON"):
         _run(synth, bad, tmp_path=tmp_path)
     bad.write_text(json.dumps({"format_version": 1, "width": 64}))
-    with pytest.raises(CLIError, match="missing field"):
+    with pytest.raises(ConfigError, match="missing field"):
         _run(synth, bad, tmp_path=tmp_path)
 
 
@@ -453,17 +453,17 @@ def test_urdf_with_other_joint_names(synth, calibs, tmp_path):
         <joint name="wrist" type="revolute"><parent link="l1"/><child link="tool"/><origin xyz="0 0 0.3"/>
         <axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint></robot>"""
     )
-    with pytest.raises(CLIError, match=r"\['shoulder', 'wrist'\] are not in observation.state.*joint1"):
+    with pytest.raises(ConfigError, match=r"\['shoulder', 'wrist'\] are not in observation.state.*joint1"):
         _run(synth, calibs["panda"], "--urdf", str(urdf), "--ee-frame", "tool", tmp_path=tmp_path)
-    with pytest.raises(CLIError, match="no frame 'hand'"):
+    with pytest.raises(ConfigError, match="no frame 'hand'"):
         _run(synth, calibs["panda"], "--urdf", str(urdf), "--ee-frame", "hand", tmp_path=tmp_path)
-    with pytest.raises(CLIError, match="--urdf needs --ee-frame"):
+    with pytest.raises(ConfigError, match="--urdf needs --ee-frame"):
         _run(synth, calibs["panda"], "--urdf", str(urdf), tmp_path=tmp_path)
 
 
 def test_urdf_robot_is_labelled(calibs, tmp_path):
     """A robot given as a model file + EE frame + tool offset labels like the built-in robot."""
-    from modattn_data.kinematics import robosuite_robot_xml
+    from modattn_data.label.kinematics import robosuite_robot_xml
 
     arm = ArmKinematics.for_robosuite("Panda")
     q = np.random.default_rng(0).uniform(-1, 1, (50, 7))
@@ -479,24 +479,24 @@ def test_urdf_robot_is_labelled(calibs, tmp_path):
 
 def test_missing_features(calibs, tmp_path):
     no_state = synth_dataset(tmp_path / "nostate", state=False, n_ep=1, n_fr=4)
-    with pytest.raises(CLIError, match="observation.state is missing.*modattn-data record"):
+    with pytest.raises(ConfigError, match="observation.state is missing.*modattn-data record"):
         _run(no_state, calibs["panda"], tmp_path=tmp_path)
     no_target = synth_dataset(tmp_path / "notarget", sim=False, n_ep=1, n_fr=4)
     info = json.loads((no_target / "meta" / "info.json").read_text())
     assert "sim.target_pos" not in info["features"]
     out = _run(no_target, calibs["panda"], tmp_path=tmp_path)  # falls back to the first-grasp rule
     assert json.loads((out / "meta" / "modattn_labeling.json").read_text())["target_rule"] == "first-grasp:action"
-    with pytest.raises(CLIError, match="not a LeRobot dataset.*modattn-data record"):
+    with pytest.raises(ConfigError, match="not a LeRobot dataset.*modattn-data record"):
         _run(tmp_path, calibs["panda"], tmp_path=tmp_path)
 
 
 def test_bad_hierarchy_and_cli_exit_code(synth, calibs, tmp_path, capsys):
     spec = tmp_path / "spec.json"
     spec.write_text(json.dumps({"modules": [{"name": "A", "inputs": ["B"]}]}))
-    with pytest.raises(CLIError, match="bad hierarchy spec.*reads 'B'"):
+    with pytest.raises(ConfigError, match="bad hierarchy spec.*reads 'B'"):
         _run(synth, calibs["panda"], "--hierarchy", str(spec), tmp_path=tmp_path)
     spec.write_text(json.dumps({"modules": [{"name": "OBST2D", "inputs": ["image:obstacle"], "target": "label.obst_uv"}]}))
-    with pytest.raises(CLIError, match="regresses 'label.obst_uv'"):
+    with pytest.raises(ConfigError, match="regresses 'label.obst_uv'"):
         _run(synth, calibs["panda"], "--hierarchy", str(spec), tmp_path=tmp_path)
     rc = cli_main(["label", "--root", str(synth), "--calib", str(tmp_path / "nope.json")])
     err = capsys.readouterr().err.strip()

@@ -10,9 +10,9 @@ import math
 
 import pytest
 import torch
-
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+
 from modattn_train.configuration_modattn import ModAttnConfig
 from modattn_train.curriculum import Curriculum
 from modattn_train.losses import attention_on, pair_heads, supervised_attention_loss, uv_to_patch

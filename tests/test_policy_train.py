@@ -70,7 +70,7 @@ def test_lerobot_train_on_recorded_labelled_data_and_transfer(tmp_path):
     assert (ckpt / "model.safetensors").exists() and (ckpt / "policy_preprocessor.json").exists()
 
     # held-out module errors, overall and per target object
-    from modattn_train.evaluate_modules import main as evaluate_modules
+    from modattn_data.eval.module_errors import main as evaluate_modules
 
     report = tmp_path / "modules.json"
     assert evaluate_modules(["--policy", str(ckpt), "--root", str(lab), "--repo-id", "local/lab",

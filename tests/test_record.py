@@ -14,15 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from modattn_data.cli import CLIError, main as cli_main
-from modattn_data.episode import SETTLE_STEPS, run_expert_episode
-from modattn_data.experts import make_expert
-from modattn_data.instructions import VERBS, generate, phrasings, phrasings_in_split, split_of
-from modattn_data.objects import OBJECT_NAMES
-from modattn_data.record import EPISODES_META, RECORDING_META, RecordConfig, record
-from modattn_data.robots import TESTED_ROBOTS
-from modattn_data.scene import make_env
-from modattn_data.tasks import TASK_NAMES
+from modattn_data.cli import main as cli_main
+from modattn_data.errors import ConfigError
+from modattn_data.record.recorder import EPISODES_META, RECORDING_META, RecordConfig, record
+from modattn_data.sim.episode import SETTLE_STEPS, run_expert_episode
+from modattn_data.sim.experts import make_expert
+from modattn_data.sim.instructions import VERBS, generate, phrasings, phrasings_in_split, split_of
+from modattn_data.sim.objects import OBJECT_NAMES
+from modattn_data.sim.robots import TESTED_ROBOTS
+from modattn_data.sim.scene import make_env
+from modattn_data.sim.tasks import TASK_NAMES
 
 SIZE = 48  # small camera for fast tests
 
@@ -66,7 +67,7 @@ def test_scene_builds_and_places_six_objects(robot):
 
 
 def test_render_settings_reach_the_model_and_forking_stops_after_rendering():
-    from modattn_data.processes import can_fork
+    from modattn_data.record.processes import can_fork
 
     env = make_env("panda", camera_size=32, render_samples=4)
     env.reset()
@@ -83,7 +84,7 @@ def test_render_settings_reach_the_model_and_forking_stops_after_rendering():
 
 
 def test_part_writer_reports_a_failed_episode(tmp_path):
-    from modattn_data.part_writer import PartWriter, PartWriterError
+    from modattn_data.record.part_writer import PartWriter, PartWriterError
 
     core = max(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     writer = PartWriter(background=True, core=core)
@@ -97,7 +98,7 @@ def test_part_writer_reports_a_failed_episode(tmp_path):
             writer.flush()
         assert not part.exists()
         if sys.platform.startswith("linux"):  # a background writer yields the CPU to the simulation
-            from modattn_data.processes import BACKGROUND_NICENESS
+            from modattn_data.record.processes import BACKGROUND_NICENESS
 
             assert os.getpriority(os.PRIO_PROCESS, writer._process.pid) == BACKGROUND_NICENESS
             assert os.sched_getaffinity(writer._process.pid) == {core}  # and keeps to its core
@@ -111,7 +112,7 @@ def test_part_writer_reports_a_failed_episode(tmp_path):
 
 
 def test_part_writer_sends_frames_in_batches_and_in_order(tmp_path):
-    from modattn_data.part_writer import FRAMES_PER_REQUEST, PartWriter
+    from modattn_data.record.part_writer import FRAMES_PER_REQUEST, PartWriter
 
     writer = PartWriter()
     sent: list[tuple] = []
@@ -145,7 +146,7 @@ _SLOTS_ROUNDTRIP = """
 import sys
 from pathlib import Path
 import numpy as np
-import modattn_data.part_writer as part_writer
+import modattn_data.record.part_writer as part_writer
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 part_writer.SLOTS_BYTES = 1  # the smallest ring: 8 slots, reused
@@ -193,7 +194,7 @@ def test_image_embedding_is_skipped_only_when_nothing_needs_it(tmp_path, monkeyp
     import lerobot.datasets.dataset_writer as dataset_writer
     from PIL import Image
 
-    from modattn_data.lerobot_speedups import skip_needless_image_embedding
+    from modattn_data.record.lerobot_speedups import skip_needless_image_embedding
 
     lerobot_embed_images = dataset_writer.embed_images
     monkeypatch.setattr(dataset_writer, "embed_images", lerobot_embed_images)  # restored after the test
@@ -225,7 +226,7 @@ def _encode_small_video(root: Path, frames: list[np.ndarray]) -> list[bytes]:
     import av
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from modattn_data.video_codecs import rgb_encoder
+    from modattn_data.record.video_codecs import rgb_encoder
 
     size = frames[0].shape[0]
     features = {"observation.images.cam": {"dtype": "video", "shape": (size, size, 3),
@@ -245,7 +246,7 @@ def _encode_small_video(root: Path, frames: list[np.ndarray]) -> list[bytes]:
 def test_frames_reach_the_encoder_without_pil_and_encode_the_same(tmp_path, monkeypatch):
     import lerobot.datasets.video_utils as video_utils
 
-    from modattn_data.lerobot_speedups import encode_frames_from_arrays
+    from modattn_data.record.lerobot_speedups import encode_frames_from_arrays
 
     monkeypatch.setattr(video_utils, "Image", video_utils.Image)  # restored after the test
     monkeypatch.setattr(video_utils, "av", video_utils.av)
@@ -270,7 +271,7 @@ def test_datasets_in_the_part_writer_get_random_fingerprints(monkeypatch):
     import datasets
     import datasets.arrow_dataset as arrow_dataset
 
-    from modattn_data.lerobot_speedups import random_dataset_fingerprints
+    from modattn_data.record.lerobot_speedups import random_dataset_fingerprints
 
     monkeypatch.setattr(arrow_dataset, "generate_fingerprint", arrow_dataset.generate_fingerprint)
     table = {"index": list(range(50))}
@@ -284,7 +285,7 @@ def test_datasets_in_the_part_writer_get_random_fingerprints(monkeypatch):
 
 
 def test_level_counts_equal_bincount_for_any_channel_count():
-    from modattn_data.lerobot_speedups import level_counts
+    from modattn_data.record.lerobot_speedups import level_counts
 
     rng = np.random.default_rng(5)
     for channels in (1, 3, 4, 6):  # 6: more than OpenCV takes, counted with NumPy
@@ -302,7 +303,7 @@ def test_level_counts_equal_bincount_for_any_channel_count():
 def test_image_statistics_from_level_counts_match_lerobot(monkeypatch):
     import lerobot.datasets.compute_stats as compute_stats
 
-    from modattn_data.lerobot_speedups import count_image_statistics
+    from modattn_data.record.lerobot_speedups import count_image_statistics
 
     lerobot_stats = compute_stats.RunningQuantileStats
     monkeypatch.setattr(compute_stats, "RunningQuantileStats", lerobot_stats)  # restored after the test
@@ -466,7 +467,7 @@ def test_workers_give_the_same_episodes(recorded, tmp_path):
 def test_workers_get_the_last_episodes_in_the_order_that_ends_soonest(tmp_path):
     """Episodes go to free workers by index; the last few in the order expected to end the
     recording soonest, from the lengths of finished episodes of the same task (else of all)."""
-    from modattn_data.record import EpisodeOrder, EpisodeSpec
+    from modattn_data.record.recorder import EpisodeOrder, EpisodeSpec
 
     cfg = RecordConfig(robot="panda", task="all", episodes=12, root=str(tmp_path / "ds"))
     assert [EpisodeSpec.make(cfg, i).task for i in (0, 1, 2, 8, 9, 10, 11)] == [
@@ -513,7 +514,7 @@ def test_resume_after_kill_keeps_finished_episodes(tmp_path):
     assert (parts / "episode_000000").exists(), "the first episode should have finished before the kill"
     assert not (root / "meta" / "info.json").exists()
     # Without --resume the interrupted recording is not silently overwritten.
-    with pytest.raises(CLIError, match="--resume"):
+    with pytest.raises(ConfigError, match="--resume"):
         record(RecordConfig(robot="kinova3", task="pick", episodes=3, root=str(root), camera_size=32, quiet=True))
     first = (parts / "episode_000000" / "meta" / EPISODES_META).read_text()
     record(RecordConfig(robot="kinova3", task="pick", episodes=3, root=str(root), camera_size=32, resume=True, quiet=True))
@@ -521,12 +522,12 @@ def test_resume_after_kill_keeps_finished_episodes(tmp_path):
     assert len(episodes) == 3 and json.loads(first)["layout"] == episodes[0]["layout"]
     assert not parts.exists()
     # Resuming with another robot is refused with the reason.
-    with pytest.raises(CLIError, match="robot"):
+    with pytest.raises(ConfigError, match="robot"):
         record(RecordConfig(robot="panda", task="pick", episodes=4, root=str(root), camera_size=32, resume=True, quiet=True))
 
 
 def test_finished_units_and_stale_parts(tmp_path):
-    from modattn_data.record import _drop_parts_inside_shards, finished_units
+    from modattn_data.record.recorder import _drop_parts_inside_shards, finished_units
 
     for name in ("episode_000000", "episode_000001", "shard_000000_000001", "episode_000002", "episode_000003.tmp"):
         (tmp_path / name).mkdir()
@@ -542,7 +543,7 @@ def test_background_shards_and_resume_give_the_same_dataset(recorded, tmp_path, 
 
     import pandas as pd
 
-    import modattn_data.record as rec
+    import modattn_data.record.recorder as rec
 
     monkeypatch.setattr(rec, "SHARD_EPISODES", 2)
     root = tmp_path / "sharded"
@@ -603,7 +604,7 @@ def test_lerobot_default_codec_records_and_resumes_only_with_it(tmp_path):
     ds = LeRobotDataset("modattn/panda_pick", root=root, video_backend="pyav")
     assert ds.meta.features["observation.images.workspace"]["info"]["video.codec"] == "av1"
     assert tuple(ds[0]["observation.images.workspace"].shape) == (3, SIZE, SIZE)
-    with pytest.raises(CLIError, match="video_codec: dataset has 'libsvtav1', this run asks for 'h264'"):
+    with pytest.raises(ConfigError, match="video_codec: dataset has 'libsvtav1', this run asks for 'h264'"):
         record(RecordConfig(robot="panda", task="pick", episodes=2, root=str(root), camera_size=SIZE, resume=True,
                             quiet=True))
     # recordings from before the option were written with LeRobot's default
@@ -611,7 +612,7 @@ def test_lerobot_default_codec_records_and_resumes_only_with_it(tmp_path):
     old = json.loads(meta.read_text())
     del old["video_codec"]
     meta.write_text(json.dumps(old))
-    with pytest.raises(CLIError, match="video_codec: dataset has 'libsvtav1'"):
+    with pytest.raises(ConfigError, match="video_codec: dataset has 'libsvtav1'"):
         record(RecordConfig(robot="panda", task="pick", episodes=2, root=str(root), camera_size=SIZE, resume=True,
                             quiet=True))
 
@@ -621,7 +622,7 @@ def test_ffmpeg_messages_stay_off_stderr():
     summary per video unless the recorder's processes lower FFmpeg's level."""
     script = """
 import sys, av, numpy as np
-from modattn_data.video_codecs import quiet_ffmpeg_log, rgb_encoder
+from modattn_data.record.video_codecs import quiet_ffmpeg_log, rgb_encoder
 if sys.argv[1] == "quiet":
     quiet_ffmpeg_log()
 av.logging.restore_default_callback()
@@ -665,12 +666,12 @@ def test_episode_metadata_from_arrow_matches_lerobot(recorded, tmp_path):
 
 
 def test_existing_dataset_is_not_overwritten(recorded):
-    with pytest.raises(CLIError, match="already holds a dataset with 2 episodes"):
+    with pytest.raises(ConfigError, match="already holds a dataset with 2 episodes"):
         record(RecordConfig(robot="panda", task="all", episodes=3, root=str(recorded["panda"]), camera_size=SIZE, quiet=True))
 
 
 def test_background_merges_grow_in_tiers_and_take_all_in_the_final_stretch(tmp_path, monkeypatch):
-    import modattn_data.record as rec
+    import modattn_data.record.recorder as rec
 
     monkeypatch.setattr(rec, "SHARD_EPISODES", 2)
 

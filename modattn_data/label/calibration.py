@@ -6,7 +6,7 @@ points (end effector, target object) into the image with it; `modattn-data calib
 
 Stable API (used by `modattn-data label`)::
 
-    from modattn_data.calibration import CameraCalibration
+    from modattn_data.label.calibration import CameraCalibration
     calib = CameraCalibration.load("calibration/panda_workspace_224.json")
     calib.check_matches(image_size=(width, height), robot="panda")   # raises CalibrationMismatch
     uv_px, in_front = calib.project(points_base)   # (N, 3) metres -> (N, 2) pixels, (N,) bool
@@ -37,23 +37,25 @@ from pathlib import Path
 
 import numpy as np
 
+from modattn_data.errors import ModAttnError
+
 FORMAT_VERSION = 1
 SOURCES = ("sim", "checkerboard", "hand-eye")
 VALID_DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)
 _ROTATION_TOLERANCE = 1e-4  # |R^T R - I| allowed in a file (ours are exact to ~1e-15)
 
 
-class CalibrationError(ValueError):
+class CalibrationError(ModAttnError, ValueError):
     """A calibration file or value is malformed."""
 
 
-class CalibrationMismatch(ValueError):
+class CalibrationMismatch(ModAttnError, ValueError):
     """A calibration is used with images or a robot it was not made for."""
 
 
 def _robot_key(name: str) -> str:
     """Canonical robot name: the short name for built-in robots (robosuite names accepted), else lower-case."""
-    from modattn_data.robots import robot_info
+    from modattn_data.sim.robots import robot_info
 
     try:
         return robot_info(name).name

@@ -16,7 +16,6 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
 import numpy as np
-
 import robosuite
 import robosuite.macros as macros
 from robosuite.controllers import load_composite_controller_config
@@ -25,8 +24,10 @@ from robosuite.models.arenas import TableArena
 from robosuite.models.tasks import ManipulationTask
 from robosuite.utils import transform_utils as T
 
-from modattn_data.objects import OBJECT_NAMES, make_objects
-from modattn_data.robots import robot_info
+from modattn_data.contract import CONTROL_FREQ, RENDER_SAMPLES
+from modattn_data.contract import DEFAULT_CAMERA as WORKSPACE_CAMERA
+from modattn_data.sim.objects import OBJECT_NAMES, make_objects
+from modattn_data.sim.robots import robot_info
 
 logger = logging.getLogger(__name__)
 
@@ -39,17 +40,14 @@ TABLE_TOP_Z = 0.8
 PLACEMENT_X = (-0.17, 0.10)
 PLACEMENT_Y = (-0.24, 0.24)
 MIN_GAP = 0.035  # free space between two objects' footprints, metres
-WORKSPACE_CAMERA = "workspace"
 # Camera in front of the table, looking back at the robot and down on the workspace.
 WORKSPACE_CAMERA_POS = np.array([0.75, 0.0, 1.55])
 WORKSPACE_CAMERA_LOOKAT = np.array([-0.12, 0.0, 0.82])
 WORKSPACE_CAMERA_FOVY = 50.0
-CONTROL_FREQ = 20
 # Multisample anti-aliasing of camera images. MuJoCo's default is 4; without a GPU, Mesa's llvmpipe
 # then spends most of a frame on the 4 samples per pixel and spreads it over every core, so one
 # recording process fills the machine. 0 renders a 224 px frame ~1.8x faster on one core
 # (`benchmarks/render_threads.py`, docs/record.md) at a mean image change of about 1/255.
-RENDER_SAMPLES = (0, 2, 4, 8)
 DEFAULT_RENDER_SAMPLES = 0
 FLOOR_REFLECTANCE = 0.0  # robosuite's arena floor has 0.01; see _drop_floor_reflection
 
@@ -329,7 +327,7 @@ def make_env(
     render_samples: int = DEFAULT_RENDER_SAMPLES,
     **kwargs,
 ) -> ModAttnTableEnv:
-    """Build the scene for a robot given by its short name (see `modattn_data.robots.ROBOTS`)."""
+    """Build the scene for a robot given by its short name (see `modattn_data.sim.robots.ROBOTS`)."""
     info = robot_info(robot)
     if camera_size < 16 or camera_size > 2048:
         raise ValueError(f"camera size must be between 16 and 2048 pixels, got {camera_size}")

@@ -12,9 +12,9 @@ from typing import Callable
 
 import numpy as np
 
-from modattn_data.experts import make_expert
-from modattn_data.scene import ModAttnTableEnv
-from modattn_data.tasks import TaskMonitor
+from modattn_data.sim.experts import make_expert
+from modattn_data.sim.scene import ModAttnTableEnv
+from modattn_data.sim.tasks import TaskMonitor
 
 SETTLE_STEPS = 5
 

@@ -1,8 +1,8 @@
-"""`modattn-data calibrate`: write a `CameraCalibration` file (see `modattn_data.calibration`).
+"""`modattn-data calibrate`: write a `CameraCalibration` file (see `modattn_data.label.calibration`).
 
 Two sources:
 
-- ``--sim``: the exact calibration of a camera of the simulated scene (`modattn_data.scene.make_env`),
+- ``--sim``: the exact calibration of a camera of the simulated scene (`modattn_data.sim.scene.make_env`),
   read from MuJoCo through robosuite's `camera_utils` and expressed in the robot base frame
   (the `robot0_base` body).
 - ``--images DIR``: a real camera from checkerboard images (OpenCV: findChessboardCorners,
@@ -29,8 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from modattn_data.calibration import CalibrationError, CameraCalibration
-from modattn_data.cli import CLIError, echo
+from modattn_data.cli import echo
+from modattn_data.errors import ConfigError
+from modattn_data.label.calibration import CalibrationError, CameraCalibration
 
 logger = logging.getLogger(__name__)
 
@@ -74,17 +75,17 @@ def calibration_from_sim(sim, camera: str, width: int, height: int, robot: str) 
 
     names = [sim.model.camera_id2name(i) for i in range(sim.model.ncam)]
     if camera not in names:
-        raise CLIError(f"the scene has no camera {camera!r}; its cameras: {', '.join(names)}")
+        raise ConfigError(f"the scene has no camera {camera!r}; its cameras: {', '.join(names)}")
     cam_id = sim.model.camera_name2id(camera)
     body = int(sim.model.cam_bodyid[cam_id])
     if int(sim.model.body_weldid[body]) != 0:  # not welded to the world: it moves with a joint
-        raise CLIError(
+        raise ConfigError(
             f"camera {camera!r} is mounted on body {sim.model.body_id2name(body)!r}, which moves (e.g. with the arm); "
             "a calibration file holds one fixed camera pose in the base frame — choose a static camera "
             f"({', '.join(n for i, n in enumerate(names) if sim.model.body_weldid[sim.model.cam_bodyid[i]] == 0)})"
         )
     if hasattr(sim.model, "cam_sensorsize") and np.any(np.asarray(sim.model.cam_sensorsize[cam_id]) > 0):
-        raise CLIError(
+        raise ConfigError(
             f"camera {camera!r} is defined by sensorsize/focal (not fovy); robosuite's intrinsic matrix "
             "ignores those, so this command cannot calibrate it — define the camera with fovy"
         )
@@ -109,19 +110,19 @@ def calibration_from_sim(sim, camera: str, width: int, height: int, robot: str) 
         source="sim",
         distortion=[],
         reprojection_rms_px=None,
-        notes=f"exact simulated camera (fovy {float(sim.model.cam_fovy[cam_id]):.4f} deg), modattn_data.scene",
+        notes=f"exact simulated camera (fovy {float(sim.model.cam_fovy[cam_id]):.4f} deg), modattn_data.sim.scene",
     )
 
 
 def sim_calibration(robot: str, camera: str = "workspace", camera_size: int = 224) -> CameraCalibration:
     """Build the simulated scene for `robot` and return the calibration of its camera `camera`."""
-    from modattn_data.robots import robot_info
-    from modattn_data.scene import make_env
+    from modattn_data.sim.robots import robot_info
+    from modattn_data.sim.scene import make_env
 
     try:
         info = robot_info(robot)
     except ValueError as e:
-        raise CLIError(str(e)) from None
+        raise ConfigError(str(e)) from None
     # No rendering needed: camera matrices come from the model.
     env = make_env(
         info.name, camera_size=camera_size, cameras=(), use_camera_obs=False, has_offscreen_renderer=False
@@ -154,21 +155,21 @@ class Board:
 def parse_board(spec: str, square: float) -> Board:
     m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", spec or "")
     if not m:
-        raise CLIError(
+        raise ConfigError(
             f"cannot parse --board {spec!r}: give the number of INNER corners as COLSxROWS, e.g. --board 9x6"
         )
     cols, rows = int(m.group(1)), int(m.group(2))
     if cols < 3 or rows < 2 or min(cols, rows) < 2:
-        raise CLIError(f"--board {spec}: need at least 3x2 inner corners")
+        raise ConfigError(f"--board {spec}: need at least 3x2 inner corners")
     if (cols + rows) % 2 == 0:
-        raise CLIError(
+        raise ConfigError(
             f"--board {spec}: COLS + ROWS must be odd (e.g. 9x6, 7x6) so the board's orientation is unambiguous; "
             "with both even or both odd a 180-degree turn of the board looks the same"
         )
     if not (square > 0 and np.isfinite(square)):
-        raise CLIError(f"--square must be the checker square size in metres (> 0), got {square}")
+        raise ConfigError(f"--square must be the checker square size in metres (> 0), got {square}")
     if square > 1.0:
-        raise CLIError(f"--square {square}: the square size is in METRES (e.g. 0.025 for 25 mm)")
+        raise ConfigError(f"--square {square}: the square size is in METRES (e.g. 0.025 for 25 mm)")
     return Board(cols, rows, float(square))
 
 
@@ -228,12 +229,12 @@ def detect_corners(gray: np.ndarray, board: Board) -> np.ndarray | None:
 
 def list_images(directory: Path) -> list[Path]:
     if not directory.exists():
-        raise CLIError(f"--images {directory}: no such directory")
+        raise ConfigError(f"--images {directory}: no such directory")
     if not directory.is_dir():
-        raise CLIError(f"--images {directory}: not a directory (give the folder holding the checkerboard images)")
+        raise ConfigError(f"--images {directory}: not a directory (give the folder holding the checkerboard images)")
     files = sorted(p for p in directory.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
-        raise CLIError(f"--images {directory}: no images ({', '.join(IMAGE_SUFFIXES)}) in the directory")
+        raise ConfigError(f"--images {directory}: no images ({', '.join(IMAGE_SUFFIXES)}) in the directory")
     return files
 
 
@@ -253,20 +254,20 @@ def load_gray_images(files: list[Path]) -> tuple[dict[str, np.ndarray], dict[str
 
 def _read_json(path: Path, flag: str):
     if not path.is_file():
-        raise CLIError(f"{flag} {path}: no such file")
+        raise ConfigError(f"{flag} {path}: no such file")
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise CLIError(f"{flag} {path}: not valid JSON ({e})") from None
+        raise ConfigError(f"{flag} {path}: not valid JSON ({e})") from None
 
 
 def _pose(value, what: str) -> np.ndarray:
-    from modattn_data.calibration import _as_pose
+    from modattn_data.label.calibration import _as_pose
 
     try:
         pose = _as_pose(value, what, tolerance=INPUT_ROTATION_TOLERANCE)
     except CalibrationError as e:
-        raise CLIError(str(e)) from None
+        raise ConfigError(str(e)) from None
     u, _, vt = np.linalg.svd(pose[:3, :3])  # poses typed with few decimals: nearest rotation
     pose[:3, :3] = u @ vt
     return pose
@@ -276,12 +277,12 @@ def read_board_pose(path: Path) -> tuple[str, np.ndarray]:
     """`{"image": "<file name in --images>", "T_base_board": 4x4}` (board frame: see module doc)."""
     data = _read_json(path, "--board-pose")
     if not isinstance(data, dict) or "image" not in data or "T_base_board" not in data:
-        raise CLIError(
+        raise ConfigError(
             f"--board-pose {path}: expected a JSON object with keys \"image\" (an image file name) and "
             "\"T_base_board\" (4x4 pose of the board in the robot base frame, metres)"
         )
     if not isinstance(data["image"], str):
-        raise CLIError(f"--board-pose {path}: \"image\" must be an image file name, got {data['image']!r}")
+        raise ConfigError(f"--board-pose {path}: \"image\" must be an image file name, got {data['image']!r}")
     return data["image"], _pose(data["T_base_board"], f"--board-pose {path}: T_base_board")
 
 
@@ -289,7 +290,7 @@ def read_robot_poses(path: Path) -> dict[str, np.ndarray]:
     """`{"T_base_ee": {"<image file name>": 4x4, ...}}`: end-effector pose in the base frame per image."""
     data = _read_json(path, "--robot-poses")
     if not isinstance(data, dict) or not isinstance(data.get("T_base_ee"), dict) or not data["T_base_ee"]:
-        raise CLIError(
+        raise ConfigError(
             f"--robot-poses {path}: expected a JSON object {{\"T_base_ee\": {{\"<image file name>\": 4x4 pose, ...}}}} "
             "with the end-effector pose in the robot base frame (metres) for each image"
         )
@@ -323,7 +324,7 @@ def _check_rotation_diversity(poses: list[np.ndarray]) -> None:
     rotvecs = np.array([cv2.Rodrigues(R0.T @ T[:3, :3])[0].reshape(3) for T in poses[1:]])
     s = np.linalg.svd(rotvecs, compute_uv=False) if len(rotvecs) >= 2 else np.zeros(2)
     if s[1] / np.sqrt(len(rotvecs)) < np.deg2rad(MIN_HAND_EYE_ROTATION_DEG):
-        raise CLIError(
+        raise ConfigError(
             "the end-effector orientations in --robot-poses hardly differ or all turn about one axis "
             f"(second spread {np.degrees(s[1] / np.sqrt(len(rotvecs))):.1f} deg < {MIN_HAND_EYE_ROTATION_DEG} deg): "
             "hand-eye calibration cannot find the camera from them; take shots with the gripper turned "
@@ -346,16 +347,16 @@ def calibrate_from_images(
     from tqdm import tqdm
 
     if (board_pose is None) == (robot_poses is None):
-        raise CLIError("give exactly one of --board-pose FILE (board at a known pose) or --robot-poses FILE (hand-eye)")
+        raise ConfigError("give exactly one of --board-pose FILE (board at a known pose) or --robot-poses FILE (hand-eye)")
     if distortion_model not in DISTORTION_MODELS:
-        raise CLIError(f"--distortion {distortion_model!r}: choose one of {', '.join(DISTORTION_MODELS)}")
+        raise ConfigError(f"--distortion {distortion_model!r}: choose one of {', '.join(DISTORTION_MODELS)}")
     failed = dict(unreadable or {})
     if not images:
-        raise CLIError("no readable images: " + "; ".join(f"{k}: {v}" for k, v in failed.items()))
+        raise ConfigError("no readable images: " + "; ".join(f"{k}: {v}" for k, v in failed.items()))
     sizes = {(img.shape[1], img.shape[0]) for img in images.values()}
     if len(sizes) > 1:
         listing = ", ".join(f"{n}: {img.shape[1]}x{img.shape[0]}" for n, img in images.items())
-        raise CLIError(f"the images have different sizes ({listing}); calibrate one camera resolution at a time")
+        raise ConfigError(f"the images have different sizes ({listing}); calibrate one camera resolution at a time")
     width, height = sizes.pop()
 
     corners: dict[str, np.ndarray] = {}
@@ -367,7 +368,7 @@ def calibrate_from_images(
             corners[name] = c
     if len(corners) < MIN_IMAGES:
         detail = "; ".join(f"{k}: {v}" for k, v in sorted(failed.items()))
-        raise CLIError(
+        raise ConfigError(
             f"only {len(corners)} of {len(images) + len(unreadable or {})} images have a detected "
             f"{board.cols}x{board.rows} board (need at least {MIN_IMAGES}); failed: {detail}. "
             "Check --board (INNER corners, COLSxROWS) and take more images with the whole board visible"
@@ -398,16 +399,16 @@ def calibrate_from_images(
     if board_pose is not None:
         image, T_base_board = board_pose
         if image not in images and image not in failed:
-            raise CLIError(
+            raise ConfigError(
                 f"--board-pose: image {image!r} is not among the images in --images ({', '.join(sorted(images))})"
             )
         if image not in corners:
-            raise CLIError(
+            raise ConfigError(
                 f"--board-pose: the board was not detected in {image!r} ({failed.get(image)}); choose another image"
             )
         ok, rv, tv = cv2.solvePnP(objp, corners[image], K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
         if not ok:
-            raise CLIError(f"--board-pose: solvePnP failed on {image!r}")
+            raise ConfigError(f"--board-pose: solvePnP failed on {image!r}")
         T_cb = _rvec_tvec_to_pose(rv, tv)
         T_base_cam = T_base_board @ invert_pose(T_cb)
         source = "checkerboard"
@@ -417,9 +418,9 @@ def calibrate_from_images(
         missing = [n for n in names if n not in robot_poses]
         unknown = sorted(set(robot_poses) - set(images) - set(failed))
         if unknown:
-            raise CLIError(f"--robot-poses names images that are not in --images: {', '.join(unknown)}")
+            raise ConfigError(f"--robot-poses names images that are not in --images: {', '.join(unknown)}")
         if len(with_pose) < 3:
-            raise CLIError(
+            raise ConfigError(
                 f"hand-eye calibration needs at least 3 images with both a detected board and a robot pose, "
                 f"got {len(with_pose)} (images without a pose: {', '.join(missing) or 'none'})"
             )
@@ -524,15 +525,15 @@ def parse_config(argv: list[str] | None) -> CalibrateConfig:
 
 
 def validate_config(cfg: CalibrateConfig) -> None:
-    from modattn_data.robots import ROBOTS, robot_info
+    from modattn_data.sim.robots import ROBOTS, robot_info
 
     if not cfg.robot.strip():
-        raise CLIError("--robot must not be empty")
+        raise ConfigError("--robot must not be empty")
     if cfg.sim:
         try:
             cfg.robot = robot_info(cfg.robot).name
         except ValueError as e:
-            raise CLIError(str(e)) from None
+            raise ConfigError(str(e)) from None
     else:
         try:
             cfg.robot = robot_info(cfg.robot).name
@@ -542,28 +543,28 @@ def validate_config(cfg: CalibrateConfig) -> None:
                            cfg.robot, ", ".join(ROBOTS))
             cfg.robot = cfg.robot.strip()
     if not cfg.camera.strip():
-        raise CLIError("--camera must not be empty")
+        raise ConfigError("--camera must not be empty")
     if cfg.out.exists() and cfg.out.is_dir():
-        raise CLIError(f"--out {cfg.out} is a directory; give a file name such as {cfg.out / 'calib.json'}")
+        raise ConfigError(f"--out {cfg.out} is a directory; give a file name such as {cfg.out / 'calib.json'}")
     if cfg.out.suffix.lower() != ".json":
-        raise CLIError(f"--out {cfg.out}: the calibration is a JSON file; use a .json name")
+        raise ConfigError(f"--out {cfg.out}: the calibration is a JSON file; use a .json name")
     if cfg.sim:
         for flag in ("images", "board", "square", "board_pose", "robot_poses"):
             if getattr(cfg, flag) is not None:
-                raise CLIError(f"--{flag.replace('_', '-')} is for --images; --sim reads the simulated camera")
+                raise ConfigError(f"--{flag.replace('_', '-')} is for --images; --sim reads the simulated camera")
         if cfg.camera_size is None:
             cfg.camera_size = 224
         if not 16 <= cfg.camera_size <= 2048:
-            raise CLIError(f"--camera-size must be between 16 and 2048 pixels, got {cfg.camera_size}")
+            raise ConfigError(f"--camera-size must be between 16 and 2048 pixels, got {cfg.camera_size}")
         return
     if cfg.camera_size is not None:
-        raise CLIError("--camera-size is for --sim; with --images the image size is that of the images")
+        raise ConfigError("--camera-size is for --sim; with --images the image size is that of the images")
     if cfg.images is None:
-        raise CLIError("give --sim (the simulated camera) or --images DIR (checkerboard images of a real camera)")
+        raise ConfigError("give --sim (the simulated camera) or --images DIR (checkerboard images of a real camera)")
     if cfg.board is None or cfg.square is None:
-        raise CLIError("--images needs --board COLSxROWS (inner corners) and --square METERS")
+        raise ConfigError("--images needs --board COLSxROWS (inner corners) and --square METERS")
     if cfg.board_pose is None and cfg.robot_poses is None:
-        raise CLIError(
+        raise ConfigError(
             "--images needs the camera's pose source: --board-pose FILE (one image of the board at a known pose "
             "in the robot base frame) or --robot-poses FILE (end-effector pose per image, board held by the gripper)"
         )
@@ -584,10 +585,10 @@ def run_images(cfg: CalibrateConfig) -> ImageCalibrationResult:
     robot_poses = read_robot_poses(cfg.robot_poses) if cfg.robot_poses else None
     names = sorted(p.name for p in files)
     if board_pose is not None and board_pose[0] not in names:
-        raise CLIError(f"--board-pose: image {board_pose[0]!r} is not among the images in {cfg.images} "
+        raise ConfigError(f"--board-pose: image {board_pose[0]!r} is not among the images in {cfg.images} "
                        f"({', '.join(names)})")
     if robot_poses is not None and not set(robot_poses) & set(names):
-        raise CLIError(f"--robot-poses: none of its image names ({', '.join(sorted(robot_poses))}) "
+        raise ConfigError(f"--robot-poses: none of its image names ({', '.join(sorted(robot_poses))}) "
                        f"is an image in {cfg.images}")
     images, unreadable = load_gray_images(files)
     result = calibrate_from_images(

@@ -7,7 +7,7 @@ Observations follow LeRobot's env conventions (`preprocess_observation`): ``pixe
 uint8 HxWx3 camera images, ``agent_pos`` the joint vector + gripper opening (the recorder's
 ``observation.state``). The action is the recorder's: the absolute grip-site goal
 ``[x, y, z, roll, pitch, yaw, gripper]`` in the robot base frame. ``task_description()`` is the
-episode's instruction; ``info["is_success"]`` is the task predicate of `modattn_data.tasks`.
+episode's instruction; ``info["is_success"]`` is the task predicate of `modattn_data.sim.tasks`.
 Episodes are drawn like `modattn-data eval`'s (held-out layouts and, by default, phrasings):
 ``reset(seed=i)`` gives evaluation episode `i` of the env's base ``seed`` (tasks cycle with `i`), and a
 reset without a seed the next episode.
@@ -18,9 +18,9 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from modattn_data.evaluate import MAX_STEPS, SUCCESS_HOLD
-from modattn_data.robots import robot_info
-from modattn_data.tasks import TASK_NAMES
+from modattn_data.eval.closed_loop import MAX_STEPS, SUCCESS_HOLD
+from modattn_data.sim.robots import robot_info
+from modattn_data.sim.tasks import TASK_NAMES
 
 GYM_ID = "modattn/Table-v0"
 
@@ -40,7 +40,7 @@ class ModAttnGymEnv(gym.Env):
         max_steps: int | None = None,
         render_samples: int = 0,
     ):
-        from modattn_data.scene import make_env
+        from modattn_data.sim.scene import make_env
 
         info = robot_info(robot)  # ValueError listing the valid names
         if task not in (*TASK_NAMES, "all"):
@@ -85,10 +85,10 @@ class ModAttnGymEnv(gym.Env):
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        from modattn_data.episode import SETTLE_STEPS, reset_episode
-        from modattn_data.evaluate import draw_eval_episode
-        from modattn_data.experts import make_expert
-        from modattn_data.tasks import TaskMonitor
+        from modattn_data.eval.closed_loop import draw_eval_episode
+        from modattn_data.sim.episode import SETTLE_STEPS, reset_episode
+        from modattn_data.sim.experts import make_expert
+        from modattn_data.sim.tasks import TaskMonitor
 
         super().reset(seed=seed)
         if seed is not None:  # LeRobot passes one seed per episode: it picks the episode
@@ -107,7 +107,7 @@ class ModAttnGymEnv(gym.Env):
         return self._observation(obs), {"task": self.task, "target": self.target, "is_success": False}
 
     def step(self, action):
-        from modattn_data.experts import ScriptedExpert
+        from modattn_data.sim.experts import ScriptedExpert
 
         goal = np.asarray(action, dtype=np.float64).reshape(-1)
         if goal.shape != (7,):
@@ -135,7 +135,7 @@ class ModAttnGymEnv(gym.Env):
 
 def register() -> None:
     if GYM_ID not in gym.registry:
-        gym.register(GYM_ID, entry_point="modattn_data.gym_env:ModAttnGymEnv")
+        gym.register(GYM_ID, entry_point="modattn_data.eval.gym_env:ModAttnGymEnv")
 
 
 register()

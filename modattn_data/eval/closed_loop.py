@@ -24,14 +24,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from modattn_data.cli import CLIError, echo
+from modattn_data.cli import echo
 from modattn_data.config import parse_config
-from modattn_data.experts import ScriptedExpert
-from modattn_data.instructions import SPLITS, generate
-from modattn_data.objects import OBJECT_NAMES
-from modattn_data.robots import robot_info
-from modattn_data.scene import RENDER_SAMPLES
-from modattn_data.tasks import TASK_NAMES, TaskMonitor
+from modattn_data.contract import INSTRUCTION_SPLITS
+from modattn_data.errors import ConfigError
+from modattn_data.sim.experts import ScriptedExpert
+from modattn_data.sim.instructions import generate
+from modattn_data.sim.objects import OBJECT_NAMES
+from modattn_data.sim.robots import robot_info
+from modattn_data.sim.scene import RENDER_SAMPLES
+from modattn_data.sim.tasks import TASK_NAMES, TaskMonitor
 
 logger = logging.getLogger(__name__)
 
@@ -67,22 +69,22 @@ class EvalConfig:
 
     def validate(self) -> None:
         if not self.policy:
-            raise CLIError("--policy is required: a checkpoint folder (e.g. outputs/train/…/checkpoints/last/pretrained_model)")
+            raise ConfigError("--policy is required: a checkpoint folder (e.g. outputs/train/…/checkpoints/last/pretrained_model)")
         p = Path(self.policy)
         if not (p / "config.json").exists():
-            raise CLIError(f"{p} is not a saved LeRobot policy (no config.json); pass the pretrained_model folder")
+            raise ConfigError(f"{p} is not a saved LeRobot policy (no config.json); pass the pretrained_model folder")
         try:
             self.robot = robot_info(self.robot).name
         except ValueError as e:
-            raise CLIError(str(e)) from None
+            raise ConfigError(str(e)) from None
         if self.task not in (*TASK_NAMES, "all"):
-            raise CLIError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
+            raise ConfigError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
         if self.episodes < 1:
-            raise CLIError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.instructions not in SPLITS:
-            raise CLIError(f"--instructions must be one of {', '.join(SPLITS)}")
+            raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.instructions not in INSTRUCTION_SPLITS:
+            raise ConfigError(f"--instructions must be one of {', '.join(INSTRUCTION_SPLITS)}")
         if self.render_samples not in RENDER_SAMPLES:
-            raise CLIError(f"--render-samples must be one of {', '.join(map(str, RENDER_SAMPLES))}, got {self.render_samples}")
+            raise ConfigError(f"--render-samples must be one of {', '.join(map(str, RENDER_SAMPLES))}, got {self.render_samples}")
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -102,9 +104,10 @@ def draw_eval_episode(seed: int, index: int, tasks: tuple[str, ...], split: str)
 
 def load_policy(path: str, device: str):
     """A LeRobot policy and its pre/post-processors from a checkpoint folder."""
-    import modattn_train  # noqa: F401  (registers the `modattn` policy type)
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    import modattn_train  # noqa: F401  (registers the `modattn` policy type)
 
     cfg = PreTrainedConfig.from_pretrained(path)
     cfg.device = device
@@ -123,7 +126,7 @@ def _camera_setup(policy) -> tuple[list[str], int]:
             cams.append(key.split(".", 2)[2])
             size = int(ft.shape[-1])
     if not cams:
-        raise CLIError("the policy takes no camera image; nothing in the scene can drive it")
+        raise ConfigError("the policy takes no camera image; nothing in the scene can drive it")
     return cams, size
 
 
@@ -143,8 +146,8 @@ def _observation(env, obs: dict, cams: list[str], instruction: str) -> dict:
 def run_episode(env, policy, pre, post, cams, task, target, instruction, seed, frames=None, max_steps=None) -> dict:
     import torch
 
-    from modattn_data.episode import SETTLE_STEPS, reset_episode
-    from modattn_data.experts import make_expert
+    from modattn_data.sim.episode import SETTLE_STEPS, reset_episode
+    from modattn_data.sim.experts import make_expert
 
     obs = reset_episode(env, seed)
     hold = make_expert(task, env, target).hold_action()
@@ -195,7 +198,7 @@ def run_episode(env, policy, pre, post, cams, task, target, instruction, seed, f
 
 
 def evaluate(cfg: EvalConfig) -> dict:
-    from modattn_data.scene import make_env
+    from modattn_data.sim.scene import make_env
 
     cfg.validate()
     policy, pre, post = load_policy(cfg.policy, cfg.device)
@@ -203,7 +206,7 @@ def evaluate(cfg: EvalConfig) -> dict:
     env = make_env(cfg.robot, camera_size=size, cameras=tuple(cams), render_samples=cfg.render_samples)
     n_state = policy.config.input_features["observation.state"].shape[0]
     if n_state != len(env.arm_joint_names()) + 1:
-        raise CLIError(
+        raise ConfigError(
             f"the policy expects a {n_state}-long observation.state, but {cfg.robot} gives "
             f"{len(env.arm_joint_names()) + 1} (joints + gripper): it was trained on another robot; "
             "fine-tune it on this robot's data first"

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from modattn_data.objects import OBJECT_INFO, OBJECT_NAMES
-from modattn_data.scene import ModAttnTableEnv, TABLE_TOP_Z
+from modattn_data.sim.objects import OBJECT_INFO, OBJECT_NAMES
+from modattn_data.sim.scene import TABLE_TOP_Z, ModAttnTableEnv
 
 OPEN, CLOSED = -1.0, 1.0
 TRANSIT_HEIGHT = 0.25  # above the table: clears the tallest object (16 cm) with the fingers

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from modattn_data.objects import OBJECT_NAMES
+from modattn_data.contract import INSTRUCTION_SPLITS
+from modattn_data.sim.objects import OBJECT_NAMES
 
 VERBS: dict[str, tuple[str, ...]] = {
     "pick": ("pick", "pick up", "raise"),
@@ -39,7 +40,6 @@ POLITE_PREFIXES = ("", "", "", "please ", "could you ", "can you ", "would you k
 POLITE_SUFFIXES = ("", "", "", " please", " for me", " now")
 ARTICLES = ("the", "the", "the", "a", "that")
 PUNCTUATION = ("!", "!", ".", "", "?")
-SPLITS = ("train", "eval", "all")
 EVAL_FRACTION = 0.2
 
 
@@ -71,8 +71,8 @@ def split_of(phrasing: Phrasing) -> str:
 
 
 def phrasings_in_split(task: str, target: str, split: str) -> list[Phrasing]:
-    if split not in SPLITS:
-        raise ValueError(f"unknown instruction split {split!r}; valid: {', '.join(SPLITS)}")
+    if split not in INSTRUCTION_SPLITS:
+        raise ValueError(f"unknown instruction split {split!r}; valid: {', '.join(INSTRUCTION_SPLITS)}")
     all_ = phrasings(task, target)
     if split == "all":
         return all_

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from modattn_data.labeling import neighbour_patches, patch_index
+from modattn_data.label.compute import neighbour_patches, patch_index
 
 logger = logging.getLogger(__name__)
 

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from modattn_data.cli import CLIError, echo
+from modattn_data.cli import echo
+from modattn_data.errors import ConfigError
 
 logger = logging.getLogger(__name__)
 
@@ -41,7 +42,7 @@ def _projector(root: Path):
     path = root / "meta" / "modattn_calibration.json"
     if not path.exists():
         return None
-    from modattn_data.calibration import CameraCalibration
+    from modattn_data.label.calibration import CameraCalibration
 
     calib = CameraCalibration.load(path)
 
@@ -110,21 +111,21 @@ def render(policy_path: Path, root: Path, episode: int, out: Path, size: int = 4
            repo_id: str | None = None) -> Path:
     import cv2
 
-    from .evaluate_modules import EvalError, episode_frames, load_policy_and_processors
+    from modattn_data.eval.module_errors import EvalError, episode_frames, load_policy_and_processors
 
     try:
         policy, pre, post = load_policy_and_processors(policy_path)
         ds = episode_frames(root, [episode], chunk=policy.config.chunk_size, repo_id=repo_id)
     except (EvalError, FileNotFoundError) as e:
-        raise CLIError(str(e)) from None
+        raise ConfigError(str(e)) from None
     if attention_module not in policy.spec.module_names:
-        raise CLIError(f"--attention-module {attention_module} is not a module; modules: {policy.spec.module_names}")
+        raise ConfigError(f"--attention-module {attention_module} is not a module; modules: {policy.spec.module_names}")
     project = _projector(root)
     cam = policy.config.camera_key
     out.parent.mkdir(parents=True, exist_ok=True)
     writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), float(ds.meta.fps), (size, size))
     if not writer.isOpened():
-        raise CLIError(f"cannot write a video to {out} (OpenCV has no mp4v writer here)")
+        raise ConfigError(f"cannot write a video to {out} (OpenCV has no mp4v writer here)")
     records = []
     dl = torch.utils.data.DataLoader(ds, batch_size=16, shuffle=False)
     with torch.no_grad():
@@ -150,9 +151,9 @@ def render(policy_path: Path, root: Path, episode: int, out: Path, size: int = 4
 def main(argv: list[str]) -> int:
     ns = _parser().parse_args(argv)
     if not ns.policy.is_dir():
-        raise CLIError(f"--policy {ns.policy} is not a folder; pass <output_dir>/checkpoints/last/pretrained_model")
+        raise ConfigError(f"--policy {ns.policy} is not a folder; pass <output_dir>/checkpoints/last/pretrained_model")
     if ns.size < 64:
-        raise CLIError("--size must be at least 64 pixels")
+        raise ConfigError("--size must be at least 64 pixels")
     path = render(ns.policy, ns.root, ns.episode, ns.out, ns.size, ns.attention_module, ns.jsonl,
                   ns.instruction, ns.repo_id)
     echo(f"wrote {path}")

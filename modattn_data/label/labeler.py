@@ -5,7 +5,7 @@
 
 Works the same on simulated and real datasets: the end-effector comes from Pinocchio FK of
 ``observation.state``, the image points from the calibration; ``sim.*`` is read only for the target
-position rule (see ``modattn_data.labeling`` and docs/labeling.md). The labelled dataset is a new
+position rule (see ``modattn_data.label.compute`` and docs/labeling.md). The labelled dataset is a new
 LeRobot dataset written with ``lerobot.datasets.dataset_tools.modify_features`` (videos copied, not
 re-encoded); the source is never modified unless ``--inplace``.
 """
@@ -23,22 +23,19 @@ from pathlib import Path
 
 import numpy as np
 
-from modattn_data.cli import CLIError, echo
+from modattn_data.cli import echo
+from modattn_data.contract import CALIBRATION_META, EPISODES_META, LABEL_PREFIX, LABELING_META, RECORDING_META
+from modattn_data.errors import ConfigError
 
 logger = logging.getLogger(__name__)
 
-RECORDING_META = "modattn_recording.json"
-EPISODES_META = "modattn_episodes.jsonl"
-CALIBRATION_META = "modattn_calibration.json"
-LABELING_META = "modattn_labeling.json"
-LABEL_PREFIX = "label."
 
 
 @dataclass
 class LabelConfig:
     root: Path
     calib: Path
-    robot: str | None = None  # short name (modattn_data.robots.ROBOTS); default: from the recording
+    robot: str | None = None  # short name (modattn_data.sim.robots.ROBOTS); default: from the recording
     urdf: Path | None = None  # URDF or MJCF of another robot
     ee_frame: str | None = None  # end-effector frame of --urdf
     tool_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # in the EE frame, for --urdf
@@ -111,22 +108,22 @@ def parse_config(argv: list[str]) -> LabelConfig:
 
 def validate_config(cfg: LabelConfig) -> None:
     if not (cfg.root / "meta" / "info.json").is_file():
-        raise CLIError(
+        raise ConfigError(
             f"{cfg.root} is not a LeRobot dataset (no meta/info.json); record one with `modattn-data record` "
             "or pass the dataset's root directory"
         )
     if not cfg.calib.is_file():
-        raise CLIError(f"calibration file {cfg.calib} does not exist; write one with `modattn-data calibrate`")
+        raise ConfigError(f"calibration file {cfg.calib} does not exist; write one with `modattn-data calibrate`")
     if cfg.urdf is not None and cfg.robot is not None:
-        raise CLIError("pass either --robot or --urdf, not both")
+        raise ConfigError("pass either --robot or --urdf, not both")
     if cfg.urdf is not None and not cfg.ee_frame:
-        raise CLIError("--urdf needs --ee-frame NAME (the end-effector frame of that model)")
+        raise ConfigError("--urdf needs --ee-frame NAME (the end-effector frame of that model)")
     if cfg.urdf is None and cfg.ee_frame:
-        raise CLIError("--ee-frame is only used with --urdf")
+        raise ConfigError("--ee-frame is only used with --urdf")
     if cfg.preview < 0:
-        raise CLIError(f"--preview must be >= 0, got {cfg.preview}")
+        raise ConfigError(f"--preview must be >= 0, got {cfg.preview}")
     if cfg.out is not None and cfg.out.resolve() == cfg.root.resolve():
-        raise CLIError("--out is the source dataset; use --inplace to replace it")
+        raise ConfigError("--out is the source dataset; use --inplace to replace it")
 
 
 # -- reading the source dataset ------------------------------------------------------------------
@@ -134,7 +131,7 @@ def _read_json(path: Path) -> dict:
     try:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
-        raise CLIError(f"cannot read {path}: {e}") from None
+        raise ConfigError(f"cannot read {path}: {e}") from None
 
 
 def read_episode_meta(root: Path) -> list[dict]:
@@ -147,7 +144,7 @@ def read_episode_meta(root: Path) -> list[dict]:
             try:
                 rows.append(json.loads(line))
             except json.JSONDecodeError as e:
-                raise CLIError(f"{path} line {i + 1} is not JSON: {e}") from None
+                raise ConfigError(f"{path} line {i + 1} is not JSON: {e}") from None
     return rows
 
 
@@ -167,7 +164,7 @@ def read_columns(root: Path, features: dict, names: list[str]) -> dict[str, np.n
 
     files = sorted((root / "data").glob("*/*.parquet"))
     if not files:
-        raise CLIError(f"{root} has no data files (data/*/*.parquet); the dataset is incomplete")
+        raise ConfigError(f"{root} has no data files (data/*/*.parquet); the dataset is incomplete")
     parts: dict[str, list[np.ndarray]] = {n: [] for n in names}
     for f in files:
         table = pq.read_table(f, columns=names)
@@ -195,22 +192,22 @@ def _image_size(feature: dict) -> tuple[int, int]:
 
 # -- set-up: robot model, calibration, hierarchy -------------------------------------------------
 def build_arm(cfg: LabelConfig, recording: dict, info: dict):
-    from modattn_data.kinematics import ArmKinematics, KinematicsError
-    from modattn_data.robots import robot_info
+    from modattn_data.label.kinematics import ArmKinematics, KinematicsError
+    from modattn_data.sim.robots import robot_info
 
     try:
         if cfg.urdf is not None:
             return ArmKinematics.from_file(cfg.urdf, cfg.ee_frame, cfg.tool_offset), None
         name = cfg.robot or recording.get("robot") or info.get("robot_type")
         if not name:
-            raise CLIError("the dataset does not name its robot; pass --robot R (or --urdf PATH --ee-frame NAME)")
+            raise ConfigError("the dataset does not name its robot; pass --robot R (or --urdf PATH --ee-frame NAME)")
         try:
             rinfo = robot_info(str(name))
         except ValueError as e:
-            raise CLIError(f"{e}; for another robot pass --urdf PATH --ee-frame NAME") from None
+            raise ConfigError(f"{e}; for another robot pass --urdf PATH --ee-frame NAME") from None
         data_robot = recording.get("robot")
         if cfg.robot and data_robot and robot_info(str(data_robot)).name != rinfo.name:
-            raise CLIError(f"--robot {cfg.robot} but the dataset was recorded with {data_robot}")
+            raise ConfigError(f"--robot {cfg.robot} but the dataset was recorded with {data_robot}")
         gripper = cfg.gripper or recording.get("gripper")
         arm = ArmKinematics.for_robosuite(rinfo.robosuite_name, gripper=gripper)
         rec_offset = recording.get("grasp_site_offset")
@@ -219,16 +216,16 @@ def build_arm(cfg: LabelConfig, recording: dict, info: dict):
                            rec_offset, arm.tool_offset.tolist())
         return arm, rinfo.name
     except KinematicsError as e:
-        raise CLIError(str(e)) from None
+        raise ConfigError(str(e)) from None
 
 
 def load_calibration(cfg: LabelConfig):
-    from modattn_data.calibration import CalibrationError, CameraCalibration
+    from modattn_data.label.calibration import CalibrationError, CameraCalibration
 
     try:
         return CameraCalibration.load(cfg.calib)
     except CalibrationError as e:
-        raise CLIError(f"bad calibration file: {e}") from None
+        raise ConfigError(f"bad calibration file: {e}") from None
 
 
 def load_hierarchy(cfg: LabelConfig):
@@ -237,24 +234,24 @@ def load_hierarchy(cfg: LabelConfig):
     if cfg.hierarchy is None:
         return default_hierarchy()
     if not cfg.hierarchy.is_file():
-        raise CLIError(f"hierarchy spec {cfg.hierarchy} does not exist")
+        raise ConfigError(f"hierarchy spec {cfg.hierarchy} does not exist")
     try:
         return HierarchySpec.load(cfg.hierarchy)
     except (HierarchySpecError, TypeError) as e:
-        raise CLIError(f"bad hierarchy spec {cfg.hierarchy}: {e}") from None
+        raise ConfigError(f"bad hierarchy spec {cfg.hierarchy}: {e}") from None
 
 
 def check_hierarchy(spec, features: set[str]) -> None:
     """Every module target and image point of the spec must exist in the labelled dataset."""
     for m in spec.modules:
         if m.target is not None and m.target != "action" and m.target not in features:
-            raise CLIError(
+            raise ConfigError(
                 f"hierarchy module {m.name} regresses {m.target!r}, which the labelled dataset does not have; "
                 f"label features: {sorted(f for f in features if f.startswith(LABEL_PREFIX))}"
             )
     for point in spec.image_points:
         if f"label.{point}_uv" not in features:
-            raise CLIError(f"hierarchy reads image:{point} but the labeler makes no label.{point}_uv "
+            raise ConfigError(f"hierarchy reads image:{point} but the labeler makes no label.{point}_uv "
                            "(points: ee, target)")
 
 
@@ -279,9 +276,9 @@ def label_dataset(cfg: LabelConfig) -> Path:
     from lerobot.datasets.io_utils import load_stats, write_stats
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from modattn_data.calibration import CalibrationMismatch
-    from modattn_data.kinematics import KinematicsError
-    from modattn_data.labeling import LABEL_FEATURES, LabelInputs, compute_labels
+    from modattn_data.label.calibration import CalibrationMismatch
+    from modattn_data.label.compute import LABEL_FEATURES, LabelInputs, compute_labels
+    from modattn_data.label.kinematics import KinematicsError
 
     t0 = time.perf_counter()
     validate_config(cfg)
@@ -291,13 +288,13 @@ def label_dataset(cfg: LabelConfig) -> Path:
     recording = _read_json(root / "meta" / RECORDING_META) if (root / "meta" / RECORDING_META).is_file() else {}
 
     if "observation.state" not in features:
-        raise CLIError(
+        raise ConfigError(
             f"{root}: observation.state is missing (the joint values the labeler needs); record with "
             "`modattn-data record`, or record the arm's joint positions as observation.state"
         )
     state_names = _feature_names(features, "observation.state")
     if not state_names:
-        raise CLIError(f"{root}: observation.state has no names; the labeler matches joints by name "
+        raise ConfigError(f"{root}: observation.state has no names; the labeler matches joints by name "
                        "(docs/data_contract.md): write the joint names into the feature's 'names'")
 
     calib = load_calibration(cfg)
@@ -305,18 +302,18 @@ def label_dataset(cfg: LabelConfig) -> Path:
     cam_key = f"observation.images.{camera}"
     visual = [k for k, f in features.items() if f.get("dtype") in ("video", "image")]
     if cam_key not in features:
-        raise CLIError(f"{root} has no {cam_key} (the calibration's camera {camera!r}); image features: {visual}; "
+        raise ConfigError(f"{root} has no {cam_key} (the calibration's camera {camera!r}); image features: {visual}; "
                        "pass --camera or a calibration for one of them")
     arm, robot_name = build_arm(cfg, recording, info)
     data_robot = recording.get("robot") or robot_name or info.get("robot_type")
     try:
         calib.check_matches(image_size=_image_size(features[cam_key]), robot=str(data_robot) if data_robot else None)
     except CalibrationMismatch as e:
-        raise CLIError(str(e)) from None
+        raise ConfigError(str(e)) from None
     try:
         arm.state_columns(state_names)
     except KinematicsError as e:
-        raise CLIError(str(e)) from None
+        raise ConfigError(str(e)) from None
     spec = load_hierarchy(cfg)
     check_hierarchy(spec, set(features) | set(LABEL_FEATURES))
 
@@ -327,7 +324,7 @@ def label_dataset(cfg: LabelConfig) -> Path:
     cols = read_columns(root, features, wanted)
     episode_target = None
     if "sim.target_index" not in cols:
-        from modattn_data.objects import OBJECT_NAMES
+        from modattn_data.sim.objects import OBJECT_NAMES
 
         episode_target = {}
         for row in read_episode_meta(root):
@@ -347,7 +344,7 @@ def label_dataset(cfg: LabelConfig) -> Path:
     try:
         labels, report = compute_labels(inputs, arm, calib)
     except ValueError as e:
-        raise CLIError(f"{root}: {e}") from None
+        raise ConfigError(f"{root}: {e}") from None
     t_labels = time.perf_counter() - t0
     if report.n_invalid_joints:
         logger.warning("%d of %d frames have NaN/inf joint values: flagged label.valid = 0, labels NaN",
@@ -363,7 +360,7 @@ def label_dataset(cfg: LabelConfig) -> Path:
     out = cfg.root.with_name(cfg.root.name + ".labeling-tmp") if cfg.inplace else (
         cfg.out or cfg.root.with_name(cfg.root.name + "_labeled"))
     if out.exists():
-        raise CLIError(f"output {out} already exists; pass another --out or remove it")
+        raise ConfigError(f"output {out} already exists; pass another --out or remove it")
     repo_id = cfg.repo_id or f"local/{(cfg.root if cfg.inplace else out).name}"
     src = LeRobotDataset(repo_id=f"local/{root.name}", root=root, video_backend="pyav")
     old_labels = [k for k in src.meta.features if k.startswith(LABEL_PREFIX)]
@@ -421,7 +418,7 @@ def label_dataset(cfg: LabelConfig) -> Path:
         shutil.rmtree(old)
         out = cfg.root
     if cfg.preview:
-        from modattn_data.preview import write_previews
+        from modattn_data.label.preview import write_previews
 
         write_previews(out, cam_key, cfg.preview, cfg.preview_grid, neighbours=1 if cfg.neighbours else 0)
     logger.info("labelled dataset written to %s in %.1f s", out, time.perf_counter() - t0)

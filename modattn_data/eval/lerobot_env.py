@@ -19,14 +19,10 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from modattn_data.robots import ROBOTS, robot_info
+from modattn_data.contract import INSTRUCTION_SPLITS, RENDER_SAMPLES, TASK_NAMES
+from modattn_data.sim.robots import ROBOTS, robot_info
 
-GYM_ID = "modattn/Table-v0"  # the id `modattn_data.gym_env` registers
-# Copies of `modattn_data.tasks.TASK_NAMES` and `modattn_data.instructions.SPLITS` (a test keeps them
-# equal): importing those modules loads robosuite, and LeRobot imports this plugin for every command.
-TASK_NAMES = ("pick", "push", "putdown")
-SPLITS = ("train", "eval", "all")
-RENDER_SAMPLES = (0, 2, 4, 8)  # copy of `modattn_data.scene.RENDER_SAMPLES`
+GYM_ID = "modattn/Table-v0"  # the id `modattn_data.eval.gym_env` registers
 
 
 @EnvConfig.register_subclass("modattn")
@@ -56,8 +52,8 @@ class ModAttnEnvConfig(EnvConfig):
         self.robot = info.name
         if self.task not in (*TASK_NAMES, "all"):
             raise ValueError(f"unknown --env.task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
-        if self.instructions not in SPLITS:
-            raise ValueError(f"--env.instructions must be one of {', '.join(SPLITS)}, got {self.instructions!r}")
+        if self.instructions not in INSTRUCTION_SPLITS:
+            raise ValueError(f"--env.instructions must be one of {', '.join(INSTRUCTION_SPLITS)}, got {self.instructions!r}")
         if self.render_samples not in RENDER_SAMPLES:
             raise ValueError(f"--env.render_samples must be one of {RENDER_SAMPLES}, got {self.render_samples}")
         if not 16 <= self.camera_size <= 2048:
@@ -74,7 +70,7 @@ class ModAttnEnvConfig(EnvConfig):
 
     @property
     def package_name(self) -> str:
-        return "modattn_data.gym_env"
+        return "modattn_data.eval.gym_env"
 
     @property
     def gym_id(self) -> str:

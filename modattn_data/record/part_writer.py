@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from modattn_data import lerobot_speedups
-from modattn_data.processes import helper_init, lower_priority, process_context
-from modattn_data.video_codecs import quiet_ffmpeg_log
+from modattn_data.record import lerobot_speedups
+from modattn_data.record.processes import helper_init, lower_priority, process_context
+from modattn_data.record.video_codecs import quiet_ffmpeg_log
 
 logger = logging.getLogger(__name__)
 

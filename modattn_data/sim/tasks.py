@@ -21,10 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from modattn_data.objects import OBJECT_NAMES
-from modattn_data.scene import TABLE_TOP_Z, ModAttnTableEnv
-
-TASK_NAMES: tuple[str, ...] = ("pick", "push", "putdown")
+from modattn_data.contract import TASK_NAMES
+from modattn_data.sim.objects import OBJECT_NAMES
+from modattn_data.sim.scene import TABLE_TOP_Z, ModAttnTableEnv
 
 PICK_MIN_HEIGHT = 0.08
 PUSH_MIN_DISTANCE = 0.05

@@ -39,23 +39,22 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
-from modattn_data import lerobot_speedups
-from modattn_data.cli import CLIError, echo
+from modattn_data.cli import echo
 from modattn_data.config import parse_config
-from modattn_data.instructions import SPLITS, generate
-from modattn_data.objects import OBJECT_NAMES
-from modattn_data.part_writer import PartWriter
-from modattn_data.processes import helper_core, helper_init, lower_priority, process_context, thread_budget
-from modattn_data.robots import robot_info
-from modattn_data.scene import FLOOR_REFLECTANCE, RENDER_SAMPLES
-from modattn_data.tasks import TASK_NAMES
-from modattn_data.video_codecs import DEFAULT_VIDEO_CODEC, VIDEO_CODECS, quiet_ffmpeg_log, rgb_encoder
+from modattn_data.contract import ACTION_NAMES, EPISODES_META, INSTRUCTION_SPLITS, RECORDING_META
+from modattn_data.errors import ConfigError
+from modattn_data.record import lerobot_speedups
+from modattn_data.record.part_writer import PartWriter
+from modattn_data.record.processes import helper_core, helper_init, lower_priority, process_context, thread_budget
+from modattn_data.record.video_codecs import DEFAULT_VIDEO_CODEC, VIDEO_CODECS, quiet_ffmpeg_log, rgb_encoder
+from modattn_data.sim.instructions import generate
+from modattn_data.sim.objects import OBJECT_NAMES
+from modattn_data.sim.robots import robot_info
+from modattn_data.sim.scene import FLOOR_REFLECTANCE, RENDER_SAMPLES
+from modattn_data.sim.tasks import TASK_NAMES
 
 logger = logging.getLogger(__name__)
 
-RECORDING_META = "modattn_recording.json"
-EPISODES_META = "modattn_episodes.jsonl"
-ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 MAX_ATTEMPTS = 20
 SHARD_EPISODES = 8  # finished parts (then shards) merged into one shard in the background while recording
 SHARD_POLL_S = 1.0  # how often a recording with workers looks for parts to merge
@@ -101,40 +100,40 @@ class RecordConfig:
         try:
             robot_info(self.robot)
         except ValueError as e:
-            raise CLIError(str(e)) from None
+            raise ConfigError(str(e)) from None
         self.robot = robot_info(self.robot).name
         if self.task not in (*TASK_NAMES, "all"):
-            raise CLIError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
+            raise ConfigError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
         if self.episodes < 1:
-            raise CLIError(f"--episodes must be >= 1, got {self.episodes}")
+            raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
         if not self.root:
-            raise CLIError("--root is required: the directory the dataset is written to")
+            raise ConfigError("--root is required: the directory the dataset is written to")
         if not 16 <= self.camera_size <= 1024:
-            raise CLIError(f"--camera-size must be between 16 and 1024 pixels, got {self.camera_size}")
+            raise ConfigError(f"--camera-size must be between 16 and 1024 pixels, got {self.camera_size}")
         if self.camera_size % 2:
-            raise CLIError(f"--camera-size must be even (video encoding needs it), got {self.camera_size}")
+            raise ConfigError(f"--camera-size must be even (video encoding needs it), got {self.camera_size}")
         if self.workers < 1:
-            raise CLIError(f"--workers must be >= 1, got {self.workers}")
+            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
         if self.render_samples not in RENDER_SAMPLES:
-            raise CLIError(f"--render-samples must be one of {', '.join(map(str, RENDER_SAMPLES))}, got {self.render_samples}")
+            raise ConfigError(f"--render-samples must be one of {', '.join(map(str, RENDER_SAMPLES))}, got {self.render_samples}")
         if self.video_codec not in VIDEO_CODECS:
-            raise CLIError(f"--video-codec must be one of {', '.join(VIDEO_CODECS)}, got {self.video_codec!r}")
-        if self.instructions not in SPLITS:
-            raise CLIError(f"--instructions must be one of {', '.join(SPLITS)}, got {self.instructions!r}")
+            raise ConfigError(f"--video-codec must be one of {', '.join(VIDEO_CODECS)}, got {self.video_codec!r}")
+        if self.instructions not in INSTRUCTION_SPLITS:
+            raise ConfigError(f"--instructions must be one of {', '.join(INSTRUCTION_SPLITS)}, got {self.instructions!r}")
         if not self.cameras:
-            raise CLIError("at least one camera is needed (--cameras workspace)")
+            raise ConfigError("at least one camera is needed (--cameras workspace)")
         if self.repo_id is None:
             self.repo_id = f"modattn/{self.robot}_{self.task}"
         root = Path(self.root).expanduser().resolve()
         if root.exists() and not root.is_dir():
-            raise CLIError(f"--root {self.root} exists and is not a directory")
+            raise ConfigError(f"--root {self.root} exists and is not a directory")
         try:  # the honest test of writability (permissions, read-only or virtual file systems)
             root.parent.mkdir(parents=True, exist_ok=True)
             probe = root.parent / f".modattn-write-test-{os.getpid()}"
             probe.touch()
             probe.unlink()
         except OSError as e:
-            raise CLIError(f"cannot write to {root.parent} (for --root {self.root}): {e.strerror}; choose a writable directory") from None
+            raise ConfigError(f"cannot write to {root.parent} (for --root {self.root}): {e.strerror}; choose a writable directory") from None
         self.root = str(root)
 
     @property
@@ -183,7 +182,7 @@ def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str
     feats.update(
         {
             "observation.state": {"dtype": "float32", "shape": (len(joint_names) + 1,), "names": joint_names + ["gripper"]},
-            "action": {"dtype": "float32", "shape": (7,), "names": ACTION_NAMES},
+            "action": {"dtype": "float32", "shape": (7,), "names": list(ACTION_NAMES)},
             "sim.ee_pos": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
             "sim.object_pos": {
                 "dtype": "float32",
@@ -231,7 +230,7 @@ class EpisodeRecorder:
         helper processes (they can still be forked, see processes.py)."""
         import datasets
 
-        from modattn_data.scene import make_env
+        from modattn_data.sim.scene import make_env
 
         datasets.disable_progress_bars()  # LeRobot's per-episode `map` bars would break up the recorder's bar
         self.cfg = cfg
@@ -288,7 +287,7 @@ class EpisodeRecorder:
     def record(self, index: int, part_dir: Path) -> dict:
         """Record episode `index` into `part_dir` (atomically); returns its metadata. The part is
         written in the background: it is on disk after the next `record` or after `flush`/`close`."""
-        from modattn_data.episode import run_expert_episode
+        from modattn_data.sim.episode import run_expert_episode
 
         cfg, env, writer = self.cfg, self.env, self.writer
         spec = EpisodeSpec.make(cfg, index)
@@ -424,7 +423,7 @@ def _existing_episodes(root: Path) -> int:
 def _check_compatible(cfg: RecordConfig, meta_path: Path, features: dict) -> None:
     """Refuse to extend a dataset recorded with another robot, fps, cameras or features."""
     if not meta_path.exists():
-        raise CLIError(f"{meta_path.parent.parent} is not a modattn recording ({meta_path.name} missing); choose another --root")
+        raise ConfigError(f"{meta_path.parent.parent} is not a modattn recording ({meta_path.name} missing); choose another --root")
     old = json.loads(meta_path.read_text())
     problems = []
     for check in (
@@ -452,7 +451,7 @@ def _check_compatible(cfg: RecordConfig, meta_path: Path, features: dict) -> Non
         if old_feats != new_feats:
             problems.append(f"features differ: dataset has {sorted(old_feats)}, this run writes {sorted(new_feats)}")
     if problems:
-        raise CLIError(
+        raise ConfigError(
             f"cannot resume {meta_path.parent.parent}: it was recorded with other settings ("
             + "; ".join(problems)
             + "). Use the same options as the first run, or another --root."
@@ -771,14 +770,14 @@ def record(cfg: RecordConfig) -> Path:
     dataset_exists = (root / "meta" / "info.json").exists()
     if (dataset_exists or parts.exists()) and not cfg.resume:
         what = f"a dataset with {have} episodes" if dataset_exists else "an interrupted recording"
-        raise CLIError(
+        raise ConfigError(
             f"{root} already holds {what}; pass --resume to continue it to {cfg.episodes} episodes, "
             "or choose another --root"
         )
     if root.exists() and not dataset_exists and any(root.iterdir()):
-        raise CLIError(f"{root} exists, is not empty and is not a LeRobot dataset; choose another --root")
+        raise ConfigError(f"{root} exists, is not empty and is not a LeRobot dataset; choose another --root")
     if have > cfg.episodes:
-        raise CLIError(f"{root} already holds {have} episodes, more than --episodes {cfg.episodes}")
+        raise ConfigError(f"{root} already holds {have} episodes, more than --episodes {cfg.episodes}")
 
     for tmp in parts.glob("*.tmp"):
         shutil.rmtree(tmp, ignore_errors=True)

@@ -50,7 +50,7 @@ def _import_libraries() -> None:
     import lerobot.datasets.aggregate  # noqa: F401
     import lerobot.datasets.lerobot_dataset  # noqa: F401
 
-    import modattn_data.episode  # noqa: F401
+    import modattn_data.sim.episode  # noqa: F401
 
 
 def die_with_parent() -> None:

@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from modattn_data.errors import ModAttnError
+
 logger = logging.getLogger(__name__)
 
 DEFAULT_EE_FRAME = "right_hand"
@@ -33,7 +35,7 @@ _REVOLUTE_UNBOUNDED = {"JointModelRUBX": (1, 0, 0), "JointModelRUBY": (0, 1, 0),
 _PRISMATIC = {"JointModelPX": (1, 0, 0), "JointModelPY": (0, 1, 0), "JointModelPZ": (0, 0, 1)}
 
 
-class KinematicsError(ValueError):
+class KinematicsError(ModAttnError, ValueError):
     """The robot model cannot be built or does not match the dataset."""
 
 

@@ -29,23 +29,13 @@ from typing import Protocol
 
 import numpy as np
 
-from modattn_data.kinematics import ArmKinematics
+from modattn_data.contract import LABEL_FEATURES
+from modattn_data.label.kinematics import ArmKinematics
 
 logger = logging.getLogger(__name__)
 
 STATE_CLOSE_DROP = 0.1  # normalised gripper opening: a drop this large below the running max = closing
 
-LABEL_FEATURES: dict[str, dict] = {
-    "label.ee_pos": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-    "label.target_pos": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-    "label.displacement": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-    "label.ee_uv": {"dtype": "float32", "shape": (2,), "names": ["u", "v"]},
-    "label.target_uv": {"dtype": "float32", "shape": (2,), "names": ["u", "v"]},
-    "label.ee_visible": {"dtype": "float32", "shape": (1,), "names": None},
-    "label.target_visible": {"dtype": "float32", "shape": (1,), "names": None},
-    "label.target_index": {"dtype": "int64", "shape": (1,), "names": None},
-    "label.valid": {"dtype": "float32", "shape": (1,), "names": None},
-}
 
 
 class Projector(Protocol):

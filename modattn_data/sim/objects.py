@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from robosuite.models.objects import BottleObject, BoxObject, BreadObject, CanObject, MilkObject
-from robosuite.models.objects import MujocoXMLObject
+from robosuite.models.objects import BottleObject, BoxObject, BreadObject, CanObject, MilkObject, MujocoXMLObject
 from robosuite.utils.mjcf_utils import CustomMaterial, find_elements
 
-OBJECT_NAMES: tuple[str, ...] = ("cube", "coke", "pepsi", "milk", "bottle", "bread")
+from modattn_data.contract import OBJECT_NAMES
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Held-out module errors of a trained ModAttn checkpoint on a labelled dataset.
 
-    python -m modattn_train.evaluate_modules --policy CKPT --root DATASET [--episodes 36 37 ...]
+    python -m modattn_data.eval.module_errors --policy CKPT --root DATASET [--episodes 36 37 ...]
         [--last-fraction 0.1] [--json OUT]
 
 Per frame (frames with ``label.valid``; 2-D metrics only where the point is visible):
@@ -23,19 +23,19 @@ import torch
 from tqdm import tqdm
 
 from modattn_data.cli import echo
+from modattn_data.errors import ModAttnError
 from modattn_data.hierarchy import IMAGE_PREFIX
 
 logger = logging.getLogger(__name__)
 
 
-class EvalError(ValueError):
+class EvalError(ModAttnError, ValueError):
     """Bad user input for the evaluation (printed as one line)."""
 
 
 def load_policy_and_processors(path: str | Path, device: str = "cpu"):
-    from modattn_data.evaluate import load_policy
-
-    from .modeling_modattn import ModAttnPolicy
+    from modattn_data.eval.closed_loop import load_policy
+    from modattn_train.modeling_modattn import ModAttnPolicy
 
     path = Path(path)
     if not (path / "config.json").exists() or not (path / "model.safetensors").exists():
@@ -86,7 +86,7 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
             acc[1] += int(sel.sum())
 
     dl = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
-    from .losses import uv_to_patch
+    from modattn_train.losses import uv_to_patch
 
     for raw in tqdm(dl, desc="evaluate", leave=False):
         labels = {k: v for k, v in raw.items() if k.startswith("label.")}
@@ -132,7 +132,7 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m modattn_train.evaluate_modules", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m modattn_data.eval.module_errors", description=__doc__.split("\n")[0])
     p.add_argument("--policy", type=Path, required=True, help="checkpoint folder (…/pretrained_model)")
     p.add_argument("--root", type=Path, required=True, help="labelled LeRobot dataset")
     p.add_argument("--repo-id", help="repo id of the dataset (default: local/<root name>)")
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         result = {"policy": str(ns.policy), "dataset": str(ns.root), "episodes": episodes,
                   **evaluate(policy, pre, post, ds, ns.batch_size)}
     except EvalError as e:
-        logging.getLogger(__name__).error("evaluate_modules: %s", e)
+        logging.getLogger(__name__).error("module errors: %s", e)
         return 2
     echo(json.dumps(result, indent=2))
     if ns.json:

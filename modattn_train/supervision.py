@@ -17,20 +17,11 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from modattn_data.contract import LABEL_VALID as VALID_KEY
+from modattn_data.contract import uv_key, visible_key
 from modattn_data.hierarchy import IMAGE_PREFIX, HierarchySpec
 
 logger = logging.getLogger(__name__)
-
-VALID_KEY = "label.valid"
-
-
-def uv_key(point: str) -> str:
-    return f"label.{point}_uv"
-
-
-def visible_key(point: str) -> str:
-    return f"label.{point}_visible"
-
 
 def point_of_uv_target(target: str) -> str | None:
     """'label.ee_uv' -> 'ee' (a 2-D target is masked by that point's visibility)."""

@@ -1,0 +1,1 @@
+"""Evaluation: closed-loop rollouts in the scene, module errors on recorded frames, overlays."""

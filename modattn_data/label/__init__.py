@@ -1,0 +1,1 @@
+"""Labelling: camera calibration, Pinocchio kinematics, attention-supervision labels, previews."""

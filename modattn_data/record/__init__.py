@@ -1,0 +1,1 @@
+"""Recording: expert episodes in the scene written as LeRobot datasets."""

@@ -1,0 +1,1 @@
+"""The simulated scene: robosuite environment, objects, robots, tasks and their success predicates, scripted experts, instructions."""
