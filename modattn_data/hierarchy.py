@@ -14,7 +14,9 @@ Labelling", step b). Everything else is derived from it:
 * the curriculum order (paper Alg. 1) is the topological order by layer, controller last.
 
 Adding modules (e.g. the appendix's OBST2D -> OBST3D, DISP2) is a change of the spec JSON only.
-The spec travels inside a labelled dataset as ``meta/modattn_hierarchy.json``.
+The spec travels inside a labelled dataset in the ``info`` of its ``label.valid`` feature
+(``contract.feature_meta(features, "hierarchy")``), where LeRobot's dataset tools keep it; a dataset
+that carries none uses the paper's graph (:func:`default_hierarchy`, see :func:`dataset_hierarchy`).
 """
 
 from __future__ import annotations
@@ -23,7 +25,15 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from modattn_data.contract import HIERARCHY_META as SPEC_FILENAME
+from modattn_data.contract import (
+    ACTION,
+    LABEL_DISPLACEMENT,
+    LABEL_EE_POS,
+    LABEL_TARGET_INDEX,
+    LABEL_TARGET_POS,
+    feature_meta,
+    uv_key,
+)
 from modattn_data.errors import ModAttnError
 
 TOKEN_INPUTS = ("language", "proprio")
@@ -77,7 +87,7 @@ class HierarchySpec:
                     )
                 if inp == m.name:
                     raise HierarchySpecError(f"module {m.name} reads itself")
-        controllers = [m.name for m in self.modules if m.target == "action"]
+        controllers = [m.name for m in self.modules if m.target == ACTION]
         if len(controllers) > 1:
             raise HierarchySpecError(f"at most one module may target 'action'; found {controllers}")
 
@@ -142,7 +152,7 @@ class HierarchySpec:
         """Order in which module losses are added (paper Alg. 1): by layer, controller last."""
         order = sorted(
             range(len(self.modules)),
-            key=lambda i: (self.modules[i].target == "action", self._layers[self.modules[i].name], i),
+            key=lambda i: (self.modules[i].target == ACTION, self._layers[self.modules[i].name], i),
         )
         return [self.modules[i].name for i in order]
 
@@ -183,17 +193,20 @@ class HierarchySpec:
         return cls(modules=mods, version=int(data.get("version", 1)), notes=data.get("notes", ""))
 
     def save(self, path: str | Path) -> None:
+        """Write the spec as a JSON file (the format ``--hierarchy SPEC.json`` reads)."""
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> "HierarchySpec":
+        """A spec from a JSON file, or from a dataset root (its carried spec, else the default)."""
         path = Path(path)
         if path.is_dir():
-            path = path / "meta" / SPEC_FILENAME
+            info = path / "meta" / "info.json"
+            if not info.is_file():
+                raise FileNotFoundError(f"{path} is not a LeRobot dataset (no meta/info.json)")
+            return dataset_hierarchy(json.loads(info.read_text()).get("features", {}))
         if not path.exists():
-            raise FileNotFoundError(
-                f"no hierarchy spec at {path}; label the dataset first with `modattn-data label`"
-            )
+            raise FileNotFoundError(f"no hierarchy spec at {path}")
         try:
             data = json.loads(path.read_text())
         except json.JSONDecodeError as e:
@@ -201,24 +214,31 @@ class HierarchySpec:
         return cls.from_dict(data)
 
 
+def dataset_hierarchy(features: dict) -> HierarchySpec:
+    """The spec a dataset carries (``label.valid``'s info, written by ``modattn-data label``), else
+    :func:`default_hierarchy`. `features`: meta/info.json's ``features`` (or ``meta.features``)."""
+    data = feature_meta(features, "hierarchy")
+    return default_hierarchy() if data is None else HierarchySpec.from_dict(data)
+
+
 def default_hierarchy() -> HierarchySpec:
     """The paper's graph (Tab. tasks, Fig. modularity): LANG -> TAR2D -> TAR3D; EE2D -> EE3D;
     DISP(TAR3D, EE3D); CTRL(LANG, TAR3D, DISP)."""
     return HierarchySpec(
         modules=[
-            ModuleSpec("LANG", ["language"], target="label.target_index",
+            ModuleSpec("LANG", ["language"], target=LABEL_TARGET_INDEX,
                        description="Get target object from language"),
-            ModuleSpec("EE2D", ["image:ee", "proprio"], target="label.ee_uv",
+            ModuleSpec("EE2D", ["image:ee", "proprio"], target=uv_key("ee"),
                        description="Find robot end-effector patch"),
-            ModuleSpec("TAR2D", ["LANG", "image:target"], target="label.target_uv",
+            ModuleSpec("TAR2D", ["LANG", "image:target"], target=uv_key("target"),
                        description="Find object patch"),
-            ModuleSpec("EE3D", ["EE2D"], target="label.ee_pos",
+            ModuleSpec("EE3D", ["EE2D"], target=LABEL_EE_POS,
                        description="Calculate end-effector position"),
-            ModuleSpec("TAR3D", ["TAR2D"], target="label.target_pos",
+            ModuleSpec("TAR3D", ["TAR2D"], target=LABEL_TARGET_POS,
                        description="Calculate object position"),
-            ModuleSpec("DISP", ["TAR3D", "EE3D"], target="label.displacement",
+            ModuleSpec("DISP", ["TAR3D", "EE3D"], target=LABEL_DISPLACEMENT,
                        description="Find distance object to end-effector"),
-            ModuleSpec("CTRL", ["LANG", "TAR3D", "DISP"], target="action",
+            ModuleSpec("CTRL", ["LANG", "TAR3D", "DISP"], target=ACTION,
                        description="Predict robot positions for control"),
         ],
         notes="Default ModAttn hierarchy (Zhou et al., CoRL 2022).",

@@ -66,8 +66,9 @@ class ModAttnConfig(PreTrainedConfig):
     Inputs: one camera (``image_key``, default: the dataset's first image feature), ``observation.state``
     (the robot's joint vector: the only robot-specific input), the frame's ``task`` string (the language
     instruction). Output: ``action`` as a chunk of ``chunk_size`` absolute EE goals.
-    The module graph (hierarchy spec) is read from the labelled dataset's ``meta/modattn_hierarchy.json``
-    and stored in ``hierarchy_json`` so that a checkpoint is self-contained.
+    The module graph (hierarchy spec) is the labelled dataset's (``label.valid``'s feature info), else
+    the paper's (`modattn_data.hierarchy.default_hierarchy`); it is stored in ``hierarchy_json``, with
+    the label sizes and object names, so that a checkpoint is self-contained.
     """
 
     # Input / output structure.

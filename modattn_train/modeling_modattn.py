@@ -1,12 +1,39 @@
 """`ModAttnPolicy`: LeRobot policy for ModAttn (supervised attention + hierarchical modularity).
 
-Batches reach `forward` after LeRobot's preprocessor (images, state and action normalised with the
-dataset's stats). The ``label.*`` targets come from the batch when present, otherwise from the
-labelled dataset by frame ``index`` (see `labels.py` for why). Regression targets are normalised with
-the dataset's stats for the loss; reported errors are de-normalised (metres for positions).
-"""
+The model, per frame (B frames in a batch; shapes after LeRobot's preprocessor):
 
-from __future__ import annotations
+* inputs: ``observation.images.<camera>`` (B, 3, H, W) float, normalised with the dataset's stats
+  and resized to ``image_size``; ``observation.state`` (B, S) the robot's joints (normalised);
+  ``task`` (B strings) the instruction.
+* tokens (`network.ModAttnNet`): G*G image patches (G = ``grid_size``), one language token, one
+  proprioception token, one register slot per module of the hierarchy spec: N = G*G + 2 + M tokens
+  of ``dim_model`` dims. Each module's slot is a query over all N tokens; its attention map is
+  (B, heads, N) and its decoder reads the slot.
+* outputs: per module the decoded slot: LANG logits (B, n_objects), TAR2D / EE2D uv (B, 2),
+  TAR3D / EE3D / DISP positions (B, 3) (normalised with the label stats), CTRL an action chunk
+  (B, chunk_size * action_dim) (normalised actions; LeRobot's postprocessor un-normalises it).
+
+Losses (`compute_losses`), one total per module; the curriculum (paper Alg. 1) sums the totals of the
+modules trained so far:
+
+* supervised attention (paper Eq. 2): for each input j a module declares, the attention mass M_ij of
+  the module's slot i on token j (an image input: the patch holding the labelled point,
+  ``label.<point>_uv``) enters as (M_ij - 1)^2 (or -log M_ij), averaged over the heads that the pair
+  owns (``attention_heads``), masked by ``label.valid`` and the point's visibility;
+* task loss of the module's decoder: cross-entropy (integer targets, e.g. ``label.target_index``;
+  frames with no known target, index < 0, are skipped), MSE on the normalised label (positions, uv),
+  L1 on the normalised action chunk for the controller (padded steps skipped).
+
+The ``label.*`` targets come from the batch when present, otherwise from the dataset the policy was
+built with, by frame ``index`` (`supervision.LabelTable`: LeRobot's preprocessor drops ``label.*``).
+Reported errors are de-normalised (metres for positions, image fractions for uv).
+
+The hierarchy spec comes from the config (a checkpoint), else from the dataset (``label.valid``'s
+info), else it is the paper's graph (`modattn_data.hierarchy.default_hierarchy`); the label sizes
+come from the dataset's features, else from the data contract. So the policy builds from defaults
+with any dataset's metadata, or none; only training on a dataset without the labels fails, naming
+the missing features.
+"""
 
 import json
 import logging
@@ -20,7 +47,13 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
-from modattn_data.hierarchy import IMAGE_PREFIX, SPEC_FILENAME, HierarchySpec
+from modattn_data.contract import (
+    LABEL_FEATURES,
+    OBJECT_NAMES,
+    RECORDING_META,
+    feature_meta,
+)
+from modattn_data.hierarchy import IMAGE_PREFIX, HierarchySpec, dataset_hierarchy
 
 from .configuration_modattn import ENCODER_GROUPS, ModAttnConfig
 from .curriculum import Curriculum
@@ -48,29 +81,29 @@ from .text_encoder import SentenceEncoder
 logger = logging.getLogger(__name__)
 
 
-def _object_names_from_dataset(root: Path) -> list[str] | None:
-    rec = root / "meta" / "modattn_recording.json"
-    if rec.exists():
+def _object_names_from_dataset(meta) -> list[str] | None:
+    """The recording's object names (``objects`` of its recording metadata), None when unknown."""
+    rec = feature_meta(meta.features, "recording")
+    if rec is None:  # datasets recorded before the recording metadata moved into the features
+        path = Path(meta.root) / "meta" / RECORDING_META
         try:
-            data = json.loads(rec.read_text())
+            rec = json.loads(path.read_text()) if path.is_file() else None
         except json.JSONDecodeError:
-            data = {}
-        for key in ("object_names", "objects"):
-            names = data.get(key)
-            if isinstance(names, list) and all(isinstance(n, str) for n in names):
-                return list(names)
+            rec = None
+    for key in ("object_names", "objects"):
+        names = (rec or {}).get(key)
+        if isinstance(names, list) and names and all(isinstance(n, str) for n in names):
+            return list(names)
     return None
 
 
-def _default_object_names() -> list[str] | None:
-    try:
-        from modattn_data.sim.objects import OBJECT_NAMES
-    except Exception:  # robosuite missing or broken: names are cosmetic
-        return None
-    return list(OBJECT_NAMES)
-
-
 class ModAttnPolicy(PreTrainedPolicy):
+    """ModAttn as a LeRobot policy (see the module docstring for its tensors and losses).
+
+    `dataset_meta` (LeRobot's ``make_policy`` passes it) completes an unset config: hierarchy spec,
+    label sizes, object names; and provides the per-frame labels for training.
+    """
+
     config_class = ModAttnConfig
     name = "modattn"
 
@@ -94,7 +127,24 @@ class ModAttnPolicy(PreTrainedPolicy):
             config, self.spec, state_dim, action_dim, text.dim, len(config.target_names),
             dict(config.label_dims), list(config.class_targets),
         )
-        self.label_norm = LabelNormalizer(dict(config.label_dims), dataset_stats)
+        # per-frame labels of the dataset the policy was built with, by global frame `index`
+        self.label_keys = required_label_keys(self.spec) + [VALID_KEY]
+        self._label_table: LabelTable | None = None
+        self._dataset_root: Path | None = None
+        if dataset_meta is not None:
+            self._dataset_root = Path(dataset_meta.root)
+            keys = [k for k in self.label_keys if k in dataset_meta.features]
+            if keys:
+                self._label_table = LabelTable(dataset_meta.root, keys)
+        # label normalisation: the dataset's stats, or the labels' own where the stats lack them
+        label_stats = dict(dataset_stats) if dataset_stats is not None else None
+        if label_stats is not None and self._label_table is not None:
+            for key in config.label_dims:
+                if "mean" not in label_stats.get(key, {}) and key in self._label_table.tables:
+                    own = self._label_table.stats(key)
+                    if own is not None:
+                        label_stats[key] = own
+        self.label_norm = LabelNormalizer(dict(config.label_dims), label_stats)
         trainable = [m for m in self.spec.curriculum() if m not in config.freeze_modules]
         if not trainable:
             raise ValueError("freeze_modules freezes every module: nothing would be trained")
@@ -103,7 +153,6 @@ class ModAttnPolicy(PreTrainedPolicy):
             config.curriculum_max_steps, enabled=config.hierarchical,
             min_delta_abs=config.curriculum_min_delta_abs,
         )
-        self.label_keys = required_label_keys(self.spec) + [VALID_KEY]
         # heads that carry each (module, input) supervision pair, and the heads shown as a module's
         # image attention (those of its image pairs, else all)
         self.pair_heads: dict[str, dict[str, list[int]]] = {}
@@ -113,10 +162,6 @@ class ModAttnPolicy(PreTrainedPolicy):
             self.pair_heads[m.name] = dict(zip(m.inputs, groups, strict=True))
             img = sorted({h for inp, g in self.pair_heads[m.name].items() if inp.startswith(IMAGE_PREFIX) for h in g})
             self.image_heads[m.name] = img or list(range(config.n_heads))
-        self._label_table: LabelTable | None = None
-        if dataset_meta is not None:
-            keys = [k for k in self.label_keys if k in dataset_meta.features]
-            self._label_table = LabelTable(dataset_meta.root, keys)
         self._apply_freeze()
         self._val_sum, self._val_n = 0.0, 0
         self._win_sum, self._win_n = 0.0, 0
@@ -128,13 +173,14 @@ class ModAttnPolicy(PreTrainedPolicy):
     # -- construction helpers ---------------------------------------------------------------------
     @staticmethod
     def _fill_config_from_dataset(config: ModAttnConfig, meta, stats: dict | None) -> None:
-        """Complete the config from the labelled dataset (spec, label sizes, classes, joint count)."""
+        """Complete the config's unset fields: the hierarchy spec (the dataset's, else the paper's),
+        label sizes and integer targets (the dataset's features, else the data contract's), object
+        names (the recording's, else the contract's); and re-create the joint encoder's input size
+        when the dataset's robot has another joint count than a checkpoint (transfer)."""
         config._transferred_from_state_dim = None
+        features = meta.features if meta is not None else {}
         if meta is not None:
-            if config.hierarchy_json is None:
-                spec = HierarchySpec.load(Path(meta.root) / "meta" / SPEC_FILENAME)
-                config.hierarchy_json = json.dumps(spec.to_dict())
-            st = meta.features.get(OBS_STATE)
+            st = features.get(OBS_STATE)
             if st is not None and config.input_features and OBS_STATE in config.input_features:
                 old = config.input_features[OBS_STATE].shape[0]
                 if old != st["shape"][0]:
@@ -145,23 +191,19 @@ class ModAttnPolicy(PreTrainedPolicy):
                     config.input_features[OBS_STATE] = PolicyFeature(type=FeatureType.STATE, shape=tuple(st["shape"]))
                     config._transferred_from_state_dim = old
         if config.hierarchy_json is None:
-            raise ValueError(
-                "no hierarchy spec: train on a labelled dataset (it has meta/modattn_hierarchy.json; "
-                "run `modattn-data label`) or set --policy.hierarchy_json"
-            )
+            config.hierarchy_json = json.dumps(dataset_hierarchy(features).to_dict())
         spec = HierarchySpec.from_dict(json.loads(config.hierarchy_json))
         if config.label_dims is None or config.class_targets is None:
-            if meta is None:
-                raise ValueError("label_dims/class_targets are unknown: build the policy from a labelled dataset")
             label_dims, class_targets = {}, []
             for m in spec.modules:
-                if m.target is None or m.target == "action":
+                if m.target is None or m.target == ACTION:
                     continue
-                ft = meta.features.get(m.target)
+                ft = features.get(m.target) or LABEL_FEATURES.get(m.target)
                 if ft is None:
                     raise ValueError(
-                        f"module {m.name} regresses {m.target!r}, which the dataset at {meta.root} lacks: "
-                        "label it with `modattn-data label`"
+                        f"module {m.name} regresses {m.target!r}, which is neither a feature of the dataset nor a "
+                        "label of the data contract: train on a dataset that has it, or set "
+                        "--policy.label_dims / --policy.class_targets"
                     )
                 if "int" in ft["dtype"]:
                     class_targets.append(m.target)
@@ -169,15 +211,13 @@ class ModAttnPolicy(PreTrainedPolicy):
                     label_dims[m.target] = int(ft["shape"][0])
             config.label_dims, config.class_targets = label_dims, class_targets
         if config.target_names is None:
-            names = (_object_names_from_dataset(Path(meta.root)) if meta is not None else None) or _default_object_names()
-            n = len(names) if names else 0
+            names = (_object_names_from_dataset(meta) if meta is not None else None) or list(OBJECT_NAMES)
+            n = len(names)
             for key in config.class_targets:
                 st = (stats or {}).get(key, {})
                 if "max" in st:
                     n = max(n, int(torch.as_tensor(st["max"]).max().item()) + 1)
-            if names is None or len(names) < n:
-                names = (names or []) + [f"object_{i}" for i in range(len(names or []), n)]
-            config.target_names = names if names else ["object_0"]
+            config.target_names = names + [f"object_{i}" for i in range(len(names), n)]
 
     def _check_modules(self, names: list[str], option: str) -> None:
         valid = set(self.spec.module_names) | set(ENCODER_GROUPS)
@@ -264,8 +304,11 @@ class ModAttnPolicy(PreTrainedPolicy):
         return self._text_encoder if self.config.freeze_text_encoder else self.text_encoder
 
     def _encode(self, batch: dict) -> dict:
+        """Run the network on a preprocessed batch. Returns ``slots`` {module: (B, D)}, ``attn``
+        {module: (B, heads, N)} (softmax over the N = G*G + 2 + M tokens: patches row-major, then
+        language, proprio, the slots in spec order) and ``outputs`` {module: decoded slot}."""
         cfg = self.config
-        img = batch[cfg.camera_key]
+        img = batch[cfg.camera_key]  # (B, 3, H, W), or (B, 1, 3, H, W)
         if img.dim() == 5:  # (B, T, C, H, W) with n_obs_steps = 1
             img = img[:, -1]
         if img.shape[-1] != cfg.image_size or img.shape[-2] != cfg.image_size:
@@ -279,20 +322,27 @@ class ModAttnPolicy(PreTrainedPolicy):
             raise KeyError("the batch has no 'task' (the language instruction)")
         if isinstance(task, str):
             task = [task] * img.shape[0]
-        lang = self._text()(list(task)).to(img.device)
+        lang = self._text()(list(task)).to(img.device)  # (B, text_dim) sentence embeddings
         return self.net(img, lang, state)
 
     def _labels(self, batch: dict, device) -> dict[str, Tensor]:
-        missing = [k for k in self.label_keys if k not in batch]
+        """The ``label.*`` tensors the losses read, (B, dim) each: from the batch, else by the
+        batch's frame ``index`` from the dataset the policy was built with."""
         labels = {k: batch[k] for k in self.label_keys if k in batch}
-        if missing:
-            if self._label_table is None or "index" not in batch:
-                raise KeyError(
-                    f"the batch lacks {missing} and the policy has no label table: build it from a labelled "
-                    "dataset (make_policy(cfg, ds_meta=...)) or pass label.* in the batch"
-                )
-            looked_up = self._label_table.lookup(batch["index"])
+        missing = [k for k in self.label_keys if k not in labels]
+        table = self._label_table
+        if missing and table is not None and "index" in batch:
+            looked_up = table.lookup(batch["index"])
             labels.update({k: v for k, v in looked_up.items() if k in missing})
+            missing = [k for k in missing if k not in labels]
+        if missing:
+            if self._dataset_root is not None:
+                where = f"the dataset at {self._dataset_root} lacks them"
+                fix = f"`modattn-data label --root {self._dataset_root}` adds them"
+            else:
+                where = "the batch lacks them and the policy was built without a dataset"
+                fix = "build it from a labelled dataset (make_policy(cfg, ds_meta=...)); `modattn-data label` labels one"
+            raise ValueError(f"training needs the labels {missing}, but {where}: {fix}")
         out = {}
         for k, v in labels.items():
             v = torch.as_tensor(v).to(device)
@@ -308,7 +358,9 @@ class ModAttnPolicy(PreTrainedPolicy):
         return mask
 
     def compute_losses(self, batch: dict, out: dict) -> tuple[dict[str, Tensor], dict[str, float]]:
-        """Per-module loss tensors (attention + task) and logging metrics."""
+        """Per-module loss tensors (scalar: weighted attention terms + the decoder's task loss) and
+        logging metrics (attention mass per pair, attention-peak accuracy per image pair, accuracy
+        or de-normalised error per decoder). `out` is `_encode`'s result for `batch`."""
         cfg = self.config
         dev = out["slots"][self.spec.module_names[0]].device
         b = out["slots"][self.spec.module_names[0]].shape[0]
@@ -321,14 +373,14 @@ class ModAttnPolicy(PreTrainedPolicy):
             # supervised attention: one (slot, key) pair per input of the module, on the pair's heads
             for inp in m.inputs:
                 attn = out["attn"][m.name][:, self.pair_heads[m.name][inp]]
-                if inp.startswith(IMAGE_PREFIX):
+                if inp.startswith(IMAGE_PREFIX):  # key: the patch (row * G + col) holding the point
                     pt = inp[len(IMAGE_PREFIX):]
                     key, inside = uv_to_patch(labels[uv_key(pt)], g, g)
                     mask = self._frame_mask(labels, b, dev, pt) & inside
                     mass = attention_on(attn, key, image_grid=(g, g), neighbors=cfg.attention_patch_neighbors)
                     peak = attn.mean(1)[:, : g * g].argmax(1) == key
                     metrics[f"{m.name}_peak_acc_{pt}"] = masked_mean(peak.float(), mask).item()
-                else:
+                else:  # key: the language / proprio token or a parent module's slot
                     key = torch.full((b,), self.net.token_index(inp), device=dev, dtype=torch.long)
                     mask = self._frame_mask(labels, b, dev)
                     mass = attention_on(attn, key)
@@ -337,7 +389,7 @@ class ModAttnPolicy(PreTrainedPolicy):
                 if cfg.supervised_attention:
                     total = total + cfg.attention_loss_weight * la
             # task loss of the module's decoder
-            if m.target == "action":
+            if m.target == ACTION:  # (B, chunk, action_dim), normalised; padded steps past the episode end skipped
                 pred = out["outputs"][m.name].view(b, cfg.chunk_size, -1)
                 target = batch[ACTION]
                 pad = batch.get("action_is_pad")
@@ -348,7 +400,7 @@ class ModAttnPolicy(PreTrainedPolicy):
             elif m.target in cfg.class_targets:
                 logits = out["outputs"][m.name]
                 target = labels[m.target].reshape(b)
-                mask = self._frame_mask(labels, b, dev)
+                mask = self._frame_mask(labels, b, dev) & (target >= 0)  # < 0: the target is unknown
                 lt = masked_cross_entropy(logits, target, mask)
                 metrics[f"{m.name}_acc"] = masked_mean((logits.argmax(1) == target).float(), mask).item()
                 total = total + cfg.task_loss_weight * lt
@@ -366,6 +418,9 @@ class ModAttnPolicy(PreTrainedPolicy):
         return losses, metrics
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """Training loss: the sum of the per-module losses of the curriculum's active modules (stage
+        k: the first k+1 modules of ``spec.curriculum()``), and metrics for logging. In eval mode
+        (lerobot-train's held-out pass) the loss also feeds the curriculum's plateau test."""
         out = self._encode(batch)
         losses, metrics = self.compute_losses(batch, out)
         active = self.curriculum.active()
@@ -383,10 +438,12 @@ class ModAttnPolicy(PreTrainedPolicy):
     # -- inference --------------------------------------------------------------------------------
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor]) -> Tensor:
+        """The controller's (B, chunk_size, action_dim) normalised action chunk; keeps every
+        module's outputs in ``last_module_outputs``."""
         self.eval()
         out = self._encode(batch)
         self.last_module_outputs = self.module_outputs(out)
-        ctrl = [m.name for m in self.spec.modules if m.target == "action"]
+        ctrl = [m.name for m in self.spec.modules if m.target == ACTION]
         if not ctrl:
             raise ValueError("the hierarchy has no controller module (target 'action')")
         b = out["outputs"][ctrl[0]].shape[0]
@@ -420,7 +477,7 @@ class ModAttnPolicy(PreTrainedPolicy):
                 entry["probs"] = prob
                 entry["index"] = prob.argmax(-1)
                 entry["names"] = [self.config.target_names[i] for i in entry["index"].tolist()]
-            elif pred is not None and m.target != "action":
+            elif pred is not None and m.target != ACTION:
                 entry["value"] = self.label_norm.unnormalize(m.target, pred).cpu()
             res[m.name] = entry
         return res

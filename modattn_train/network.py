@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
+from modattn_data.contract import ACTION
 from modattn_data.hierarchy import HierarchySpec
 
 from .configuration_modattn import ModAttnConfig
@@ -139,6 +140,13 @@ class ModuleBlock(nn.Module):
 
 
 class ModAttnNet(nn.Module):
+    """Encoders, one `ModuleBlock` + register slot + decoder per module of the spec.
+
+    Decoders: ``action`` target -> MLP to ``chunk_size * action_dim`` (the controller); an integer
+    target (``class_targets``) -> ``n_classes`` logits; any other target -> ``label_dims[target]``
+    values; a module without a target has no decoder (its slot only feeds later modules).
+    """
+
     def __init__(
         self,
         cfg: ModAttnConfig,
@@ -167,7 +175,7 @@ class ModAttnNet(nn.Module):
         for m in spec.modules:
             if m.target is None:
                 continue
-            if m.target == "action":
+            if m.target == ACTION:
                 dec[m.name] = mlp(d, list(cfg.controller_hidden), cfg.chunk_size * action_dim, cfg.dropout)
             elif m.target in class_targets:
                 dec[m.name] = mlp(d, [cfg.decoder_hidden], n_classes)
@@ -193,14 +201,23 @@ class ModAttnNet(nn.Module):
         self.proprio = mlp(state_dim, hidden, d).to(self.text_proj.weight.device)
 
     def forward(self, image: Tensor, lang: Tensor, state: Tensor) -> dict:
-        img_tok = self.vision(image)
+        """image (B, 3, S, S) normalised, S = image_size; lang (B, text_dim) the instruction's
+        sentence embedding; state (B, state_dim) normalised joints. Returns
+
+        * ``slots``: {module: (B, D)} each module's register slot after its layer;
+        * ``attn``: {module: (B, heads, N)} its attention over the N = G*G + 2 + M key tokens
+          ``[patches (row-major) | language | proprio | slots (spec order)]``;
+        * ``outputs``: {module: (B, out)} its decoded slot (modules with a target only).
+        """
+        img_tok = self.vision(image)  # (B, G*G, D)
         b = img_tok.shape[0]
-        lang_tok = self.text_proj(lang.to(img_tok.dtype))[:, None]
-        prop_tok = self.proprio(state)[:, None]
-        slots = {m: self.slots[m].expand(b, -1) for m in self.names}
+        lang_tok = self.text_proj(lang.to(img_tok.dtype))[:, None]  # (B, 1, D)
+        prop_tok = self.proprio(state)[:, None]  # (B, 1, D)
+        slots = {m: self.slots[m].expand(b, -1) for m in self.names}  # learned initial slots, (B, D) each
         attn: dict[str, Tensor] = {}
         named = {"language": lang_tok[:, 0], "proprio": prop_tok[:, 0]}
         for hosted in self.layers:
+            # keys / values of this layer: (B, N, D); the slots as the earlier layers left them
             tokens = torch.cat([img_tok, lang_tok, prop_tok, torch.stack([slots[m] for m in self.names], 1)], 1)
             new = {}
             for m in hosted:

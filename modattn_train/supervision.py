@@ -17,16 +17,16 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from modattn_data.contract import ACTION, LABEL_PREFIX, uv_key, visible_key
 from modattn_data.contract import LABEL_VALID as VALID_KEY
-from modattn_data.contract import uv_key, visible_key
 from modattn_data.hierarchy import IMAGE_PREFIX, HierarchySpec
 
 logger = logging.getLogger(__name__)
 
 def point_of_uv_target(target: str) -> str | None:
     """'label.ee_uv' -> 'ee' (a 2-D target is masked by that point's visibility)."""
-    if target.startswith("label.") and target.endswith("_uv"):
-        return target[len("label."):-len("_uv")]
+    if target.startswith(LABEL_PREFIX) and target.endswith("_uv"):
+        return target[len(LABEL_PREFIX):-len("_uv")]
     return None
 
 
@@ -34,7 +34,7 @@ def required_label_keys(spec: HierarchySpec) -> list[str]:
     """Every dataset key the losses of `spec` read (targets, uv and visibility of image points)."""
     keys: list[str] = []
     for m in spec.modules:
-        if m.target and m.target != "action":
+        if m.target and m.target != ACTION:
             keys.append(m.target)
             pt = point_of_uv_target(m.target)
             if pt:
@@ -80,7 +80,12 @@ class LabelNormalizer(nn.Module):
 
 
 class LabelTable:
-    """label.* values of every frame of a dataset, addressed by the frame's global ``index``."""
+    """label.* values of every frame of a dataset, addressed by the frame's global ``index``.
+
+    The ``index`` column is what LeRobot's items carry; LeRobot's dataset tools rewrite it (and the
+    data files) together when they delete, split or merge episodes, so a table read from the same
+    root always lines up with that dataset's items.
+    """
 
     def __init__(self, root: str | Path, keys: list[str]):
         import pyarrow.compute as pc
@@ -117,6 +122,22 @@ class LabelTable:
             t[index] = values.to(t.dtype)
             self.tables[k] = t
         self.num_frames = len(index)
+
+    def stats(self, key: str) -> dict[str, Tensor] | None:
+        """Mean / std of a float label over the frames with finite values (and ``label.valid`` when
+        the table has it); None when no frame qualifies. For datasets whose stats lack the label
+        (LeRobot's delete / split / merge recompute stats.json from per-episode stats, which labels added
+        to an existing dataset do not have)."""
+        values = self.tables[key]
+        if not values.is_floating_point():
+            return None
+        ok = torch.isfinite(values).all(1)
+        if VALID_KEY in self.tables:
+            ok &= self.tables[VALID_KEY].reshape(-1) > 0.5
+        if not ok.any():
+            return None
+        v = values[ok].double()
+        return {"mean": v.mean(0).float(), "std": v.std(0, unbiased=False).float()}
 
     def lookup(self, index: Tensor) -> dict[str, Tensor]:
         idx = index.reshape(-1).long().cpu()

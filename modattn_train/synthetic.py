@@ -12,8 +12,26 @@ from pathlib import Path
 
 import numpy as np
 
-from modattn_data.hierarchy import SPEC_FILENAME, HierarchySpec, default_hierarchy
-from modattn_data.label.compute import LABEL_FEATURES
+from modattn_data.contract import (
+    ACTION,
+    ACTION_NAMES,
+    GRIPPER_STATE_NAME,
+    LABEL_DISPLACEMENT,
+    LABEL_EE_POS,
+    LABEL_FEATURES,
+    LABEL_TARGET_INDEX,
+    LABEL_TARGET_POS,
+    LABEL_VALID,
+    STATE,
+    image_key,
+    uv_key,
+    visible_key,
+    with_feature_meta,
+)
+from modattn_data.hierarchy import HierarchySpec, default_hierarchy
+
+# What `modattn-data label` records about how labels were made, for the drawn scene.
+SYNTHETIC_LABELING = {"target_rule": "synthetic", "camera": "workspace", "neighbours": False}
 
 COLOURS = {"red": (220, 30, 30), "blue": (30, 60, 220), "green": (30, 180, 60)}
 NAMES = ("cube", "pepsi", "bottle")  # colour i <-> object i
@@ -36,20 +54,30 @@ def make_synthetic_dataset(
     spec: HierarchySpec | None = None,
     repo_id: str = "local/modattn_synthetic",
 ):
+    """Write the dataset to `root` and return it (a `LeRobotDataset`). It carries its object names
+    (``recording``), `SYNTHETIC_LABELING` and the hierarchy spec (`spec`, default: the paper's) where
+    `modattn-data record` and `modattn-data label` put them."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     rng = np.random.default_rng(seed)
     hw = image_size
+    cam = image_key(SYNTHETIC_LABELING["camera"])
     features = {
-        "observation.images.workspace": {
+        cam: {
             "dtype": "video" if use_videos else "image", "shape": (hw, hw, 3),
             "names": ["height", "width", "channels"],
         },
-        "observation.state": {"dtype": "float32", "shape": (state_dim,),
-                              "names": [f"joint_{i}" for i in range(state_dim - 1)] + ["gripper"]},
-        "action": {"dtype": "float32", "shape": (7,), "names": ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]},
+        STATE: {"dtype": "float32", "shape": (state_dim,),
+                "names": [f"joint_{i}" for i in range(state_dim - 1)] + [GRIPPER_STATE_NAME]},
+        ACTION: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
         **LABEL_FEATURES,
     }
+    features = with_feature_meta(
+        features,
+        recording={"robot": "synthetic", "cameras": [SYNTHETIC_LABELING["camera"]], "objects": list(NAMES)},
+        labeling=dict(SYNTHETIC_LABELING),
+        hierarchy=(spec or default_hierarchy()).to_dict(),
+    )
     ds = LeRobotDataset.create(repo_id, fps=fps, features=features, root=root, robot_type="synthetic",
                                use_videos=use_videos, video_backend="pyav")
     joint_map = rng.normal(size=(state_dim - 1, 3)).astype(np.float32)
@@ -76,22 +104,21 @@ def make_synthetic_dataset(
                                    [1.0 if t > frames * 0.7 else -1.0]]).astype(np.float32)
             state = np.concatenate([joint_map @ ee_pos, [1.0 if t <= frames * 0.7 else 0.0]]).astype(np.float32)
             ds.add_frame({
-                "observation.images.workspace": img,
-                "observation.state": state,
-                "action": goal,
-                "label.ee_pos": ee_pos,
-                "label.target_pos": tgt_pos,
-                "label.displacement": (tgt_pos - ee_pos).astype(np.float32),
-                "label.ee_uv": ee_uv.copy(),
-                "label.target_uv": obj_uv[target].copy(),
-                "label.ee_visible": np.ones(1, np.float32),
-                "label.target_visible": np.ones(1, np.float32),
-                "label.valid": np.ones(1, np.float32),
-                "label.target_index": np.array([target], dtype=np.int64),
+                cam: img,
+                STATE: state,
+                ACTION: goal,
+                LABEL_EE_POS: ee_pos,
+                LABEL_TARGET_POS: tgt_pos,
+                LABEL_DISPLACEMENT: (tgt_pos - ee_pos).astype(np.float32),
+                uv_key("ee"): ee_uv.copy(),
+                uv_key("target"): obj_uv[target].copy(),
+                visible_key("ee"): np.ones(1, np.float32),
+                visible_key("target"): np.ones(1, np.float32),
+                LABEL_VALID: np.ones(1, np.float32),
+                LABEL_TARGET_INDEX: np.array([target], dtype=np.int64),
                 "task": task,
             })
             ee_uv, ee_z = nxt_uv.astype(np.float32), nxt_z
         ds.save_episode()
     ds.finalize()
-    (spec or default_hierarchy()).save(Path(root) / "meta" / SPEC_FILENAME)
     return ds

@@ -19,11 +19,17 @@ import pytest
 
 import modattn_data  # noqa: F401  (sets MUJOCO_GL=egl before MuJoCo picks a GL backend)
 from modattn_data.cli import main as cli_main
-from modattn_data.contract import ACTION_NAMES
+from modattn_data.contract import (
+    ACTION_NAMES,
+    LABEL_FEATURES,
+    LABEL_VALID,
+    STATE,
+    feature_meta,
+    with_feature_meta,
+)
 from modattn_data.errors import ConfigError
 from modattn_data.label.calibration import CameraCalibration
 from modattn_data.label.compute import (
-    LABEL_FEATURES,
     LabelInputs,
     compute_labels,
     first_close_from_action,
@@ -33,7 +39,11 @@ from modattn_data.label.compute import (
     patch_mask,
     project_normalised,
 )
-from modattn_data.label.kinematics import ArmKinematics, KinematicsError, grip_site_offset
+from modattn_data.label.kinematics import (
+    ArmKinematics,
+    KinematicsError,
+    grip_site_offset,
+)
 from modattn_data.label.labeler import LabelConfig, label_dataset, parse_config
 from modattn_data.sim.robots import robot_info
 
@@ -56,6 +66,15 @@ def col(df, key) -> np.ndarray:
     return np.stack(v) if isinstance(v[0], np.ndarray) else v.astype(np.float64)[:, None]
 
 
+def features_of(root: Path) -> dict:
+    return json.loads((root / "meta" / "info.json").read_text())["features"]
+
+
+def labeling(root: Path) -> dict:
+    """How the labels of `root` were made (label.valid's feature info)."""
+    return feature_meta(features_of(root), "labeling")
+
+
 def tree_hashes(root: Path) -> dict[str, str]:
     return {
         str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
@@ -64,8 +83,10 @@ def tree_hashes(root: Path) -> dict[str, str]:
     }
 
 
-def synth_dataset(root: Path, *, n_ep=2, n_fr=12, sim=True, state=True, nan_frames=(), robot="panda"):
-    """A tiny LeRobot dataset with the contract's layout (black 64x64 video, no simulator)."""
+def synth_dataset(root: Path, *, n_ep=2, n_fr=12, sim=True, state=True, nan_frames=(), robot="panda",
+                  camera_calibration: dict | None = None):
+    """A tiny LeRobot dataset with the contract's layout (black 64x64 video, no simulator);
+    `camera_calibration` ({camera: calibration JSON}) is carried as a recording of `record` does."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     arm = ArmKinematics.for_robosuite(robot_info(robot).robosuite_name)
@@ -79,6 +100,8 @@ def synth_dataset(root: Path, *, n_ep=2, n_fr=12, sim=True, state=True, nan_fram
         feats["observation.state"] = {"dtype": "float32", "shape": (len(names),), "names": names}
     if sim:
         feats["sim.target_pos"] = {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]}
+    if camera_calibration is not None:
+        feats = with_feature_meta(feats, camera_calibration=camera_calibration)
     ds = LeRobotDataset.create("local/synth", fps=20, features=feats, root=root, robot_type=robot)
     rng = np.random.default_rng(1)
     home = np.array([0, 0.2, 0, -2.0, 0, 2.2, 0.78])[: len(arm.joint_names)]
@@ -330,16 +353,22 @@ def test_label_command_end_to_end(recorded, calibs, tmp_path, capsys):
         assert info["features"][key]["dtype"] == feat["dtype"] and tuple(info["features"][key]["shape"]) == feat["shape"]
     stats = json.loads((out / "meta" / "stats.json").read_text())
     assert set(LABEL_FEATURES) <= set(stats) and "observation.state" in stats
-    # videos carried over byte for byte, side files copied, spec and calibration written
+    # videos carried over byte for byte, the recording's metadata kept, spec and calibration written
     for p in (src / "videos").rglob("*.mp4"):
         assert (out / p.relative_to(src)).read_bytes() == p.read_bytes()
-    for name in ("modattn_episodes.jsonl", "modattn_recording.json"):
-        assert (out / "meta" / name).read_bytes() == (src / "meta" / name).read_bytes()
+    assert info["features"][STATE] == features_of(src)[STATE]
     from modattn_data.hierarchy import HierarchySpec, default_hierarchy
 
+    assert feature_meta(info["features"], "hierarchy") == default_hierarchy().to_dict()
     assert HierarchySpec.load(out).to_dict() == default_hierarchy().to_dict()
-    assert CameraCalibration.load(out / "meta" / "modattn_calibration.json").to_dict() == \
-        CameraCalibration.load(calibs["panda"]).to_dict()
+    made = labeling(out)
+    # the calibration without its file's time stamp: equal calibrations label alike (merge_datasets compares)
+    assert made["calibration"] == {k: v for k, v in CameraCalibration.load(calibs["panda"]).to_dict().items()
+                                   if k != "created"}
+    assert made["camera"] == "workspace" and made["target_rule"] == "sim.target_pos" and made["robot"] == "panda"
+    assert "info" in info["features"][LABEL_VALID]
+    assert not {"modattn_hierarchy.json", "modattn_labeling.json", "modattn_calibration.json"} & {
+        p.name for p in (out / "meta").iterdir()}
     pngs = sorted((out / "previews").glob("*.png"))
     assert len(pngs) == 3 and all(cv2.imread(str(p)).shape[0] >= 448 for p in pngs)
     # LeRobot reads the labelled dataset, labels ride along in every item
@@ -384,7 +413,7 @@ def test_real_data_rule_without_sim_features(recorded, calibs, tmp_path):
         shutil.copy(f, real / "meta" / f.name)
     out = label_dataset(LabelConfig(root=real, calib=calibs["panda"], out=tmp_path / "real_labeled"))
     df = read_table(out)
-    assert json.loads((out / "meta" / "modattn_labeling.json").read_text())["target_rule"] == "first-grasp:action"
+    assert labeling(out)["target_rule"] == "first-grasp:action"
     g = col(df, "action")[:, 6]
     t = int(np.flatnonzero((g[1:] > 0) & (g[:-1] <= 0))[0] + 1)
     ee = col(df, "label.ee_pos")
@@ -394,10 +423,7 @@ def test_real_data_rule_without_sim_features(recorded, calibs, tmp_path):
     # not at the object's body origin
     d = ee[t] - col(truth, "sim.target_pos")[t]
     assert np.linalg.norm(d[:2]) < 0.02 and abs(d[2]) < 0.1, d
-    target = json.loads((real / "meta" / "modattn_episodes.jsonl").read_text().splitlines()[0])["target"]
-    from modattn_data.sim.objects import OBJECT_NAMES
-
-    assert (col(df, "label.target_index") == OBJECT_NAMES.index(target)).all()
+    assert (col(df, "label.target_index") == -1).all()  # no sim.target_index: the target object is unknown
 
 
 def test_inplace(recorded, calibs, tmp_path):
@@ -406,7 +432,7 @@ def test_inplace(recorded, calibs, tmp_path):
     assert parse_config(["--root", str(src), "--calib", str(calibs["panda"]), "--inplace"]).inplace
     label_dataset(parse_config(["--root", str(src), "--calib", str(calibs["panda"]), "--inplace", "--neighbours"]))
     assert "label.ee_uv" in json.loads((src / "meta" / "info.json").read_text())["features"]
-    assert json.loads((src / "meta" / "modattn_labeling.json").read_text())["neighbours"] is True
+    assert labeling(src)["neighbours"] is True
     assert not any(p.name.startswith("copy.") for p in tmp_path.iterdir())
 
 
@@ -485,7 +511,7 @@ def test_missing_features(calibs, tmp_path):
     info = json.loads((no_target / "meta" / "info.json").read_text())
     assert "sim.target_pos" not in info["features"]
     out = _run(no_target, calibs["panda"], tmp_path=tmp_path)  # falls back to the first-grasp rule
-    assert json.loads((out / "meta" / "modattn_labeling.json").read_text())["target_rule"] == "first-grasp:action"
+    assert labeling(out)["target_rule"] == "first-grasp:action"
     with pytest.raises(ConfigError, match="not a LeRobot dataset.*modattn-data record"):
         _run(tmp_path, calibs["panda"], tmp_path=tmp_path)
 
@@ -501,3 +527,31 @@ def test_bad_hierarchy_and_cli_exit_code(synth, calibs, tmp_path, capsys):
     rc = cli_main(["label", "--root", str(synth), "--calib", str(tmp_path / "nope.json")])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.count("\n") == 0 and "calibration file" in err and "does not exist" in err
+
+
+def test_calibration_carried_by_the_recording(calibs, tmp_path):
+    """Without --calib the labeler takes the camera calibration the dataset carries; with neither it
+    says what to pass."""
+    carried = CameraCalibration.load(calibs["panda"]).to_dict()
+    src = synth_dataset(tmp_path / "carried", n_ep=1, n_fr=6, camera_calibration={"workspace": carried})
+    out = label_dataset(LabelConfig(root=src, out=tmp_path / "lab"))
+    assert labeling(out)["calibration"] == {k: v for k, v in carried.items() if k != "created"}
+    ref = label_dataset(LabelConfig(root=src, calib=calibs["panda"], out=tmp_path / "ref"))
+    np.testing.assert_array_equal(col(read_table(out), "label.ee_uv"), col(read_table(ref), "label.ee_uv"))
+    bare = synth_dataset(tmp_path / "bare", n_ep=1, n_fr=4)
+    with pytest.raises(ConfigError, match=r"carries no camera calibration.*pass --calib FILE \(modattn-data calibrate writes one\)"):
+        label_dataset(LabelConfig(root=bare, out=tmp_path / "o"))
+    with pytest.raises(ConfigError, match=r"no camera calibration for camera 'side'"):
+        label_dataset(LabelConfig(root=src, camera="side", out=tmp_path / "o2"))
+
+
+def test_recording_needs_no_calib(recorded, calibs, tmp_path):
+    """`modattn-data record` stores its camera's calibration: `label` without --calib uses it and
+    gives the labels the simulated camera's calibration file gives."""
+    src = recorded["panda"]
+    assert "workspace" in (feature_meta(features_of(src), "camera_calibration") or {})
+    assert cli_main(["label", "--root", str(src), "--out", str(tmp_path / "auto")]) == 0
+    ref = label_dataset(LabelConfig(root=src, calib=calibs["panda"], out=tmp_path / "ref"))
+    a, b = read_table(tmp_path / "auto"), read_table(ref)
+    for key in ("label.ee_uv", "label.target_uv", "label.ee_pos"):
+        np.testing.assert_allclose(col(a, key), col(b, key), atol=1e-6, err_msg=key)

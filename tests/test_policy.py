@@ -15,7 +15,12 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from modattn_train.configuration_modattn import ModAttnConfig
 from modattn_train.curriculum import Curriculum
-from modattn_train.losses import attention_on, pair_heads, supervised_attention_loss, uv_to_patch
+from modattn_train.losses import (
+    attention_on,
+    pair_heads,
+    supervised_attention_loss,
+    uv_to_patch,
+)
 from modattn_train.modeling_modattn import ModAttnPolicy
 from modattn_train.synthetic import make_synthetic_dataset
 
@@ -336,3 +341,141 @@ def test_clip_text_encoder_from_a_local_folder(ds7, tmp_path):
     assert out["outputs"]["LANG"].shape[0] == 2
     with pytest.raises(FileNotFoundError, match="text_encoder_path"):
         SentenceEncoder("clip", str(tmp_path / "missing"))
+
+
+# ---------------------------------------------------------------------------------------------
+# LeRobot's own conventions for a policy (as lerobot's tests/policies/test_policies.py checks them)
+# ---------------------------------------------------------------------------------------------
+def _features_of(ds):
+    """Policy features as LeRobot's dataset_to_policy_features makes them (camera CHW, state, action)."""
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    cam = ds.meta.features["observation.images.workspace"]["shape"]
+    return (
+        {"observation.images.workspace": PolicyFeature(type=FeatureType.VISUAL, shape=(cam[2], cam[0], cam[1])),
+         "observation.state": PolicyFeature(type=FeatureType.STATE, shape=tuple(ds.meta.features["observation.state"]["shape"]))},
+        {"action": PolicyFeature(type=FeatureType.ACTION, shape=tuple(ds.meta.features["action"]["shape"]))},
+    )
+
+
+def test_policy_and_config_classes_follow_lerobot():
+    import inspect
+
+    from lerobot.policies.factory import get_policy_class, make_policy_config
+
+    policy_cls = get_policy_class("modattn")
+    cfg = make_policy_config("modattn")
+    assert policy_cls is ModAttnPolicy and policy_cls.name == "modattn"
+    assert issubclass(cfg.__class__, inspect.signature(policy_cls.__init__).parameters["config"].annotation)
+
+
+def test_defaults_build_the_papers_hierarchy_and_round_trip(ds7, tmp_path):
+    """make_policy_config defaults + a dataset's features, no dataset at all: the paper's hierarchy,
+    the contract's label sizes; save_pretrained / from_pretrained give the same parameters."""
+    from lerobot.policies.factory import make_policy_config
+
+    from modattn_data.contract import OBJECT_NAMES
+    from modattn_data.hierarchy import default_hierarchy
+
+    cfg = make_policy_config("modattn", device="cpu")
+    cfg.input_features, cfg.output_features = _features_of(ds7)
+    policy = ModAttnPolicy(cfg)
+    assert policy.spec.to_dict() == default_hierarchy().to_dict()
+    assert policy.config.label_dims == {"label.ee_uv": 2, "label.target_uv": 2, "label.ee_pos": 3,
+                                        "label.target_pos": 3, "label.displacement": 3}
+    assert policy.config.class_targets == ["label.target_index"]
+    assert policy.config.target_names == list(OBJECT_NAMES)
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = ModAttnPolicy.from_pretrained(tmp_path / "ckpt", config=cfg)
+    torch.testing.assert_close(list(policy.parameters()), list(loaded.parameters()), rtol=0, atol=0)
+    again = ModAttnPolicy.from_pretrained(tmp_path / "ckpt")  # the config from the checkpoint alone
+    assert again.spec.to_dict() == policy.spec.to_dict()
+    # without labels in the batch nor a dataset, training says what is missing and how to add it
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=ds7.meta.stats)
+    batch = pre({k: v for k, v in _batch(ds7, 2).items() if not k.startswith("label.")})
+    with pytest.raises(ValueError, match=r"training needs the labels \[.*label\.target_index.*modattn-data label"):
+        policy.forward(batch)
+    policy.eval()
+    assert policy.predict_action_chunk(batch).shape == (2, CHUNK, 7)  # inference needs no label
+
+
+def test_unlabelled_dataset_builds_and_training_names_the_missing_labels(tmp_path):
+    """A dataset without label.* (and no hierarchy spec) builds the policy from defaults through
+    LeRobot's make_policy; only the training loss fails, naming the labels and `modattn-data label`."""
+    from lerobot.datasets.dataset_tools import remove_feature
+    from lerobot.policies.factory import make_policy_config
+
+    make_synthetic_dataset(tmp_path / "src", episodes=1, frames=6, image_size=32)
+    src = LeRobotDataset(REPO, root=tmp_path / "src", video_backend="pyav")
+    labels = [k for k in src.meta.features if k.startswith("label.")]
+    bare = remove_feature(src, labels, output_dir=tmp_path / "bare", repo_id="local/bare")
+    assert not any(k.startswith("label.") for k in bare.meta.features)
+    cfg = make_policy_config("modattn", device="cpu")
+    policy = make_policy(cfg, ds_meta=bare.meta)
+    assert policy.spec.curriculum()[-1] == "CTRL"
+    ds = _load(bare.root)
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=bare.meta.stats)
+    with pytest.raises(ValueError, match=rf"training needs the labels .* the dataset at {bare.root} lacks them: "
+                                         rf"`modattn-data label --root {bare.root}` adds them"):
+        policy.forward(pre(_batch(ds, 2)))
+
+
+def test_unknown_target_index_is_not_trained(ds7):
+    """label.target_index = -1 (no target known, e.g. real data without sim.target_index): LANG's
+    cross-entropy skips the frame instead of training class 0."""
+    policy, pre, _ = _policy(ds7, hierarchical=False, supervised_attention=False)
+    raw = _batch(ds7, 4)
+    batch = pre(raw)
+    batch.update({k: v for k, v in raw.items() if k.startswith("label.")})
+    with torch.no_grad():
+        out = policy._encode(batch)
+        full, _ = policy.compute_losses(batch, out)
+        unknown = dict(batch)
+        unknown["label.target_index"] = torch.full_like(batch["label.target_index"], -1)
+        none, _ = policy.compute_losses(unknown, out)
+    assert full["LANG"].item() > 0 and none["LANG"].item() == 0.0
+
+
+def test_the_datasets_hierarchy_spec_is_used(tmp_path):
+    """A spec stored by `modattn-data label --hierarchy` (label.valid's feature info) wins over the default."""
+    from modattn_data.hierarchy import HierarchySpec, ModuleSpec
+
+    spec = HierarchySpec([
+        ModuleSpec("LANG", ["language"], target="label.target_index"),
+        ModuleSpec("TAR2D", ["LANG", "image:target"], target="label.target_uv"),
+        ModuleSpec("TAR3D", ["TAR2D"], target="label.target_pos"),
+        ModuleSpec("CTRL", ["LANG", "TAR3D", "proprio"], target="action"),
+    ])
+    make_synthetic_dataset(tmp_path / "ds", episodes=1, frames=6, image_size=32, spec=spec)
+    ds = _load(tmp_path / "ds")
+    policy, pre, _ = _policy(ds)
+    assert policy.spec.to_dict() == spec.to_dict()
+    assert policy.config.label_dims == {"label.target_uv": 2, "label.target_pos": 3}
+    loss, _ = policy.forward(pre(_batch(ds, 2)))
+    assert torch.isfinite(loss)
+
+
+def test_the_plugin_imports_without_robosuite_or_pinocchio():
+    """modattn_train runs on real robots: it must import with robosuite, Pinocchio and MuJoCo absent."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "class Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] in ('robosuite', 'pinocchio', 'mujoco'):\n"
+        "            raise ImportError('blocked ' + name)\n"
+        "sys.meta_path.insert(0, Block())\n"
+        "import modattn_train.modeling_modattn, modattn_train.processor_modattn, modattn_train.synthetic\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_object_names_come_from_the_recording(ds7):
+    """LANG's classes are named after the recording's objects (the synthetic scene draws three)."""
+    from modattn_train.synthetic import NAMES
+
+    policy, _, _ = _policy(ds7)
+    assert policy.config.target_names == list(NAMES)

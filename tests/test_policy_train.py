@@ -1,6 +1,7 @@
 """`lerobot-train --policy.type=modattn` through LeRobot's real entry point and plugin discovery:
-record + label a tiny panda dataset (1 episode, 64 px), train a few steps (the loss must go down),
-then fine-tune the checkpoint onto a 6-joint robot with `--policy.path` and frozen modules."""
+record + label a tiny panda dataset (1 episode, 64 px, labelled with the recording's own camera
+calibration), train a few steps (the loss must go down), then fine-tune the checkpoint onto a 6-joint
+robot with `--policy.path` and frozen modules."""
 
 from __future__ import annotations
 
@@ -50,12 +51,11 @@ def test_plugin_distribution_is_discoverable():
 
 @pytest.mark.slow
 def test_lerobot_train_on_recorded_labelled_data_and_transfer(tmp_path):
-    raw, lab, calib = tmp_path / "raw", tmp_path / "lab", tmp_path / "calib.json"
+    raw, lab = tmp_path / "raw", tmp_path / "lab"
     assert modattn_data(["record", "--robot", "panda", "--task", "pick", "--episodes", "1",
                          "--root", str(raw), "--camera-size", "64"]) == 0
-    assert modattn_data(["calibrate", "--sim", "--robot", "panda", "--camera", "workspace",
-                         "--camera-size", "64", "--out", str(calib)]) == 0
-    assert modattn_data(["label", "--root", str(raw), "--calib", str(calib), "--out", str(lab)]) == 0
+    # the recording carries its camera's calibration: no --calib
+    assert modattn_data(["label", "--root", str(raw), "--out", str(lab)]) == 0
 
     out_a = tmp_path / "train_a"
     log = _train([
@@ -70,10 +70,10 @@ def test_lerobot_train_on_recorded_labelled_data_and_transfer(tmp_path):
     assert (ckpt / "model.safetensors").exists() and (ckpt / "policy_preprocessor.json").exists()
 
     # held-out module errors, overall and per target object
-    from modattn_data.eval.module_errors import main as evaluate_modules
+    from modattn_data.eval.module_errors import main as module_errors
 
     report = tmp_path / "modules.json"
-    assert evaluate_modules(["--policy", str(ckpt), "--root", str(lab), "--repo-id", "local/lab",
+    assert module_errors(["--policy", str(ckpt), "--root", str(lab), "--repo-id", "local/lab",
                              "--episodes", "0", "--json", str(report)]) == 0
     res = json.loads(report.read_text())
     for key in ("TAR3D_err_m", "EE3D_err_m", "TAR2D_attn_peak_acc", "LANG_acc", "CTRL_goal_err_m"):

@@ -29,7 +29,17 @@ from typing import Protocol
 
 import numpy as np
 
-from modattn_data.contract import LABEL_FEATURES
+from modattn_data.contract import (
+    LABEL_DISPLACEMENT,
+    LABEL_EE_POS,
+    LABEL_TARGET_INDEX,
+    LABEL_TARGET_POS,
+    LABEL_VALID,
+    SIM_OBJECT_POS,
+    SIM_TARGET_POS,
+    uv_key,
+    visible_key,
+)
 from modattn_data.label.kinematics import ArmKinematics
 
 logger = logging.getLogger(__name__)
@@ -57,7 +67,6 @@ class LabelInputs:
     sim_target_pos: np.ndarray | None = None  # (N, 3)
     sim_object_pos: np.ndarray | None = None  # (N, 3 * n_objects)
     sim_target_index: np.ndarray | None = None  # (N,)
-    episode_target_index: dict[int, int] | None = None  # from meta/modattn_episodes.jsonl
 
 
 @dataclass
@@ -213,14 +222,12 @@ def grasp_targets(
 
 
 def target_indices(inputs: LabelInputs) -> np.ndarray:
+    """``label.target_index``: ``sim.target_index`` (the object's index in ``contract.OBJECT_NAMES``)
+    where the dataset has it, else -1 (unknown: the LANG module's loss skips those frames)."""
     n = inputs.state.shape[0]
     if inputs.sim_target_index is not None:
         return np.asarray(inputs.sim_target_index, dtype=np.int64).reshape(n)
-    out = np.full(n, -1, dtype=np.int64)
-    if inputs.episode_target_index:
-        for ep, s, e in _episode_slices(inputs.episode_index):
-            out[s:e] = int(inputs.episode_target_index.get(ep, -1))
-    return out
+    return np.full(n, -1, dtype=np.int64)
 
 
 # -- all labels ----------------------------------------------------------------------------------
@@ -239,13 +246,13 @@ def compute_labels(
     tidx = target_indices(inputs)
     if inputs.sim_target_pos is not None:
         target = np.asarray(inputs.sim_target_pos, dtype=np.float64).reshape(n, 3).copy()
-        report.target_rule = "sim.target_pos"
+        report.target_rule = SIM_TARGET_POS
     elif inputs.sim_object_pos is not None and (tidx >= 0).all():
         obj = np.asarray(inputs.sim_object_pos, dtype=np.float64).reshape(n, -1, 3)
         if (tidx >= obj.shape[1]).any():
             raise ValueError(f"target index {int(tidx.max())} outside sim.object_pos ({obj.shape[1]} objects)")
         target = obj[np.arange(n), tidx]
-        report.target_rule = "sim.object_pos[target_index]"
+        report.target_rule = f"{SIM_OBJECT_POS}[target_index]"
     else:
         target, report.target_rule, report.episodes_without_grasp = grasp_targets(ee, inputs)
     target_ok = np.isfinite(target).all(axis=1)
@@ -260,14 +267,14 @@ def compute_labels(
     report.target_visible_fraction = float(tg_vis[valid].mean()) if valid.any() else 0.0
 
     labels = {
-        "label.ee_pos": ee.astype(np.float32),
-        "label.target_pos": target.astype(np.float32),
-        "label.displacement": (target - ee).astype(np.float32),
-        "label.ee_uv": ee_uv.astype(np.float32),
-        "label.target_uv": tg_uv.astype(np.float32),
-        "label.ee_visible": ee_vis.astype(np.float32)[:, None],
-        "label.target_visible": tg_vis.astype(np.float32)[:, None],
-        "label.target_index": tidx[:, None],
-        "label.valid": valid.astype(np.float32)[:, None],
+        LABEL_EE_POS: ee.astype(np.float32),
+        LABEL_TARGET_POS: target.astype(np.float32),
+        LABEL_DISPLACEMENT: (target - ee).astype(np.float32),
+        uv_key("ee"): ee_uv.astype(np.float32),
+        uv_key("target"): tg_uv.astype(np.float32),
+        visible_key("ee"): ee_vis.astype(np.float32)[:, None],
+        visible_key("target"): tg_vis.astype(np.float32)[:, None],
+        LABEL_TARGET_INDEX: tidx[:, None],
+        LABEL_VALID: valid.astype(np.float32)[:, None],
     }
     return labels, report

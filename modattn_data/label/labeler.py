@@ -1,13 +1,18 @@
 """`modattn-data label`: add attention-supervision labels (``label.*``) to a LeRobot dataset.
 
-    modattn-data label --root DIR --calib FILE [--robot R | --urdf PATH --ee-frame NAME]
+    modattn-data label --root DIR [--calib FILE] [--robot R | --urdf PATH --ee-frame NAME]
                        [--out DIR | --inplace] [--preview N] [--hierarchy SPEC.json] [--neighbours]
 
 Works the same on simulated and real datasets: the end-effector comes from Pinocchio FK of
-``observation.state``, the image points from the calibration; ``sim.*`` is read only for the target
-position rule (see ``modattn_data.label.compute`` and docs/labeling.md). The labelled dataset is a new
-LeRobot dataset written with ``lerobot.datasets.dataset_tools.modify_features`` (videos copied, not
+``observation.state``, the image points from the calibration (``--calib``, or the camera calibration
+a recording of ``modattn-data record`` carries); ``sim.*`` is read only for the target position rule
+(see ``modattn_data.label.compute`` and docs/labeling.md). The labelled dataset is a new LeRobot
+dataset written with ``lerobot.datasets.dataset_tools.modify_features`` (videos copied, not
 re-encoded); the source is never modified unless ``--inplace``.
+
+What the labels were made with (``labeling``: robot model, EE frame, target rule, calibration) and
+the hierarchy spec go into the ``info`` of the ``label.valid`` feature (``contract.with_feature_meta``),
+which LeRobot's own dataset tools (delete / split / merge episodes, ``lerobot-edit-dataset``) keep.
 """
 
 from __future__ import annotations
@@ -24,7 +29,22 @@ from pathlib import Path
 import numpy as np
 
 from modattn_data.cli import echo
-from modattn_data.contract import CALIBRATION_META, EPISODES_META, LABEL_PREFIX, LABELING_META, RECORDING_META
+from modattn_data.contract import (
+    ACTION,
+    EPISODES_META,
+    LABEL_FEATURES,
+    LABEL_PREFIX,
+    LABEL_VALID,
+    RECORDING_META,
+    SIM_OBJECT_POS,
+    SIM_TARGET_INDEX,
+    SIM_TARGET_POS,
+    STATE,
+    feature_meta,
+    image_key,
+    uv_key,
+    with_feature_meta,
+)
 from modattn_data.errors import ConfigError
 
 logger = logging.getLogger(__name__)
@@ -34,7 +54,7 @@ logger = logging.getLogger(__name__)
 @dataclass
 class LabelConfig:
     root: Path
-    calib: Path
+    calib: Path | None = None  # default: the recording's calibration of the camera
     robot: str | None = None  # short name (modattn_data.sim.robots.ROBOTS); default: from the recording
     urdf: Path | None = None  # URDF or MJCF of another robot
     ee_frame: str | None = None  # end-effector frame of --urdf
@@ -73,7 +93,8 @@ def _grid(text: str) -> tuple[int, int]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="modattn-data label", description=__doc__.split("\n\n")[0])
     p.add_argument("--root", type=Path, required=True, help="source LeRobot dataset directory")
-    p.add_argument("--calib", type=Path, required=True, help="camera calibration JSON (modattn-data calibrate)")
+    p.add_argument("--calib", type=Path,
+                   help="camera calibration JSON (modattn-data calibrate); default: the one the recording carries")
     p.add_argument("--robot", help="robot short name (panda, ur5e, kinova3, ...); default: the recording's robot")
     p.add_argument("--urdf", type=Path, help="URDF or MJCF of a robot that is not built in (needs --ee-frame)")
     p.add_argument("--ee-frame", help="end-effector frame name in --urdf")
@@ -112,7 +133,7 @@ def validate_config(cfg: LabelConfig) -> None:
             f"{cfg.root} is not a LeRobot dataset (no meta/info.json); record one with `modattn-data record` "
             "or pass the dataset's root directory"
         )
-    if not cfg.calib.is_file():
+    if cfg.calib is not None and not cfg.calib.is_file():
         raise ConfigError(f"calibration file {cfg.calib} does not exist; write one with `modattn-data calibrate`")
     if cfg.urdf is not None and cfg.robot is not None:
         raise ConfigError("pass either --robot or --urdf, not both")
@@ -132,20 +153,6 @@ def _read_json(path: Path) -> dict:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise ConfigError(f"cannot read {path}: {e}") from None
-
-
-def read_episode_meta(root: Path) -> list[dict]:
-    path = root / "meta" / EPISODES_META
-    if not path.is_file():
-        return []
-    rows = []
-    for i, line in enumerate(path.read_text().splitlines()):
-        if line.strip():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as e:
-                raise ConfigError(f"{path} line {i + 1} is not JSON: {e}") from None
-    return rows
 
 
 def _column_array(table, name: str) -> np.ndarray:
@@ -219,17 +226,45 @@ def build_arm(cfg: LabelConfig, recording: dict, info: dict):
         raise ConfigError(str(e)) from None
 
 
-def load_calibration(cfg: LabelConfig):
+def read_recording_meta(root: Path, features: dict) -> dict:
+    """How the dataset was recorded (``modattn-data record``: robot, gripper, cameras, ...), {} if unknown.
+
+    From ``observation.state``'s feature info; datasets recorded before that carry it as a meta file."""
+    rec = feature_meta(features, "recording")
+    if rec is None and (root / "meta" / RECORDING_META).is_file():
+        rec = _read_json(root / "meta" / RECORDING_META)
+    return dict(rec or {})
+
+
+def load_calibration(cfg: LabelConfig, features: dict, recording: dict):
+    """The calibration to label with: ``--calib``, else the recording's calibration of ``--camera``
+    (default: the recording's first camera, or the only one it has a calibration for)."""
     from modattn_data.label.calibration import CalibrationError, CameraCalibration
 
+    if cfg.calib is not None:
+        try:
+            return CameraCalibration.load(cfg.calib)
+        except CalibrationError as e:
+            raise ConfigError(f"bad calibration file: {e}") from None
+    carried = feature_meta(features, "camera_calibration") or {}
+    cameras = list(recording.get("cameras") or []) or list(carried)
+    camera = cfg.camera or (cameras[0] if cameras else None)
+    if camera is None or camera not in carried:
+        what = f"for camera {camera!r}" if camera else "of its cameras"
+        raise ConfigError(f"{cfg.root} carries no camera calibration {what}: "
+                          "pass --calib FILE (modattn-data calibrate writes one)")
     try:
-        return CameraCalibration.load(cfg.calib)
+        return CameraCalibration.from_dict(carried[camera], where=f"{cfg.root}: calibration of camera {camera!r}")
     except CalibrationError as e:
-        raise ConfigError(f"bad calibration file: {e}") from None
+        raise ConfigError(f"bad calibration in the dataset: {e}") from None
 
 
 def load_hierarchy(cfg: LabelConfig):
-    from modattn_data.hierarchy import HierarchySpec, HierarchySpecError, default_hierarchy
+    from modattn_data.hierarchy import (
+        HierarchySpec,
+        HierarchySpecError,
+        default_hierarchy,
+    )
 
     if cfg.hierarchy is None:
         return default_hierarchy()
@@ -244,15 +279,15 @@ def load_hierarchy(cfg: LabelConfig):
 def check_hierarchy(spec, features: set[str]) -> None:
     """Every module target and image point of the spec must exist in the labelled dataset."""
     for m in spec.modules:
-        if m.target is not None and m.target != "action" and m.target not in features:
+        if m.target is not None and m.target != ACTION and m.target not in features:
             raise ConfigError(
                 f"hierarchy module {m.name} regresses {m.target!r}, which the labelled dataset does not have; "
                 f"label features: {sorted(f for f in features if f.startswith(LABEL_PREFIX))}"
             )
     for point in spec.image_points:
-        if f"label.{point}_uv" not in features:
-            raise ConfigError(f"hierarchy reads image:{point} but the labeler makes no label.{point}_uv "
-                           "(points: ee, target)")
+        if uv_key(point) not in features:
+            raise ConfigError(f"hierarchy reads image:{point} but the labeler makes no {uv_key(point)} "
+                              "(points: ee, target)")
 
 
 @contextlib.contextmanager
@@ -277,7 +312,7 @@ def label_dataset(cfg: LabelConfig) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from modattn_data.label.calibration import CalibrationMismatch
-    from modattn_data.label.compute import LABEL_FEATURES, LabelInputs, compute_labels
+    from modattn_data.label.compute import LabelInputs, compute_labels
     from modattn_data.label.kinematics import KinematicsError
 
     t0 = time.perf_counter()
@@ -285,25 +320,25 @@ def label_dataset(cfg: LabelConfig) -> Path:
     root = cfg.root
     info = _read_json(root / "meta" / "info.json")
     features = info.get("features", {})
-    recording = _read_json(root / "meta" / RECORDING_META) if (root / "meta" / RECORDING_META).is_file() else {}
+    recording = read_recording_meta(root, features)
 
-    if "observation.state" not in features:
+    if STATE not in features:
         raise ConfigError(
-            f"{root}: observation.state is missing (the joint values the labeler needs); record with "
-            "`modattn-data record`, or record the arm's joint positions as observation.state"
+            f"{root}: {STATE} is missing (the joint values the labeler needs); record with "
+            f"`modattn-data record`, or record the arm's joint positions as {STATE}"
         )
-    state_names = _feature_names(features, "observation.state")
+    state_names = _feature_names(features, STATE)
     if not state_names:
-        raise ConfigError(f"{root}: observation.state has no names; the labeler matches joints by name "
-                       "(docs/data_contract.md): write the joint names into the feature's 'names'")
+        raise ConfigError(f"{root}: {STATE} has no names; the labeler matches joints by name "
+                          "(docs/data_contract.md): write the joint names into the feature's 'names'")
 
-    calib = load_calibration(cfg)
+    calib = load_calibration(cfg, features, recording)
     camera = cfg.camera or calib.camera
-    cam_key = f"observation.images.{camera}"
+    cam_key = image_key(camera)
     visual = [k for k, f in features.items() if f.get("dtype") in ("video", "image")]
     if cam_key not in features:
         raise ConfigError(f"{root} has no {cam_key} (the calibration's camera {camera!r}); image features: {visual}; "
-                       "pass --camera or a calibration for one of them")
+                          "pass --camera or a calibration for one of them")
     arm, robot_name = build_arm(cfg, recording, info)
     data_robot = recording.get("robot") or robot_name or info.get("robot_type")
     try:
@@ -318,28 +353,19 @@ def label_dataset(cfg: LabelConfig) -> Path:
     check_hierarchy(spec, set(features) | set(LABEL_FEATURES))
 
     # columns
-    wanted = ["observation.state", "episode_index"]
-    optional = ["action", "sim.target_pos", "sim.object_pos", "sim.target_index"]
+    wanted = [STATE, "episode_index"]
+    optional = [ACTION, SIM_TARGET_POS, SIM_OBJECT_POS, SIM_TARGET_INDEX]
     wanted += [k for k in optional if k in features]
     cols = read_columns(root, features, wanted)
-    episode_target = None
-    if "sim.target_index" not in cols:
-        from modattn_data.sim.objects import OBJECT_NAMES
-
-        episode_target = {}
-        for row in read_episode_meta(root):
-            if "episode_index" in row and row.get("target") in OBJECT_NAMES:
-                episode_target[int(row["episode_index"])] = OBJECT_NAMES.index(row["target"])
     inputs = LabelInputs(
-        state=cols["observation.state"],
+        state=cols[STATE],
         state_names=state_names,
         episode_index=cols["episode_index"].reshape(-1),
-        action=cols.get("action"),
-        action_names=_feature_names(features, "action") if "action" in features else None,
-        sim_target_pos=cols.get("sim.target_pos"),
-        sim_object_pos=cols.get("sim.object_pos"),
-        sim_target_index=cols["sim.target_index"].reshape(-1) if "sim.target_index" in cols else None,
-        episode_target_index=episode_target or None,
+        action=cols.get(ACTION),
+        action_names=_feature_names(features, ACTION) if ACTION in features else None,
+        sim_target_pos=cols.get(SIM_TARGET_POS),
+        sim_object_pos=cols.get(SIM_OBJECT_POS),
+        sim_target_index=cols[SIM_TARGET_INDEX].reshape(-1) if SIM_TARGET_INDEX in cols else None,
     )
     try:
         labels, report = compute_labels(inputs, arm, calib)
@@ -347,14 +373,30 @@ def label_dataset(cfg: LabelConfig) -> Path:
         raise ConfigError(f"{root}: {e}") from None
     t_labels = time.perf_counter() - t0
     if report.n_invalid_joints:
-        logger.warning("%d of %d frames have NaN/inf joint values: flagged label.valid = 0, labels NaN",
-                       report.n_invalid_joints, report.n_frames)
+        logger.warning("%d of %d frames have NaN/inf joint values: flagged %s = 0, labels NaN",
+                       report.n_invalid_joints, report.n_frames, LABEL_VALID)
     if report.episodes_without_grasp:
-        logger.warning("the gripper never closes in episode(s) %s: no target there (label.valid = 0)",
-                       report.episodes_without_grasp)
+        logger.warning("the gripper never closes in episode(s) %s: no target there (%s = 0)",
+                       report.episodes_without_grasp, LABEL_VALID)
     logger.info("labels for %d frames in %.2f s (target rule: %s; EE visible %.1f%%, target visible %.1f%%)",
                 report.n_frames, t_labels, report.target_rule, 100 * report.ee_visible_fraction,
                 100 * report.target_visible_fraction)
+
+    # How the labels were made: only what holds for every frame, so that datasets labelled alike
+    # stay equal in their features (LeRobot's merge_datasets requires it) and the entry stays true
+    # after episodes are deleted or split off. Per-run counts are logged above.
+    labeling = {
+        "robot": robot_name,
+        "robot_model": Path(arm.source).name,
+        "ee_frame": arm.ee_frame,
+        "gripper": arm.gripper,
+        "tool_offset": arm.tool_offset.tolist(),
+        "camera": camera,
+        "target_rule": report.target_rule,
+        "neighbours": bool(cfg.neighbours),
+        # the calibration's numbers and provenance, not when its file was written
+        "calibration": {k: v for k, v in calib.to_dict().items() if k != "created"},
+    }
 
     # write
     out = cfg.root.with_name(cfg.root.name + ".labeling-tmp") if cfg.inplace else (
@@ -366,7 +408,11 @@ def label_dataset(cfg: LabelConfig) -> Path:
     old_labels = [k for k in src.meta.features if k.startswith(LABEL_PREFIX)]
     if old_labels:
         logger.info("replacing the existing label features %s", old_labels)
-    add = {k: (labels[k], {**LABEL_FEATURES[k], "shape": list(LABEL_FEATURES[k]["shape"])}) for k in LABEL_FEATURES}
+    label_features = with_feature_meta(
+        {k: {**v, "shape": list(v["shape"])} for k, v in LABEL_FEATURES.items()},
+        labeling=labeling, hierarchy=spec.to_dict(),
+    )
+    add = {k: (labels[k], label_features[k]) for k in LABEL_FEATURES}
     stripped = out.with_name(out.name + ".unlabelled-tmp")
     with _quiet_torchcodec_probe():
         if old_labels:  # modify_features refuses to add a feature that exists, even one it removes
@@ -378,7 +424,7 @@ def label_dataset(cfg: LabelConfig) -> Path:
             shutil.rmtree(stripped, ignore_errors=True)
 
     # stats of the new features over the valid frames (modify_features only carries the old ones)
-    valid = labels["label.valid"][:, 0] > 0
+    valid = labels[LABEL_VALID][:, 0] > 0
     stats = load_stats(out) or {}
     if valid.any():
         new_stats = compute_episode_stats({k: v[valid] for k, v in labels.items()}, LABEL_FEATURES)
@@ -386,30 +432,10 @@ def label_dataset(cfg: LabelConfig) -> Path:
     else:
         logger.warning("no valid frame: no statistics for the label features")
     write_stats(stats, out)
-
-    # side files
-    for f in sorted((root / "meta").glob("modattn_*.json*")):
-        if f.name not in (CALIBRATION_META, "modattn_hierarchy.json", LABELING_META):
-            shutil.copy2(f, out / "meta" / f.name)
-    spec.save(out / "meta" / "modattn_hierarchy.json")
-    calib.save(out / "meta" / CALIBRATION_META)
-    summary = {
-        "source": str(cfg.root.resolve()),
-        "robot_model": arm.source,
-        "ee_frame": arm.ee_frame,
-        "gripper": arm.gripper,
-        "tool_offset": arm.tool_offset.tolist(),
-        "camera": camera,
-        "target_rule": report.target_rule,
-        "neighbours": bool(cfg.neighbours),
-        "frames": report.n_frames,
-        "invalid_joint_frames": report.n_invalid_joints,
-        "no_target_frames": report.n_no_target,
-        "episodes_without_grasp": report.episodes_without_grasp,
-        "ee_visible_fraction": report.ee_visible_fraction,
-        "target_visible_fraction": report.target_visible_fraction,
-    }
-    (out / "meta" / LABELING_META).write_text(json.dumps(summary, indent=2) + "\n")
+    # meta files of recordings that predate the recording metadata in the features
+    for name in (RECORDING_META, EPISODES_META):
+        if (root / "meta" / name).is_file():
+            shutil.copy2(root / "meta" / name, out / "meta" / name)
 
     if cfg.inplace:
         old = cfg.root.with_name(cfg.root.name + ".labeling-old")

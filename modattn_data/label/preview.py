@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from modattn_data.contract import LABEL_VALID, uv_key
 from modattn_data.label.compute import neighbour_patches, patch_index
 
 logger = logging.getLogger(__name__)
@@ -41,8 +42,8 @@ def render_preview(rgb: np.ndarray, labels: dict[str, np.ndarray], grid_hw, neig
     img = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
     scale = max(1, int(np.ceil(MIN_PREVIEW_SIDE / max(img.shape[:2]))))
     img = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
-    _draw_point(img, labels["label.ee_uv"], grid_hw, EE_COLOUR, neighbours, "EE")
-    _draw_point(img, labels["label.target_uv"], grid_hw, TARGET_COLOUR, neighbours, "target")
+    _draw_point(img, labels[uv_key("ee")], grid_hw, EE_COLOUR, neighbours, "EE")
+    _draw_point(img, labels[uv_key("target")], grid_hw, TARGET_COLOUR, neighbours, "target")
     return img
 
 
@@ -52,7 +53,7 @@ def write_previews(root: Path, cam_key: str, n: int, grid_hw=(28, 28), neighbour
 
     ds = LeRobotDataset(repo_id=f"local/{root.name}", root=root, video_backend="pyav")
     hf = ds.hf_dataset.with_format("numpy")
-    valid = np.flatnonzero(np.asarray(hf["label.valid"]).reshape(-1) > 0)
+    valid = np.flatnonzero(np.asarray(hf[LABEL_VALID]).reshape(-1) > 0)
     if valid.size == 0:
         logger.warning("no valid frame to preview")
         return []
@@ -64,7 +65,7 @@ def write_previews(root: Path, cam_key: str, n: int, grid_hw=(28, 28), neighbour
         item = ds[int(idx)]
         frame = item[cam_key].numpy()  # (C, H, W) float in [0, 1]
         rgb = (np.clip(frame.transpose(1, 2, 0), 0, 1) * 255).round().astype(np.uint8)
-        labels = {k: item[k].numpy() for k in ("label.ee_uv", "label.target_uv")}
+        labels = {k: item[k].numpy() for k in (uv_key("ee"), uv_key("target"))}
         img = render_preview(rgb, labels, grid_hw, neighbours)
         path = out_dir / f"episode{int(item['episode_index']):04d}_frame{int(item['frame_index']):05d}.png"
         cv2.imwrite(str(path), img)
