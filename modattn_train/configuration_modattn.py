@@ -74,7 +74,11 @@ class ModAttnConfig(PreTrainedConfig):
     # Input / output structure.
     n_obs_steps: int = 1
     chunk_size: int = 10
-    n_action_steps: int = 10
+    n_action_steps: int = 10  # actions of each predicted chunk that select_action plays before predicting again
+    # ACT-style temporal ensembling (Zhao et al. 2023, Alg. 2; LeRobot's ACTTemporalEnsembler): predict a chunk
+    # every step and play the average of every chunk's prediction for the current step, weighted
+    # exp(-coeff * i) with i = 0 the oldest (ACT's default coeff: 0.01). Needs n_action_steps=1. None: off.
+    temporal_ensemble_coeff: float | None = None
     image_key: str | None = None
 
     normalization_mapping: dict[str, NormalizationMode] = field(
@@ -99,6 +103,12 @@ class ModAttnConfig(PreTrainedConfig):
     decoder_hidden: int | None = None
     controller_hidden: list[int] | None = None
     dropout: float = 0.0
+
+    # Training-time image augmentation that moves the label.*_uv targets with the image
+    # (modattn_train/augment.py; off at 0 / 1, the default; never at inference):
+    augment_shift: float = 0.0  # random shift up to this fraction of the image side (border pixels repeat)
+    augment_crop_scale: float = 1.0  # random square crop of side in [augment_crop_scale, 1], resized back
+    augment_colour: float = 0.0  # per-sample brightness, contrast, saturation factors in [1 - x, 1 + x]
     # 2-D position of the image tokens: "fourier" (projected (u, v) + sin/cos features; default) or
     # "learned" (one embedding per row and column)
     position_encoding: str = "fourier"
@@ -182,10 +192,13 @@ class ModAttnConfig(PreTrainedConfig):
             raise ValueError(
                 f"unknown attention_loss {self.attention_loss!r}; valid: {', '.join(ATTENTION_LOSSES)}"
             )
-        if self.n_action_steps > self.chunk_size:
-            raise ValueError(
-                f"n_action_steps ({self.n_action_steps}) must not exceed chunk_size ({self.chunk_size})"
-            )
+        self.validate_action_execution()
+        if not 0.0 <= self.augment_shift < 0.5:
+            raise ValueError(f"augment_shift must be in [0, 0.5) (a fraction of the image side); got {self.augment_shift}")
+        if not 0.0 < self.augment_crop_scale <= 1.0:
+            raise ValueError(f"augment_crop_scale must be in (0, 1] (1: no crop); got {self.augment_crop_scale}")
+        if not 0.0 <= self.augment_colour < 1.0:
+            raise ValueError(f"augment_colour must be in [0, 1); got {self.augment_colour}")
         if self.n_obs_steps != 1:
             raise ValueError(f"ModAttn uses the current observation only; got n_obs_steps={self.n_obs_steps}")
         if self.attention_heads not in ("split", "mean"):
@@ -196,6 +209,24 @@ class ModAttnConfig(PreTrainedConfig):
             raise ValueError("curriculum_patience and curriculum_window must be >= 1")
         if self.hierarchy_json is not None:
             json.loads(self.hierarchy_json)  # fail early on a malformed spec
+
+    def validate_action_execution(self) -> None:
+        """n_action_steps and temporal ensembling (checked again when a policy is built, since an
+        evaluation may set them on a loaded config)."""
+        if not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(
+                f"n_action_steps ({self.n_action_steps}) must be between 1 and chunk_size ({self.chunk_size})"
+            )
+        if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
+            raise ValueError(
+                f"temporal_ensemble_coeff={self.temporal_ensemble_coeff} predicts a chunk every step and plays "
+                f"the ensembled action, so it needs n_action_steps=1 (got {self.n_action_steps}): add "
+                "--policy.n_action_steps=1"
+            )
+
+    @property
+    def uses_augmentation(self) -> bool:
+        return self.augment_shift > 0 or self.augment_crop_scale < 1 or self.augment_colour > 0
 
     @property
     def grid_stride(self) -> int:

@@ -43,7 +43,9 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F  # noqa: N812
 from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.processor import TransitionKey, UnnormalizerProcessorStep, create_transition
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
@@ -53,8 +55,18 @@ from modattn_data.contract import (
     RECORDING_META,
     feature_meta,
 )
+from modattn_data.errors import ConfigError
 from modattn_data.hierarchy import IMAGE_PREFIX, HierarchySpec, dataset_hierarchy
 
+from .augment import (
+    calling_objects,
+    colour_jitter,
+    crop_images,
+    crop_uv,
+    geometric_transforms_of,
+    geometric_transforms_of_config,
+    sample_views,
+)
 from .configuration_modattn import ENCODER_GROUPS, ModAttnConfig
 from .curriculum import Curriculum
 from .losses import (
@@ -111,6 +123,7 @@ class ModAttnPolicy(PreTrainedPolicy):
         super().__init__(config)
         self._fill_config_from_dataset(config, dataset_meta, dataset_stats)
         config.validate_features()
+        config.validate_action_execution()
         self.config = config
         self.spec = HierarchySpec.from_dict(json.loads(config.hierarchy_json))
         self._check_modules(config.freeze_modules, "freeze_modules")
@@ -145,6 +158,22 @@ class ModAttnPolicy(PreTrainedPolicy):
                     if own is not None:
                         label_stats[key] = own
         self.label_norm = LabelNormalizer(dict(config.label_dims), label_stats)
+        # points whose uv labels the losses read: image transforms must move them with the image
+        self.uv_points = [pt for k in self.label_keys if (pt := point_of_uv_target(k)) and k == uv_key(pt)]
+        self._refuse_geometric_image_transforms()
+        self._transforms_checked = False
+        # pixel units for colour jitter: LeRobot's own unnormaliser step with the camera's dataset stats
+        cam_stats = (dataset_stats or {}).get(config.camera_key)
+        self._image_stats = {config.camera_key: cam_stats} if cam_stats else None
+        self._pixel_affine = None
+        if config.augment_colour > 0 and self._image_stats is None:
+            logger.warning("augment_colour is set but there are no dataset stats for %s: colour jitter is off",
+                           config.camera_key)
+        self._ensembler = None
+        if config.temporal_ensemble_coeff is not None:
+            from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
+
+            self._ensembler = ACTTemporalEnsembler(config.temporal_ensemble_coeff, config.chunk_size)
         trainable = [m for m in self.spec.curriculum() if m not in config.freeze_modules]
         if not trainable:
             raise ValueError("freeze_modules freezes every module: nothing would be trained")
@@ -277,7 +306,10 @@ class ModAttnPolicy(PreTrainedPolicy):
         return [p for p in self.parameters() if p.requires_grad]
 
     def reset(self):
+        """Start a new episode: empty the action queue and the temporal ensemble."""
         self._action_queue = deque([], maxlen=self.config.n_action_steps)
+        if getattr(self, "_ensembler", None) is not None:
+            self._ensembler.reset()
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -299,14 +331,88 @@ class ModAttnPolicy(PreTrainedPolicy):
                 self.curriculum.observe(self._win_sum / self._win_n, source=f"{self._win_n}-step training")
             self._win_sum, self._win_n = 0.0, 0
 
+    # -- augmentation -----------------------------------------------------------------------------
+    def augment(self, img: Tensor, labels: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+        """Label-consistent augmentation of a training batch (`modattn_train.augment`): `img` (B, 3, S,
+        S) normalised, S = ``image_size``; `labels` {key: (B, dim)} as `_labels` gives them. A random
+        shift / crop per sample moves every ``label.<point>_uv`` with the image (visibility 0 where the
+        point leaves the view); colour jitter acts in pixel units. Returns the new image and labels."""
+        cfg = self.config
+        labels = dict(labels)
+        if cfg.augment_shift > 0 or cfg.augment_crop_scale < 1:
+            scale, x0, y0 = sample_views(img.shape[0], img.shape[-1], cfg.augment_shift, cfg.augment_crop_scale,
+                                         device=img.device)
+            scale, x0, y0 = (t.to(img.dtype) for t in (scale, x0, y0))
+            img = crop_images(img, scale, x0, y0)
+            for pt in self.uv_points:
+                uk, vk = uv_key(pt), visible_key(pt)
+                if uk in labels and vk in labels:
+                    labels[uk], labels[vk] = crop_uv(labels[uk].float(), labels[vk].float(), scale.float(),
+                                                     x0.float(), y0.float())
+        if cfg.augment_colour > 0 and self._image_stats is not None:
+            scale, offset = self._pixel_units(img.device)
+            img = colour_jitter(img, cfg.augment_colour, scale, offset)
+        return img, labels
+
+    def _pixel_units(self, device) -> tuple[Tensor, Tensor]:
+        """Per-channel (3,) ``scale`` and ``offset`` with pixels = input * scale + offset: the camera's
+        normalisation, read off LeRobot's own unnormaliser step built with the dataset's stats (every
+        LeRobot normalisation mode is a per-channel affine map)."""
+        if self._pixel_affine is None or self._pixel_affine[0] != str(device):
+            cam = self.config.camera_key
+            step = UnnormalizerProcessorStep(features={cam: self.config.image_features[cam]},
+                                             norm_map=self.config.normalization_mapping,
+                                             stats=self._image_stats, device=device)
+
+            def unnorm(v: float) -> Tensor:
+                z = torch.full((1, 3, 1, 1), v, dtype=torch.float32, device=device)
+                return step(create_transition(observation={cam: z}))[TransitionKey.OBSERVATION][cam].reshape(3)
+
+            p0, p1, p2 = unnorm(0.0), unnorm(1.0), unnorm(2.0)
+            if not torch.allclose(p2 - p1, p1 - p0, rtol=1e-4, atol=1e-6):
+                raise ConfigError(f"the normalisation of {cam} is not affine per channel: augment_colour cannot "
+                                  "work in pixel units; set --policy.augment_colour=0")
+            self._pixel_affine = (str(device), p1 - p0, p0)
+        return self._pixel_affine[1], self._pixel_affine[2]
+
+    def _refuse_geometric_image_transforms(self) -> None:
+        """Refuse LeRobot image transforms that move pixels while uv labels are trained on: those of
+        the training config (`--dataset.image_transforms`, either backend) and of the dataset object
+        of this policy's dataset, as found among the callers' variables (lerobot-train's, or a
+        script's that builds the policy or runs its forward)."""
+        if not self.uv_points:
+            return
+        found: list[str] = []
+        root = self._dataset_root.resolve() if self._dataset_root is not None else None
+        for obj in calling_objects():
+            if isinstance(obj, TrainPipelineConfig) and getattr(obj, "dataset", None) is not None:
+                found += [f"--dataset.image_transforms: {n}"
+                          for n in geometric_transforms_of_config(obj.dataset.image_transforms)]
+            elif isinstance(obj, torch.utils.data.Dataset) and hasattr(obj, "image_transforms"):
+                meta = getattr(obj, "meta", None)
+                mroot = getattr(meta, "root", None)
+                if root is not None and mroot is not None and Path(mroot).resolve() == root:
+                    found += [f"the dataset's image_transforms: {n}" for n in geometric_transforms_of(obj.image_transforms)]
+        if found:
+            found = list(dict.fromkeys(found))
+            labels = ", ".join(uv_key(p) for p in self.uv_points)
+            raise ConfigError(
+                f"image transforms that move the image are on ({'; '.join(found)}), but ModAttn trains on "
+                f"attention labels ({labels}) that LeRobot's transforms leave where they were: every such "
+                "frame would supervise the wrong patch. Shift and crop with the policy's own augmentation, "
+                "which moves the labels with the image (e.g. --policy.augment_shift=0.06, "
+                "--policy.augment_crop_scale=0.9, --policy.augment_colour=0.2), and keep LeRobot's "
+                "colour-only transforms if any (brightness, contrast, saturation, hue, sharpness: "
+                "--dataset.image_transforms.tfs='{\"brightness\": {\"type\": \"ColorJitter\", "
+                "\"kwargs\": {\"brightness\": [0.8, 1.2]}}}' without \"affine\"; docs/policy.md)"
+            )
+
     # -- forward ----------------------------------------------------------------------------------
     def _text(self) -> SentenceEncoder:
         return self._text_encoder if self.config.freeze_text_encoder else self.text_encoder
 
-    def _encode(self, batch: dict) -> dict:
-        """Run the network on a preprocessed batch. Returns ``slots`` {module: (B, D)}, ``attn``
-        {module: (B, heads, N)} (softmax over the N = G*G + 2 + M tokens: patches row-major, then
-        language, proprio, the slots in spec order) and ``outputs`` {module: decoded slot}."""
+    def _image(self, batch: dict) -> Tensor:
+        """The camera image of a preprocessed batch, (B, 3, image_size, image_size), normalised."""
         cfg = self.config
         img = batch[cfg.camera_key]  # (B, 3, H, W), or (B, 1, 3, H, W)
         if img.dim() == 5:  # (B, T, C, H, W) with n_obs_steps = 1
@@ -314,6 +420,14 @@ class ModAttnPolicy(PreTrainedPolicy):
         if img.shape[-1] != cfg.image_size or img.shape[-2] != cfg.image_size:
             img = F.interpolate(img, size=(cfg.image_size, cfg.image_size), mode="bilinear",
                                 align_corners=False, antialias=True)
+        return img
+
+    def _encode(self, batch: dict, image: Tensor | None = None) -> dict:
+        """Run the network on a preprocessed batch (its camera image, or `image` (B, 3, image_size,
+        image_size) in its place). Returns ``slots`` {module: (B, D)}, ``attn`` {module: (B, heads, N)}
+        (softmax over the N = G*G + 2 + M tokens: patches row-major, then language, proprio, the slots
+        in spec order) and ``outputs`` {module: decoded slot}."""
+        img = self._image(batch) if image is None else image
         state = batch[OBS_STATE]
         if state.dim() == 3:
             state = state[:, -1]
@@ -357,14 +471,18 @@ class ModAttnPolicy(PreTrainedPolicy):
             mask &= labels[visible_key(point)].reshape(b) > 0.5
         return mask
 
-    def compute_losses(self, batch: dict, out: dict) -> tuple[dict[str, Tensor], dict[str, float]]:
+    def compute_losses(
+        self, batch: dict, out: dict, labels: dict[str, Tensor] | None = None
+    ) -> tuple[dict[str, Tensor], dict[str, float]]:
         """Per-module loss tensors (scalar: weighted attention terms + the decoder's task loss) and
         logging metrics (attention mass per pair, attention-peak accuracy per image pair, accuracy
-        or de-normalised error per decoder). `out` is `_encode`'s result for `batch`."""
+        or de-normalised error per decoder). `out` is `_encode`'s result for `batch`; `labels` the
+        batch's labels (`_labels`; those of the augmented image when it was augmented)."""
         cfg = self.config
         dev = out["slots"][self.spec.module_names[0]].device
         b = out["slots"][self.spec.module_names[0]].shape[0]
-        labels = self._labels(batch, dev)
+        if labels is None:
+            labels = self._labels(batch, dev)
         g = cfg.grid_size
         losses: dict[str, Tensor] = {}
         metrics: dict[str, float] = {}
@@ -420,9 +538,20 @@ class ModAttnPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """Training loss: the sum of the per-module losses of the curriculum's active modules (stage
         k: the first k+1 modules of ``spec.curriculum()``), and metrics for logging. In eval mode
-        (lerobot-train's held-out pass) the loss also feeds the curriculum's plateau test."""
-        out = self._encode(batch)
-        losses, metrics = self.compute_losses(batch, out)
+        (lerobot-train's held-out pass) the loss also feeds the curriculum's plateau test. In
+        training, the image is augmented (`augment_*`) with its uv labels moved along."""
+        if self.training and not self._transforms_checked:
+            self._transforms_checked = True
+            self._refuse_geometric_image_transforms()
+        if self.training and self.config.uses_augmentation:
+            img = self._image(batch)
+            labels = self._labels(batch, img.device)
+            img, labels = self.augment(img, labels)
+            out = self._encode(batch, image=img)
+            losses, metrics = self.compute_losses(batch, out, labels)
+        else:
+            out = self._encode(batch)
+            losses, metrics = self.compute_losses(batch, out)
         active = self.curriculum.active()
         loss = sum(losses[m] for m in active)
         metrics.update({f"loss_{m}": v.item() for m, v in losses.items()})
@@ -451,7 +580,13 @@ class ModAttnPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor]) -> Tensor:
+        """The (B, action_dim) normalised action for this step. With ``temporal_ensemble_coeff``: a new
+        chunk every step, the action the exponentially weighted average of every chunk's prediction
+        for this step (LeRobot's `ACTTemporalEnsembler`); otherwise ``n_action_steps`` actions of each
+        chunk from a queue."""
         self.eval()
+        if self._ensembler is not None:
+            return self._ensembler.update(self.predict_action_chunk(batch))
         if len(self._action_queue) == 0:
             actions = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
             self._action_queue.extend(actions.transpose(0, 1))
