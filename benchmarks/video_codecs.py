@@ -4,8 +4,7 @@
 
 Renders `--episodes` expert episodes (the recorder's episodes 0, 1, ...), keeps every frame, and for
 each codec of `modattn-data record --video-codec` (modattn_data/video_codecs.py) encodes them with
-the options LeRobot passes to PyAV for that `RGBEncoderConfig` and one encoder thread, as the part
-writer does. Reported per frame:
+the options LeRobot passes to PyAV for that `RGBEncoderConfig` and one encoder thread. Reported per frame:
 
 * encode: CPU time of the encoding (colour conversion included);
 * decode: CPU time to decode the whole video in order;
@@ -49,7 +48,7 @@ def render_frames(robot: str, episodes: int, camera_size: int) -> tuple[list[np.
 
 
 def encode(frames: list[np.ndarray], path: Path, fps: int, codec: str) -> float:
-    """Encode as the part writer does; returns CPU seconds."""
+    """Encode with LeRobot's options for the codec; returns CPU seconds."""
     import av
 
     from modattn_data.record.video_codecs import rgb_encoder

@@ -37,6 +37,7 @@ SIM_OBJECT_POS = "sim.object_pos"
 SIM_TARGET_POS = "sim.target_pos"
 SIM_TARGET_INDEX = "sim.target_index"
 SIM_TASK_INDEX = "sim.task_index"
+SIM_LAYOUT_SEED = "sim.layout_seed"  # the seed the episode's layout was drawn from (int64, same every frame)
 
 
 def image_key(camera: str) -> str:

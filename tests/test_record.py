@@ -1,8 +1,7 @@
-"""The scene, the experts and `modattn-data record` (issue: Foundation and record)."""
+"""The scene, the experts and `modattn-data record`: shards, workers, resume, Slurm, metadata."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import signal
@@ -12,33 +11,80 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from modattn_data.cli import main as cli_main
+from modattn_data.contract import (
+    SIM_LAYOUT_SEED,
+    SIM_TARGET_INDEX,
+    SIM_TASK_INDEX,
+    STATE,
+    TASK_NAMES,
+    feature_meta,
+    image_key,
+    with_feature_meta,
+)
 from modattn_data.errors import ConfigError
-from modattn_data.record.recorder import EPISODES_META, RECORDING_META, RecordConfig, record
+from modattn_data.record.recorder import (
+    EpisodeSpec,
+    ExpertError,
+    RecordConfig,
+    record,
+    shards_dir,
+)
 from modattn_data.sim.episode import SETTLE_STEPS, run_expert_episode
 from modattn_data.sim.experts import make_expert
-from modattn_data.sim.instructions import VERBS, generate, phrasings, phrasings_in_split, split_of
+from modattn_data.sim.instructions import (
+    VERBS,
+    generate,
+    phrasings,
+    phrasings_in_split,
+    split_of,
+)
 from modattn_data.sim.objects import OBJECT_NAMES
 from modattn_data.sim.robots import TESTED_ROBOTS
 from modattn_data.sim.scene import make_env
-from modattn_data.sim.tasks import TASK_NAMES
 
-SIZE = 48  # small camera for fast tests
+SIZE = 32  # small camera for fast tests
+REF = dict(robot="panda", task="all", episodes=3, camera_size=SIZE, quiet=True)  # the reference recording
+CAMERA = image_key("workspace")
+
+
+def _cfg(root: Path, **kw) -> RecordConfig:
+    return RecordConfig(root=str(root), **{**REF, **kw})
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory) -> dict[str, Path]:
-    """Two-episode recordings (pick then push) on each tested robot."""
-    roots = {}
-    for robot in TESTED_ROBOTS:
-        root = tmp_path_factory.mktemp("rec") / f"{robot}_ds"
-        record(RecordConfig(robot=robot, task="all", episodes=2, root=str(root), camera_size=SIZE, quiet=True))
-        roots[robot] = root
-    return roots
+def reference(tmp_path_factory) -> Path:
+    """Episodes 0..2 (pick, push, putdown) on the panda, one worker, uninterrupted."""
+    return record(_cfg(tmp_path_factory.mktemp("ref") / "panda_all"))
 
 
+def _frames(root: Path) -> pd.DataFrame:
+    return pd.concat(pd.read_parquet(p) for p in sorted((root / "data").rglob("*.parquet"))).reset_index(drop=True)
+
+
+def assert_same_episodes(a: Path, b: Path, images_at=(0, -1)) -> None:
+    """Same frames (state, action, sim truth, indices, tasks) and the same decoded images."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    fa, fb = _frames(a), _frames(b)
+    assert len(fa) == len(fb)
+    for col in (STATE, "action", "sim.object_pos", SIM_LAYOUT_SEED, "episode_index", "frame_index", "index", "task_index"):
+        np.testing.assert_array_equal(np.stack(fa[col]), np.stack(fb[col]), err_msg=col)
+    da = LeRobotDataset("modattn/panda_all", root=a, video_backend="pyav")
+    db = LeRobotDataset("modattn/panda_all", root=b, video_backend="pyav")
+    assert list(da.meta.episodes["length"]) == list(db.meta.episodes["length"])
+    for idx in images_at:
+        idx %= len(fa)
+        assert da[idx]["task"] == db[idx]["task"]
+        np.testing.assert_array_equal(da[idx][CAMERA].numpy(), db[idx][CAMERA].numpy())
+
+
+# ----------------------------------------------------------------------------------------------
+# The scene and the experts
+# ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("robot", TESTED_ROBOTS)
 def test_scene_builds_and_places_six_objects(robot):
     env = make_env(robot, cameras=())
@@ -66,9 +112,7 @@ def test_scene_builds_and_places_six_objects(robot):
     env.close()
 
 
-def test_render_settings_reach_the_model_and_forking_stops_after_rendering():
-    from modattn_data.record.processes import can_fork
-
+def test_render_settings_reach_the_model():
     env = make_env("panda", camera_size=32, render_samples=4)
     env.reset()
     model = env.sim.model._model
@@ -76,296 +120,15 @@ def test_render_settings_reach_the_model_and_forking_stops_after_rendering():
     floor = model.geom("floor").matid
     assert model.mat_reflectance[floor] == 0.0  # robosuite's floor has 0.01 (see scene.py)
     assert env.sim._render_context_offscreen.con.offSamples == 4
-    # This process now holds a GL driver: a forked helper would hang in Mesa, so none is forked.
-    assert not can_fork()
     env.close()
     with pytest.raises(ValueError, match="render_samples must be one of"):
         make_env("panda", camera_size=32, render_samples=3)
 
 
-def test_part_writer_reports_a_failed_episode(tmp_path):
-    from modattn_data.record.part_writer import PartWriter, PartWriterError
-
-    core = max(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-    writer = PartWriter(background=True, core=core)
-    try:
-        tmp, part = tmp_path / "episode_000000.tmp", tmp_path / "episode_000000"
-        features = {"x": {"dtype": "float32", "shape": (2,), "names": None}}
-        writer.begin(tmp, dict(repo_id="t/t", fps=20, features=features, use_videos=False))
-        writer.add_frame({"x": np.zeros(3, np.float32), "task": "t"})  # wrong shape
-        writer.save(tmp, part, {})
-        with pytest.raises(PartWriterError, match="writing the episode failed"):
-            writer.flush()
-        assert not part.exists()
-        if sys.platform.startswith("linux"):  # a background writer yields the CPU to the simulation
-            from modattn_data.record.processes import BACKGROUND_NICENESS
-
-            assert os.getpriority(os.PRIO_PROCESS, writer._process.pid) == BACKGROUND_NICENESS
-            assert os.sched_getaffinity(writer._process.pid) == {core}  # and keeps to its core
-        writer.begin(tmp, dict(repo_id="t/t", fps=20, features=features, use_videos=False))
-        writer.add_frame({"x": np.ones(2, np.float32), "task": "t"})
-        writer.save(tmp, part, {"note.txt": "ok"})
-        writer.flush()
-        assert (part / "meta" / "note.txt").read_text() == "ok" and not tmp.exists()
-    finally:
-        writer.close()
-
-
-def test_part_writer_sends_frames_in_batches_and_in_order(tmp_path):
-    from modattn_data.record.part_writer import FRAMES_PER_REQUEST, PartWriter
-
-    writer = PartWriter()
-    sent: list[tuple] = []
-    put = writer._requests.put
-    writer._requests.put = lambda request: (sent.append(request), put(request))
-    try:
-        tmp, part = tmp_path / "episode_000000.tmp", tmp_path / "episode_000000"
-        features = {"x": {"dtype": "float32", "shape": (1,), "names": None}}
-        writer.begin(tmp, dict(repo_id="t/t", fps=20, features=features, use_videos=False))
-        for i in range(FRAMES_PER_REQUEST + 3):  # a failed attempt: its frames go before the discard
-            writer.add_frame({"x": np.array([-1.0], np.float32), "task": "t"})
-        writer.discard()
-        n = 2 * FRAMES_PER_REQUEST + 5
-        for i in range(n):
-            writer.add_frame({"x": np.array([i], np.float32), "task": "t"})
-        writer.save(tmp, part, {})
-        writer.flush()
-    finally:
-        writer.close()
-    kinds = [(r[0], len(r[1])) if r[0] == "frames" else r[0] for r in sent]
-    k = FRAMES_PER_REQUEST
-    assert kinds == ["begin", ("frames", k), ("frames", 3), "discard", ("frames", k), ("frames", k), ("frames", 5),
-                     "save", "close"]
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    ds = LeRobotDataset("t/t", root=part)
-    assert [ds[i]["x"].item() for i in range(len(ds))] == list(range(n))
-
-
-_SLOTS_ROUNDTRIP = """
-import sys
-from pathlib import Path
-import numpy as np
-import modattn_data.record.part_writer as part_writer
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-part_writer.SLOTS_BYTES = 1  # the smallest ring: 8 slots, reused
-key, shape = "observation.images.cam", (8, 6, 3)
-tmp_path = Path(sys.argv[1])
-writer = part_writer.PartWriter(image_shapes={key: shape})
-try:
-    assert writer._slots is not None and writer._slots.slots == part_writer.MIN_SLOTS
-    rng = np.random.default_rng(6)
-    images = [rng.integers(0, 256, size=shape).astype(np.uint8) for _ in range(30)]
-    features = {key: {"dtype": "image", "shape": shape, "names": ["height", "width", "channels"]},
-                "x": {"dtype": "float32", "shape": (1,), "names": None}}
-    tmp, part = tmp_path / "episode_000000.tmp", tmp_path / "episode_000000"
-    writer.begin(tmp, dict(repo_id="t/t", fps=20, features=features, use_videos=False))
-    for i, image in enumerate(images):
-        frame = {key: image, "x": np.array([i], np.float32), "task": "t"}
-        writer.add_frame(frame)
-        assert frame[key] is image  # the caller's frame is left alone
-        image[:] = 0  # the slot holds a copy: changing the frame afterwards changes nothing
-    writer.save(tmp, part, {})
-    writer.flush()
-finally:
-    writer.close()
-rng = np.random.default_rng(6)
-ds = LeRobotDataset("t/t", root=part)
-for i in range(30):  # PNG in the parquet file: lossless, in order
-    expected = rng.integers(0, 256, size=shape).astype(np.uint8)
-    got = (ds[i][key].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
-    np.testing.assert_array_equal(got, expected, err_msg=f"frame {i}")
-    assert ds[i]["x"].item() == i
-print("ok")
-"""
-
-
-def test_images_reach_the_part_writer_through_a_ring_of_shared_slots(tmp_path):
-    # In a fresh process: this one may have rendered already, and then its helpers are spawned,
-    # which send images through the pipe instead (part_writer.FrameSlots).
-    out = subprocess.run([sys.executable, "-c", _SLOTS_ROUNDTRIP, str(tmp_path)], capture_output=True, text=True,
-                         timeout=300)
-    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
-
-
-def test_image_embedding_is_skipped_only_when_nothing_needs_it(tmp_path, monkeypatch):
-    import datasets
-    import lerobot.datasets.dataset_writer as dataset_writer
-    from PIL import Image
-
-    from modattn_data.record.lerobot_speedups import skip_needless_image_embedding
-
-    lerobot_embed_images = dataset_writer.embed_images
-    monkeypatch.setattr(dataset_writer, "embed_images", lerobot_embed_images)  # restored after the test
-    skip_needless_image_embedding()
-    skip_needless_image_embedding()  # twice wraps LeRobot's function once
-    ours = dataset_writer.embed_images
-    assert ours is not lerobot_embed_images and ours.__wrapped__ is lerobot_embed_images
-
-    # Videos are not columns: without image features the table LeRobot would rebuild is the same.
-    plain = datasets.Dataset.from_dict(
-        {"action": [[0.5, 1.0]] * 3, "index": [0, 1, 2]},
-        features=datasets.Features({"action": datasets.Sequence(datasets.Value("float32"), length=2),
-                                    "index": datasets.Value("int64")}),
-    )
-    assert ours(plain) is plain
-    assert lerobot_embed_images(plain).with_format("arrow")[:].equals(plain.with_format("arrow")[:])
-
-    # With an image column LeRobot's function runs: the file's bytes end up in the table.
-    Image.new("RGB", (4, 4), (255, 0, 0)).save(tmp_path / "red.png")
-    images = datasets.Dataset.from_dict({"image": [str(tmp_path / "red.png")]},
-                                        features=datasets.Features({"image": datasets.Image()}))
-    embedded = ours(images).with_format("arrow")[:]
-    assert embedded.column("image")[0]["bytes"].as_py() == (tmp_path / "red.png").read_bytes()
-    assert embedded.equals(lerobot_embed_images(images).with_format("arrow")[:])
-
-
-def _encode_small_video(root: Path, frames: list[np.ndarray]) -> list[bytes]:
-    """Frames through LeRobot's streaming encoder (as the part writer runs it); the video's packets."""
-    import av
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    from modattn_data.record.video_codecs import rgb_encoder
-
-    size = frames[0].shape[0]
-    features = {"observation.images.cam": {"dtype": "video", "shape": (size, size, 3),
-                                           "names": ["height", "width", "channels"]}}
-    ds = LeRobotDataset.create(repo_id="test/enc", root=root, fps=20, features=features, use_videos=True,
-                               video_backend="pyav", streaming_encoding=True, encoder_threads=1,
-                               rgb_encoder=rgb_encoder("h264"))
-    for frame in frames:
-        ds.add_frame({"observation.images.cam": frame, "task": "t"})
-    ds.save_episode()
-    ds.finalize()
-    (video,) = sorted(root.glob("videos/**/*.mp4"))
-    with av.open(str(video)) as container:
-        return [bytes(packet) for packet in container.demux(video=0) if packet.size]
-
-
-def test_frames_reach_the_encoder_without_pil_and_encode_the_same(tmp_path, monkeypatch):
-    import lerobot.datasets.video_utils as video_utils
-
-    from modattn_data.record.lerobot_speedups import encode_frames_from_arrays
-
-    monkeypatch.setattr(video_utils, "Image", video_utils.Image)  # restored after the test
-    monkeypatch.setattr(video_utils, "av", video_utils.av)
-    rng = np.random.default_rng(4)
-    base = rng.integers(0, 256, size=(48, 48, 3)).astype(np.uint8)
-    # contiguous frames and flipped views (robosuite's images can be views of the rendered buffer)
-    frames = [np.roll(base, i, axis=1) for i in range(6)] + [np.roll(base, i, axis=0)[::-1] for i in range(6)]
-    theirs = _encode_small_video(tmp_path / "lerobot", frames)
-    encode_frames_from_arrays()
-    encode_frames_from_arrays()  # twice installs once
-    assert not isinstance(video_utils.Image._real, type(video_utils.Image))
-    assert type(video_utils.Image.fromarray(frames[-1])).__name__ == "_ArrayImage"  # the short way is taken
-    ours = _encode_small_video(tmp_path / "ours", frames)
-    assert len(ours) == len(frames) and ours == theirs
-    # Anything but an RGB uint8 array is PIL's and PyAV's as before.
-    gray = video_utils.Image.fromarray(base[..., 0])
-    assert gray.mode == "L" and video_utils.av.VideoFrame.from_image(gray.convert("RGB")).format.name == "rgb24"
-    assert video_utils.av.open is __import__("av").open
-
-
-def test_datasets_in_the_part_writer_get_random_fingerprints(monkeypatch):
-    import datasets
-    import datasets.arrow_dataset as arrow_dataset
-
-    from modattn_data.record.lerobot_speedups import random_dataset_fingerprints
-
-    monkeypatch.setattr(arrow_dataset, "generate_fingerprint", arrow_dataset.generate_fingerprint)
-    table = {"index": list(range(50))}
-    hashed = datasets.Dataset.from_dict(table)._fingerprint
-    assert datasets.Dataset.from_dict(table)._fingerprint == hashed  # datasets hashes the table
-    random_dataset_fingerprints()
-    random_dataset_fingerprints()
-    a, b = datasets.Dataset.from_dict(table), datasets.Dataset.from_dict(table)
-    assert len({a._fingerprint, b._fingerprint, hashed}) == 3
-    assert a.with_format("arrow")[:].equals(b.with_format("arrow")[:])
-
-
-def test_level_counts_equal_bincount_for_any_channel_count():
-    from modattn_data.record.lerobot_speedups import level_counts
-
-    rng = np.random.default_rng(5)
-    for channels in (1, 3, 4, 6):  # 6: more than OpenCV takes, counted with NumPy
-        batch = rng.integers(0, 256, size=(5000, channels)).astype(np.uint8)
-        batch[:100] = 255  # the top level
-        expected = np.stack([np.bincount(batch[:, i], minlength=256) for i in range(channels)])
-        got = level_counts(batch)
-        assert got.dtype == np.int64 and got.shape == (channels, 256)
-        np.testing.assert_array_equal(got, expected)
-    frame = rng.integers(0, 256, size=(24, 32, 3)).astype(np.uint8)  # a strided (pixels, channels) view
-    view = frame.transpose(2, 0, 1).transpose(1, 2, 0).reshape(-1, 3)[::2]
-    np.testing.assert_array_equal(level_counts(view), np.stack([np.bincount(view[:, i], minlength=256) for i in range(3)]))
-
-
-def test_image_statistics_from_level_counts_match_lerobot(monkeypatch):
-    import lerobot.datasets.compute_stats as compute_stats
-
-    from modattn_data.record.lerobot_speedups import count_image_statistics
-
-    lerobot_stats = compute_stats.RunningQuantileStats
-    monkeypatch.setattr(compute_stats, "RunningQuantileStats", lerobot_stats)  # restored after the test
-    count_image_statistics()
-    count_image_statistics()  # twice installs once
-    ours = compute_stats.RunningQuantileStats
-    assert ours is not lerobot_stats and ours.__wrapped__ is lerobot_stats
-
-    rng = np.random.default_rng(3)
-    # Frames as the encoder thread passes them, (pixels, channels) uint8. Some stay inside the range
-    # seen so far (their counts wait), others widen it in either direction (the histograms are
-    # re-binned on the way).
-    widths = [0, 0, 0, 1, 0, 2, 2, 4, 3]
-    frames = [rng.integers(100 - 20 * w, 130 + 25 * w, size=(64 * 48, 3)).astype(np.uint8) for w in widths]
-    frames[2][:, 1] = 7  # a constant channel in one frame
-    theirs_tracker, ours_tracker = lerobot_stats(), ours()
-    for i, frame in enumerate(frames):
-        theirs_tracker.update(frame)
-        ours_tracker.update(frame)
-        if i == 4:  # read on the way: binning what is pending early changes nothing
-            for h_theirs, h_ours in zip(theirs_tracker._histograms, ours_tracker.histograms, strict=True):
-                np.testing.assert_array_equal(h_theirs, h_ours)
-    theirs, got = theirs_tracker.get_statistics(), ours_tracker.get_statistics()
-    for h_theirs, h_ours in zip(theirs_tracker._histograms, ours_tracker.histograms, strict=True):
-        np.testing.assert_array_equal(h_theirs, h_ours)
-    assert theirs.keys() == got.keys()
-    for key in theirs:
-        assert got[key].dtype == theirs[key].dtype and got[key].shape == theirs[key].shape, key
-        if key in ("mean", "std"):  # LeRobot sums float32 squares: its std is off by about 1e-4
-            np.testing.assert_allclose(got[key], theirs[key], rtol=1e-3, err_msg=key)
-        else:
-            np.testing.assert_array_equal(got[key], theirs[key], err_msg=key)
-    exact = np.concatenate(frames).astype(np.float64)
-    np.testing.assert_allclose(got["mean"], exact.mean(axis=0), rtol=1e-6)
-    np.testing.assert_allclose(got["std"], exact.std(axis=0), rtol=1e-5)
-
-    # Anything but uint8 goes through LeRobot's code: bit for bit the same.
-    values = rng.normal(size=(200, 4)).astype(np.float32)
-    a, b = lerobot_stats(), ours()
-    a.update(values)
-    b.update(values)
-    for key, value in a.get_statistics().items():
-        np.testing.assert_array_equal(b.get_statistics()[key], value, err_msg=key)
-    # A float batch after 8-bit ones: the pending counts are binned before LeRobot's update.
-    a, b = lerobot_stats(), ours()
-    for tracker in (a, b):
-        tracker.update(frames[0])
-        tracker.update(frames[5].astype(np.float32))
-    for h_theirs, h_ours in zip(a._histograms, b.histograms, strict=True):
-        np.testing.assert_array_equal(h_theirs, h_ours)
-    for key, value in a.get_statistics().items():
-        if key in ("mean", "std"):
-            np.testing.assert_allclose(b.get_statistics()[key], value, rtol=1e-3, err_msg=key)
-        else:
-            np.testing.assert_array_equal(b.get_statistics()[key], value, err_msg=key)
-
-
 def test_camera_sees_the_table_upright():
     env = make_env("panda", camera_size=64)
     env.layout_rng = np.random.default_rng(0)
-    obs = env.reset()
-    img = obs["workspace_image"]
+    img = env.reset()["workspace_image"]
     assert img.shape == (64, 64, 3) and img.dtype == np.uint8
     # OpenCV convention: the white table fills the bottom of the image, not the top.
     assert img[-8:].mean() > img[:8].mean()
@@ -399,180 +162,189 @@ def test_instruction_templates_and_split():
         generate("throw", "coke", rng)
 
 
-@pytest.mark.parametrize("robot", TESTED_ROBOTS)
-def test_recording_loads_with_stock_lerobot(recorded, robot):
+# ----------------------------------------------------------------------------------------------
+# The recording
+# ----------------------------------------------------------------------------------------------
+def test_feature_info_survives_lerobot_create_and_aggregate(tmp_path):
+    """The project's metadata rides in a feature's `info`: LeRobot 0.6.1's create() takes it and
+    aggregate_datasets keeps it."""
+    from lerobot.datasets.aggregate import aggregate_datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    root = recorded[robot]
-    ds = LeRobotDataset(f"modattn/{robot}_all", root=root, video_backend="pyav")
-    assert ds.num_episodes == 2 and ds.fps == 20
+    features = with_feature_meta({STATE: {"dtype": "float32", "shape": (2,), "names": ["a", "b"]}},
+                                 recording={"robot": "panda"}, camera_calibration={"workspace": {"width": 32}})
+    roots = []
+    for k in range(2):
+        ds = LeRobotDataset.create("t/t", fps=20, features=features, root=tmp_path / f"s{k}", use_videos=False)
+        for _ in range(3):
+            ds.add_frame({STATE: np.full(2, k, np.float32), "task": f"task {k}"})
+        ds.save_episode()
+        ds.finalize()
+        roots.append(tmp_path / f"s{k}")
+    aggregate_datasets(["t/t"] * 2, "t/t", roots=roots, aggr_root=tmp_path / "all")
+    for root in (*roots, tmp_path / "all"):
+        feats = json.loads((root / "meta" / "info.json").read_text())["features"]
+        assert feature_meta(feats, "recording") == {"robot": "panda"}
+        assert feature_meta(feats, "camera_calibration") == {"workspace": {"width": 32}}
+    assert LeRobotDataset("t/t", root=tmp_path / "all").num_episodes == 2
+
+
+def test_recording_loads_with_stock_lerobot_and_carries_its_metadata(reference):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from modattn_data.label.calibration import CameraCalibration
+
+    ds = LeRobotDataset("modattn/panda_all", root=reference, video_backend="pyav")
+    assert ds.num_episodes == 3 and ds.fps == 20
     feats = ds.meta.features
-    env = make_env(robot, cameras=())
-    n_joints = len(env.arm_joint_names())
-    assert feats["observation.state"]["names"] == env.arm_joint_names() + ["gripper"]
-    assert feats["action"]["names"] == ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
-    item = ds[0]
-    assert tuple(item["observation.images.workspace"].shape) == (3, SIZE, SIZE)
-    assert tuple(item["observation.state"].shape) == (n_joints + 1,)
-    assert tuple(item["action"].shape) == (7,)
-    assert tuple(item["sim.object_pos"].shape) == (3 * len(OBJECT_NAMES),)
-    # The instruction is the frame's task, and episode metadata sits beside it.
-    episodes = [json.loads(line) for line in (root / "meta" / EPISODES_META).read_text().splitlines()]
-    assert [e["episode_index"] for e in episodes] == [0, 1]
-    assert [e["task"] for e in episodes] == ["pick", "push"]
-    assert item["task"] == episodes[0]["instruction"]
-    assert {"robot", "target", "seed", "layout", "expert_success"} <= set(episodes[0])
-    recording = json.loads((root / "meta" / RECORDING_META).read_text())
-    assert recording["robot"] == robot and recording["video_codec"] == "h264"
-    assert feats["observation.images.workspace"]["info"]["video.codec"] == "h264"
-    # Ground truth is consistent: the target position is the target's entry in the object list.
-    obj = item["sim.object_pos"].reshape(-1, 3)[int(item["sim.target_index"])]
-    np.testing.assert_allclose(obj.numpy(), item["sim.target_pos"].numpy(), atol=1e-6)
-    # Actions are absolute goals in the base frame near the EE, not deltas.
-    assert np.linalg.norm(item["action"][:3].numpy() - item["sim.ee_pos"].numpy()) < 0.1
+    env = make_env("panda", cameras=())
+    assert feats[STATE]["names"] == env.arm_joint_names() + ["gripper"]
     env.close()
-
-
-def test_same_seed_gives_identical_frames(recorded, tmp_path):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    again = tmp_path / "again"
-    record(RecordConfig(robot="panda", task="all", episodes=1, root=str(again), camera_size=SIZE, quiet=True))
-    a = LeRobotDataset("modattn/panda_all", root=recorded["panda"], video_backend="pyav")
-    b = LeRobotDataset("modattn/panda_all", root=again, video_backend="pyav")
-    n = b.num_frames
-    cols = ["observation.state", "action", "sim.ee_pos", "sim.object_pos"]
-    ta = a.hf_dataset.with_format("numpy")[:n]
-    tb = b.hf_dataset.with_format("numpy")[:n]
-    for c in cols:
-        np.testing.assert_array_equal(ta[c], tb[c])
-    for idx in (0, n // 2, n - 1):
-        np.testing.assert_array_equal(
-            a[idx]["observation.images.workspace"].numpy(), b[idx]["observation.images.workspace"].numpy()
-        )
-
-
-def test_workers_give_the_same_episodes(recorded, tmp_path):
-    import pandas as pd
-
-    par = tmp_path / "par"
-    record(RecordConfig(robot="ur5e", task="all", episodes=2, root=str(par), camera_size=SIZE, workers=2, quiet=True))
-    one = pd.concat(pd.read_parquet(p) for p in sorted((recorded["ur5e"] / "data").rglob("*.parquet")))
-    two = pd.concat(pd.read_parquet(p) for p in sorted((par / "data").rglob("*.parquet")))
-    np.testing.assert_array_equal(np.stack(one["action"]), np.stack(two["action"]))
-    np.testing.assert_array_equal(np.stack(one["observation.state"]), np.stack(two["observation.state"]))
-    assert list(one["episode_index"]) == list(two["episode_index"])
-
-
-def test_workers_get_the_last_episodes_in_the_order_that_ends_soonest(tmp_path):
-    """Episodes go to free workers by index; the last few in the order expected to end the
-    recording soonest, from the lengths of finished episodes of the same task (else of all)."""
-    from modattn_data.record.recorder import EpisodeOrder, EpisodeSpec
-
-    cfg = RecordConfig(robot="panda", task="all", episodes=12, root=str(tmp_path / "ds"))
-    assert [EpisodeSpec.make(cfg, i).task for i in (0, 1, 2, 8, 9, 10, 11)] == [
-        "pick", "push", "putdown", "putdown", "pick", "push", "putdown"]
-
-    def done(i, frames, now):
-        order.finished({"episode_index": i, "task": EpisodeSpec.make(cfg, i).task, "num_frames": frames}, now)
-
-    # Two workers A and B, 0.1 s per frame: a pick is 40 frames, a push 50, a putdown 70.
-    order = EpisodeOrder(cfg, [0, 1, 2, 8, 9, 10, 11], final_window=3)
-    assert [order.pop(0.0), order.pop(0.0)] == [0, 1]  # A, B
-    assert order.expected_frames(2) == 0.0  # nothing finished yet
-    done(0, 40, 4.0)
-    assert order.expected_frames(2) == 40.0  # no putdown finished: the mean of all
-    assert order.pop(4.0) == 2  # A; five left, more than the final window: by index
-    done(1, 50, 5.0)
-    assert order.pop(5.0) == 8  # B, a putdown expected to end at 12 s
-    done(2, 70, 11.0)
-    assert order.expected_frames(11) == 70.0
-    # A is free at 11 s with a pick (4 s), a push (5 s) and a putdown (7 s) left. The putdown first
-    # (longest first) would end the recording at 21 s; the pick first lets it end at 20 s.
-    assert order.pop(11.0) == 9
-    done(8, 70, 12.0)
-    assert order.pop(12.0) == 11  # B: the putdown now ends at 19 s, A's push at 20 s
-    assert order.pop(15.0) == 10 and not order
-
-    # With nothing finished, the last ones keep their index order.
-    fresh = EpisodeOrder(cfg, [3, 1, 2], final_window=4)
-    assert [fresh.pop(0.0) for _ in range(3)] == [1, 2, 3]
-
-
-def test_resume_after_kill_keeps_finished_episodes(tmp_path):
-    root = tmp_path / "killed"
-    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    cmd = [sys.executable, "-m", "modattn_data.cli", "record", "--robot", "kinova3", "--task", "pick",
-           "--episodes", "3", "--root", str(root), "--camera-size", "32", "--quiet"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    parts = root.with_name(root.name + ".parts")
-    deadline = time.time() + 240
-    while time.time() < deadline and not list(parts.glob("episode_000000")):
-        time.sleep(0.5)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert (parts / "episode_000000").exists(), "the first episode should have finished before the kill"
-    assert not (root / "meta" / "info.json").exists()
-    # Without --resume the interrupted recording is not silently overwritten.
-    with pytest.raises(ConfigError, match="--resume"):
-        record(RecordConfig(robot="kinova3", task="pick", episodes=3, root=str(root), camera_size=32, quiet=True))
-    first = (parts / "episode_000000" / "meta" / EPISODES_META).read_text()
-    record(RecordConfig(robot="kinova3", task="pick", episodes=3, root=str(root), camera_size=32, resume=True, quiet=True))
-    episodes = [json.loads(line) for line in (root / "meta" / EPISODES_META).read_text().splitlines()]
-    assert len(episodes) == 3 and json.loads(first)["layout"] == episodes[0]["layout"]
-    assert not parts.exists()
-    # Resuming with another robot is refused with the reason.
-    with pytest.raises(ConfigError, match="robot"):
-        record(RecordConfig(robot="panda", task="pick", episodes=4, root=str(root), camera_size=32, resume=True, quiet=True))
-
-
-def test_finished_units_and_stale_parts(tmp_path):
-    from modattn_data.record.recorder import _drop_parts_inside_shards, finished_units
-
-    for name in ("episode_000000", "episode_000001", "shard_000000_000001", "episode_000002", "episode_000003.tmp"):
-        (tmp_path / name).mkdir()
-    _drop_parts_inside_shards(tmp_path)
-    assert [(a, b, d.name) for a, b, d in finished_units(tmp_path)] == [
-        (0, 1, "shard_000000_000001"), (2, 2, "episode_000002")]
-
-
-def test_background_shards_and_resume_give_the_same_dataset(recorded, tmp_path, monkeypatch):
-    """Shards merged while recording, and a run killed between writing a shard and deleting its
-    parts, end in the same dataset as a plain recording."""
-    import shutil
-
-    import pandas as pd
-
-    import modattn_data.record.recorder as rec
-
-    monkeypatch.setattr(rec, "SHARD_EPISODES", 2)
-    root = tmp_path / "sharded"
-    cfg = RecordConfig(robot="panda", task="all", episodes=3, root=str(root), camera_size=SIZE, quiet=True)
+    assert feats["action"]["names"] == ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
+    assert feats[CAMERA]["info"]["video.codec"] == "h264"
+    item = ds[0]
+    assert tuple(item[CAMERA].shape) == (3, SIZE, SIZE)
+    assert tuple(item["sim.object_pos"].shape) == (3 * len(OBJECT_NAMES),)
+    # per episode: the instruction is the frame's task; task, target and layout seed are per-frame features
+    cfg = _cfg(reference)
     cfg.validate()
-    parts = rec.parts_dir_for(root)
-    parts.mkdir(parents=True)
-    recorder = rec.EpisodeRecorder(cfg)
+    frames = _frames(reference)
+    for ep in range(3):
+        spec = EpisodeSpec.make(cfg, ep)
+        first = int(ds.meta.episodes["dataset_from_index"][ep])
+        assert ds[first]["task"] == spec.instruction
+        assert int(ds[first][SIM_TASK_INDEX]) == TASK_NAMES.index(spec.task) == ep
+        assert int(ds[first][SIM_TARGET_INDEX]) == OBJECT_NAMES.index(spec.target)
+        seeds = np.stack(frames[SIM_LAYOUT_SEED][frames["episode_index"] == ep]).reshape(-1)
+        assert len(np.unique(seeds)) == 1 and int(seeds[0]) in {spec.layout_seed(cfg, a) for a in range(20)}
+    # the recording's metadata and the camera's calibration, where LeRobot's tools keep them
+    recording = feature_meta(feats, "recording")
+    assert recording["robot"] == "panda" and recording["video_codec"] == "h264"
+    assert recording["camera_size"] == [SIZE, SIZE] and recording["render"]["samples"] == 0
+    calib = CameraCalibration.from_dict(feature_meta(feats, "camera_calibration")["workspace"])
+    assert calib.image_size == (SIZE, SIZE)
+    # ground truth is consistent: the target position is the target's entry in the object list
+    obj = item["sim.object_pos"].reshape(-1, 3)[int(item[SIM_TARGET_INDEX])]
+    np.testing.assert_allclose(obj.numpy(), item["sim.target_pos"].numpy(), atol=1e-6)
+    # actions are absolute goals in the base frame near the EE, not deltas
+    assert np.linalg.norm(item["action"][:3].numpy() - item["sim.ee_pos"].numpy()) < 0.1
+    assert not shards_dir(reference).exists()
+
+
+def test_workers_give_the_same_episodes(reference, tmp_path):
+    root = record(_cfg(tmp_path / "two", workers=2))
+    assert_same_episodes(reference, root, images_at=(0, 150, -1))
+    assert not shards_dir(root).exists()
+
+
+def test_resume_extends_a_finished_dataset(reference, tmp_path):
+    root = record(_cfg(tmp_path / "grow", episodes=1))
+    record(_cfg(root, episodes=3, workers=2, resume=True))  # episodes 1 and 2, in two shards
+    assert_same_episodes(reference, root, images_at=(0, 120, -1))
+
+
+def _kill_when(cmd: list[str], ready: callable, timeout: float = 300) -> None:
+    """Run `cmd` (its own process group), SIGKILL the whole group once `ready()` holds."""
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + timeout
     try:
-        dirs = [parts / f"episode_{i:06d}" for i in range(2)]
-        for i, d in enumerate(dirs):
-            recorder.record(i, d)
-        recorder.flush()  # the last part is written in the background
-        kept = tmp_path / "stale"
-        shutil.copytree(dirs[1], kept)
-        shard = rec.make_shard(cfg, dirs)
-        assert shard.name == "shard_000000_000001" and not dirs[0].exists()
-        shutil.copytree(kept, dirs[1])  # as if killed before the parts were deleted
+        while time.time() < deadline and proc.poll() is None and not ready():
+            time.sleep(0.2)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert ready(), "the recording ended or timed out before the moment of the kill"
+
+
+def _cli(root: Path, workers: int) -> list[str]:
+    return [sys.executable, "-m", "modattn_data.cli", "record", "--robot", REF["robot"], "--task", REF["task"],
+            "--episodes", str(REF["episodes"]), "--root", str(root), "--camera-size", str(SIZE),
+            "--workers", str(workers), "--quiet"]
+
+
+def test_resume_after_a_kill_inside_a_shard(reference, tmp_path):
+    root = tmp_path / "killed"
+    shards = shards_dir(root)
+    _kill_when(_cli(root, 1), lambda: (shards / "rank_00000" / "episode_000000" / "meta" / "info.json").exists())
+    assert not (root / "meta" / "info.json").exists()
+    # without --resume the interrupted recording is not silently overwritten
+    with pytest.raises(ConfigError, match="interrupted recording; pass --resume"):
+        record(_cfg(root))
+    record(_cfg(root, resume=True))
+    assert_same_episodes(reference, root)
+    assert not shards.exists()
+
+
+def test_resume_after_a_kill_between_shards(reference, tmp_path):
+    root = tmp_path / "killed2"
+    shards = shards_dir(root)
+    # 3 episodes in 2 shards: shard 0 (episode 0) ends first; kill once datatrove has recorded it
+    _kill_when(_cli(root, 2), lambda: (shards / "logs" / "record" / "completions" / "00000").exists())
+    assert (shards / "shard_00000" / "meta" / "info.json").exists()
+    with pytest.raises(ConfigError, match="resume it with --episodes 3 --workers 2 --resume"):
+        record(_cfg(root, workers=1, resume=True))
+    record(_cfg(root, workers=2, resume=True))
+    assert_same_episodes(reference, root)
+
+
+def test_resume_refuses_other_settings_and_says_which(reference):
+    with pytest.raises(ConfigError, match="already holds a dataset; pass --resume"):
+        record(_cfg(reference, episodes=4))
+    for change, message in [
+        (dict(robot="ur5e"), "robot: dataset has 'panda', this run asks for 'ur5e'"),
+        (dict(camera_size=48), "camera_size: dataset has [32, 32], this run asks for [48, 48]"),
+        (dict(task="pick"), "tasks: dataset has ['pick', 'push', 'putdown'], this run asks for ['pick']"),
+        (dict(seed=7), "seed: dataset has 0, this run asks for 7"),
+        (dict(render_samples=4), "render: dataset has {'samples': 0"),
+        (dict(video_codec="libsvtav1"), "video_codec: dataset has 'h264', this run asks for 'libsvtav1'"),
+    ]:
+        with pytest.raises(ConfigError, match="cannot resume") as e:
+            record(_cfg(reference, episodes=4, resume=True, **change))
+        assert message in str(e.value)
+    with pytest.raises(ConfigError, match="already holds 3 episodes, more than --episodes 2"):
+        record(_cfg(reference, episodes=2, resume=True))
+
+
+def test_slurm_dry_run_writes_the_sbatch_scripts(tmp_path):
+    root = tmp_path / "cluster"
+    argv = ["record", "--robot", "panda", "--episodes", "40", "--root", str(root), "--workers", "5",
+            "--executor", "slurm", "--slurm-partition", "cpu-long", "--slurm-cpus-per-task", "8",
+            "--slurm-time", "01:30:00", "--dry-run"]
+    assert cli_main(argv) == 0
+    logs = shards_dir(root) / "logs"
+    shards = (logs / "record" / "launch_script.slurm").read_text()
+    for line in ("#SBATCH --partition=cpu-long", "#SBATCH --cpus-per-task=8", "#SBATCH --time=01:30:00",
+                 "#SBATCH --array=0-4", "#SBATCH --job-name=modattn_record", "launch_pickled_pipeline"):
+        assert line in shards.splitlines() or line in shards, line
+    aggregate = (logs / "aggregate" / "launch_script.slurm").read_text()
+    assert "#SBATCH --array=0-0" in aggregate and "#SBATCH --job-name=modattn_aggregate" in aggregate
+    assert not root.exists() and not (shards_dir(root) / "plan.json").exists()  # nothing recorded or planned
+
+
+def test_expert_that_keeps_failing_gives_a_clear_error(tmp_path, monkeypatch):
+    import modattn_data.record.recorder as rec
+    from modattn_data.sim import episode
+
+    real = episode.run_expert_episode
+
+    def failing(*args, **kwargs):
+        result = real(*args, **kwargs)
+        result.success = False
+        return result
+
+    monkeypatch.setattr(episode, "run_expert_episode", failing)
+    monkeypatch.setattr(rec, "MAX_ATTEMPTS", 2)
+    cfg = _cfg(tmp_path / "fail", task="pick", episodes=1)
+    cfg.validate()
+    recorder = rec.EpisodeRecorder(cfg)
+    out = tmp_path / "episode"
+    try:
+        with pytest.raises(ExpertError, match="expert failed 2 times in a row on episode 0 .*may not suit the scene"):
+            recorder.record(0, out)
     finally:
         recorder.close()
-    record(RecordConfig(robot="panda", task="all", episodes=3, root=str(root), camera_size=SIZE, resume=True,
-                        quiet=True))
-    eps = [json.loads(line) for line in (root / "meta" / EPISODES_META).read_text().splitlines()]
-    assert [e["episode_index"] for e in eps] == [0, 1, 2] and [e["task"] for e in eps] == ["pick", "push", "putdown"]
-    ref = pd.concat(pd.read_parquet(p) for p in sorted((recorded["panda"] / "data").rglob("*.parquet")))
-    got = pd.concat(pd.read_parquet(p) for p in sorted((root / "data").rglob("*.parquet")))
-    got = got[got["episode_index"] < 2]
-    np.testing.assert_array_equal(np.stack(ref["action"]), np.stack(got["action"]))
-    assert list(ref["episode_index"]) == list(got["episode_index"])
+    assert not out.exists() and not out.with_name("episode.tmp").exists()
 
 
 @pytest.mark.parametrize(
@@ -587,6 +359,8 @@ def test_background_shards_and_resume_give_the_same_dataset(recorded, tmp_path, 
         (["--robot", "panda", "--render-samples", "3", "--root", "X"], "--render-samples must be one of 0, 2, 4, 8"),
         (["--robot", "panda", "--root", "/proc/modattn/x"], "cannot write"),
         (["--robot", "panda", "--video-codec", "vp9", "--root", "X"], "--video-codec must be one of h264, libsvtav1"),
+        (["--robot", "panda", "--executor", "k8s", "--root", "X"], "--executor must be local or slurm"),
+        (["--robot", "panda", "--executor", "slurm", "--root", "X"], "--executor slurm needs --slurm-partition"),
     ],
 )
 def test_bad_inputs_give_clear_errors(args, message, tmp_path, capsys):
@@ -595,31 +369,19 @@ def test_bad_inputs_give_clear_errors(args, message, tmp_path, capsys):
     assert message in capsys.readouterr().err
 
 
-def test_lerobot_default_codec_records_and_resumes_only_with_it(tmp_path):
+def test_lerobot_default_codec_records(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    root = tmp_path / "av1"
-    record(RecordConfig(robot="panda", task="pick", episodes=1, root=str(root), camera_size=SIZE,
-                        video_codec="libsvtav1", quiet=True))
+    root = record(_cfg(tmp_path / "av1", task="pick", episodes=1, video_codec="libsvtav1"))
     ds = LeRobotDataset("modattn/panda_pick", root=root, video_backend="pyav")
-    assert ds.meta.features["observation.images.workspace"]["info"]["video.codec"] == "av1"
-    assert tuple(ds[0]["observation.images.workspace"].shape) == (3, SIZE, SIZE)
-    with pytest.raises(ConfigError, match="video_codec: dataset has 'libsvtav1', this run asks for 'h264'"):
-        record(RecordConfig(robot="panda", task="pick", episodes=2, root=str(root), camera_size=SIZE, resume=True,
-                            quiet=True))
-    # recordings from before the option were written with LeRobot's default
-    meta = root / "meta" / RECORDING_META
-    old = json.loads(meta.read_text())
-    del old["video_codec"]
-    meta.write_text(json.dumps(old))
-    with pytest.raises(ConfigError, match="video_codec: dataset has 'libsvtav1'"):
-        record(RecordConfig(robot="panda", task="pick", episodes=2, root=str(root), camera_size=SIZE, resume=True,
-                            quiet=True))
+    assert ds.meta.features[CAMERA]["info"]["video.codec"] == "av1"
+    assert tuple(ds[0][CAMERA].shape) == (3, SIZE, SIZE)
+    assert feature_meta(ds.meta.features, "recording")["video_codec"] == "libsvtav1"
 
 
 def test_ffmpeg_messages_stay_off_stderr():
     """LeRobot hands FFmpeg's log back to FFmpeg's printer after each episode; x264 then prints a
-    summary per video unless the recorder's processes lower FFmpeg's level."""
+    summary per video unless the recorder lowers FFmpeg's level."""
     script = """
 import sys, av, numpy as np
 from modattn_data.record.video_codecs import quiet_ffmpeg_log, rgb_encoder
@@ -641,121 +403,3 @@ with av.open(sys.argv[2], "w") as container:
                                      text=True, check=True) for mode in ("loud", "quiet")}
     assert "[libx264" in runs["loud"].stderr  # the check can fail: without it x264 talks
     assert "[libx264" not in runs["quiet"].stderr
-
-
-def test_episode_metadata_from_arrow_matches_lerobot(recorded, tmp_path):
-    import lerobot.datasets.dataset_metadata as dataset_metadata
-    from lerobot.datasets.io_utils import load_episodes
-
-    from modattn_data import lerobot_speedups
-
-    lerobot_loader = dataset_metadata.load_episodes
-    with lerobot_speedups.episode_metadata_from_arrow():
-        with lerobot_speedups.episode_metadata_from_arrow():  # nested, as concurrent merges do
-            pass
-        assert dataset_metadata.load_episodes is not lerobot_loader
-        for root in recorded.values():
-            ours, theirs = dataset_metadata.load_episodes(root), load_episodes(root)
-            assert ours.column_names == theirs.column_names and ours.features == theirs.features
-            assert ours.data.table.equals(theirs.data.table)
-            assert not any(c.startswith("stats/") for c in ours.column_names)
-            assert ours[-1] == theirs[-1]
-        with pytest.raises(FileNotFoundError, match="does not contain any parquet file"):
-            dataset_metadata.load_episodes(tmp_path)
-    assert dataset_metadata.load_episodes is lerobot_loader
-
-
-def test_existing_dataset_is_not_overwritten(recorded):
-    with pytest.raises(ConfigError, match="already holds a dataset with 2 episodes"):
-        record(RecordConfig(robot="panda", task="all", episodes=3, root=str(recorded["panda"]), camera_size=SIZE, quiet=True))
-
-
-def test_background_merges_grow_in_tiers_and_take_all_in_the_final_stretch(tmp_path, monkeypatch):
-    import modattn_data.record.recorder as rec
-
-    monkeypatch.setattr(rec, "SHARD_EPISODES", 2)
-
-    def units(*names):
-        return [(*rec._unit_range(tmp_path / n), tmp_path / n) for n in names]
-
-    def merge(names, final_stretch=False):
-        return [d.name for d in rec._next_merge(units(*names), final_stretch)]
-
-    # two parts make a shard, two shards of the same size a larger one; gaps split runs
-    assert merge(["episode_000000", "episode_000001"]) == ["episode_000000", "episode_000001"]
-    assert merge(["shard_000000_000001", "episode_000002", "episode_000004"]) == []
-    assert merge(["shard_000000_000001", "shard_000002_000003", "episode_000004"]) == [
-        "shard_000000_000001", "shard_000002_000003"]
-    # the final stretch merges the longest run of consecutive units at once
-    assert merge(["shard_000000_000003", "episode_000004", "episode_000006"], final_stretch=True) == [
-        "shard_000000_000003", "episode_000004"]
-    assert merge(["shard_000000_000003"], final_stretch=True) == []
-    # a shard inside a larger one (a run killed before deleting its sources) is dropped
-    for name in ("shard_000000_000001", "shard_000000_000003", "episode_000003", "episode_000004"):
-        (tmp_path / name).mkdir()
-    rec._drop_parts_inside_shards(tmp_path)
-    assert [d.name for _, _, d in rec.finished_units(tmp_path)] == ["shard_000000_000003", "episode_000004"]
-
-
-def _dataset_files(root: Path) -> dict[str, object]:
-    """Every file of a dataset: parquet files as (table, row groups), videos as their packets, the
-    rest as bytes."""
-    import av
-    import pyarrow.parquet as pq
-
-    files = {}
-    for path in sorted(p for p in root.rglob("*") if p.is_file()):
-        name = str(path.relative_to(root))
-        if path.suffix == ".parquet":
-            files[name] = (pq.read_table(path), pq.read_metadata(path).num_row_groups)
-        elif path.suffix == ".mp4":
-            with av.open(str(path)) as container:
-                files[name] = [(p.pts, p.dts, p.duration, bytes(p)) for p in container.demux(video=0) if p.size]
-        else:
-            files[name] = path.read_bytes()
-    return files
-
-
-@pytest.mark.parametrize("rotate", [False, True], ids=["one-file", "new-files"])
-def test_merge_appends_written_once_match_lerobot(recorded, tmp_path, monkeypatch, rotate):
-    import lerobot.datasets.aggregate as aggregate
-
-    from modattn_data import lerobot_speedups
-
-    source = recorded["panda"]
-    roots = [source] * 5
-    video = next(source.glob("videos/**/*.mp4")).stat().st_size / 2**20
-    data = aggregate.get_parquet_file_size_in_mb(next(source.glob("data/**/*.parquet")))
-    # new-files: LeRobot starts a new file after every three sources (a fourth would pass the size)
-    sizes = {"video_files_size_in_mb": 3.5 * video, "data_files_size_in_mb": 3.5 * data} if rotate else {}
-    with lerobot_speedups.appends_written_once():  # installs the deferring functions
-        pass
-    concatenate = lerobot_speedups._aggregate_originals["concatenate_video_files"]
-    concatenations = []  # the inputs of each concatenation LeRobot's function runs inside the block
-
-    def counted(inputs, *args, **kwargs):
-        concatenations.append(len(inputs))
-        return concatenate(inputs, *args, **kwargs)
-
-    merged = {}
-    for how in ("lerobot", "once"):
-        if how == "once":
-            monkeypatch.setitem(lerobot_speedups._aggregate_originals, "concatenate_video_files", counted)
-        out = tmp_path / how
-        with lerobot_speedups.appends_written_once() if how == "once" else contextlib.nullcontext():
-            aggregate.aggregate_datasets(repo_ids=["t/m"] * len(roots), aggr_repo_id="t/m", roots=roots,
-                                         aggr_root=out, **sizes)
-        merged[how] = _dataset_files(out)
-    lerobot_files, once_files = merged["lerobot"], merged["once"]
-    assert list(once_files) == list(lerobot_files)
-    videos = [name for name in lerobot_files if name.endswith(".mp4")]
-    assert len(videos) == (2 if rotate else 1) and len(lerobot_files[videos[0]]) > 0
-    for name, content in lerobot_files.items():
-        if name.endswith(".parquet"):
-            assert once_files[name][0].equals(content[0]) and once_files[name][1] == content[1], name
-        else:
-            assert once_files[name] == content, name
-    # one concatenation per destination file (LeRobot's appends: one per source after the first)
-    assert concatenations == ([3, 2] if rotate else [5])
-    # outside the block LeRobot's own appends run again
-    assert not lerobot_speedups._pending.active and not lerobot_speedups._pending.videos

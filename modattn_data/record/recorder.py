@@ -1,71 +1,102 @@
 """`modattn-data record`: scripted demonstrations in the simulated scene, as a LeRobot dataset.
 
-How it stays safe and parallel:
+The recording is a loop over LeRobot's own writer (`LeRobotDataset.create / add_frame /
+save_episode / finalize`), split into *shards*: contiguous blocks of episodes, each a datatrove
+task (`RecordShard`). `--workers K` runs K shards at once with datatrove's `LocalPipelineExecutor`;
+`--executor slurm` submits the same tasks with `SlurmPipelineExecutor`, and the final aggregation
+as a job that depends on them. The final dataset is LeRobot's `aggregate_datasets` of the shards in
+rank order.
 
-* Every successful episode is written as its own small, finalised LeRobot dataset (a *part*) in
-  `<root>.parts/`, under a temporary name that is renamed once complete. An interrupted run loses at
-  most the episode in progress; `--resume` records only the missing episodes.
-* Episode `i` depends only on `(seed, i)`: its task, target, instruction and layout seeds are
-  derived from them, so `--workers K` gives the same episodes whatever K. Workers take episodes by
-  index, the last few in the order expected to end the recording soonest (`EpisodeOrder`).
-* While recording goes on, a background process merges each run of `SHARD_EPISODES` consecutive
-  finished parts into a *shard* (written under a temporary name, renamed, then its parts deleted).
-* When all episodes exist they are merged, in episode order, with LeRobot's dataset aggregation
-  (what `merge_datasets` runs) into `<root>`; the parts and shards are then removed.
+Episode `i` depends only on `(seed, i)` (`EpisodeSpec`): its task, target, instruction and layout
+seeds, so K shards give the same episodes as one. A failed expert attempt is discarded with
+`clear_episode_buffer` and retried on the next layout seed of the episode.
 
-Failed expert attempts are discarded (the episode buffer is cleared) and counted; the episode is
-retried on a fresh layout.
+While recording, `<root>.shards/` holds:
+
+    plan.json                    the episodes being recorded (first, last) and the number of shards
+    logs/                        datatrove's logging dir: completions/ (finished shards), logs/, stats/
+    rank_00003/episode_000123/   one finalised LeRobot dataset per finished episode of shard 3
+    shard_00003/                 shard 3, once all its episodes exist (they are aggregated into it)
+    progress/00003.json          shard 3's counts this run (episodes, failed attempts, frames)
+
+Resume. A finished shard is skipped (datatrove's completion record, or its `shard_` dataset).
+Inside a shard every episode is its own small dataset, written under `.tmp` and renamed once
+`finalize()` has run: a kill loses at most the episode in progress, and `--resume` records only the
+missing ones. (LeRobot's `LeRobotDataset.resume` reopens a *finalised* dataset; a writer that is
+killed never writes its parquet footers -- LeRobot's `finalize` docstring: "otherwise ... the dataset
+will be invalid" -- so one growing dataset per shard would lose the whole shard.) `--resume` on a
+finished dataset with more `--episodes` records the new ones and aggregates them after the old.
+
+The recording's metadata (robot, cameras, render settings, codec, ...) and the simulated camera's
+exact calibration go into the dataset as `info` of the `observation.state` feature
+(`contract.with_feature_meta`), which LeRobot's tools keep; per-episode facts are per-frame
+features (`sim.task_index`, `sim.target_index`, `sim.layout_seed`) and the frame's `task` is the
+instruction.
 """
 
 from __future__ import annotations
 
-import heapq
-import itertools
 import json
 import logging
-import multiprocessing.util
 import os
-import re
 import shutil
 import sys
 import threading
 import time
-from concurrent.futures import FIRST_COMPLETED, Executor, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
-from tqdm import tqdm
+from datatrove.pipeline.base import PipelineStep
 
 from modattn_data.cli import echo
 from modattn_data.config import parse_config
-from modattn_data.contract import ACTION_NAMES, EPISODES_META, INSTRUCTION_SPLITS, RECORDING_META
-from modattn_data.errors import ConfigError
-from modattn_data.record import lerobot_speedups
-from modattn_data.record.part_writer import PartWriter
-from modattn_data.record.processes import helper_core, helper_init, lower_priority, process_context, thread_budget
-from modattn_data.record.video_codecs import DEFAULT_VIDEO_CODEC, VIDEO_CODECS, quiet_ffmpeg_log, rgb_encoder
+from modattn_data.contract import (
+    ACTION_NAMES,
+    CAMERA_SIZE_BOUNDS,
+    GRIPPER_STATE_NAME,
+    INSTRUCTION_SPLITS,
+    OBJECT_NAMES,
+    SIM_EE_POS,
+    SIM_LAYOUT_SEED,
+    SIM_OBJECT_POS,
+    SIM_TARGET_INDEX,
+    SIM_TARGET_POS,
+    SIM_TASK_INDEX,
+    STATE,
+    TASK_NAMES,
+    feature_meta,
+    image_key,
+    with_feature_meta,
+)
+from modattn_data.errors import ConfigError, ModAttnError
+from modattn_data.record.video_codecs import (
+    DEFAULT_VIDEO_CODEC,
+    VIDEO_CODECS,
+    quiet_ffmpeg_log,
+    rgb_encoder,
+)
 from modattn_data.sim.instructions import generate
-from modattn_data.sim.objects import OBJECT_NAMES
 from modattn_data.sim.robots import robot_info
 from modattn_data.sim.scene import FLOOR_REFLECTANCE, RENDER_SAMPLES
-from modattn_data.sim.tasks import TASK_NAMES
 
 logger = logging.getLogger(__name__)
 
-MAX_ATTEMPTS = 20
-SHARD_EPISODES = 8  # finished parts (then shards) merged into one shard in the background while recording
-SHARD_POLL_S = 1.0  # how often a recording with workers looks for parts to merge
-PARTS_POLL_S = 0.02  # how often a recording whose workers are stopping looks for their last parts
+MAX_ATTEMPTS = 20  # expert attempts (layouts) per episode before the recording gives up
+PROGRESS_POLL_S = 0.5
+ENCODER_QUEUE_FRAMES = 10_000  # frames an episode may queue for the video encoder (8 min at 20 Hz)
+
+
+class ExpertError(ModAttnError, RuntimeError):
+    """The scripted expert kept failing on one episode: the robot may not suit the scene."""
 
 
 @dataclass
 class RecordConfig:
     """Record scripted demonstrations as a LeRobot v3.0 dataset."""
 
-    # Robot short name (panda, ur5e, kinova3; also iiwa, sawyer, jaco, untested).
+    # Robot short name (panda, ur5e, kinova3; also iiwa, jaco, untested).
     robot: str = "panda"
     # Task type: pick, push, putdown, or all (episodes cycle through the three).
     task: str = "all"
@@ -81,15 +112,23 @@ class RecordConfig:
     camera_size: int = 224
     # Cameras to record (the fixed `workspace` camera; robosuite names like `frontview` also work).
     cameras: list[str] = field(default_factory=lambda: ["workspace"])
-    # Anti-aliasing samples per pixel of the camera images (0, 2, 4, 8). 0 renders ~1.8x faster
-    # without a GPU (benchmarks/render_threads.py, docs/record.md); 4 is MuJoCo's default.
+    # Anti-aliasing samples per pixel of the camera images (0, 2, 4, 8); 0 renders fastest on a CPU.
     render_samples: int = 0
     # Video codec of the camera streams: h264 (fast to encode and decode) or libsvtav1 (LeRobot's
-    # default, smaller files); see modattn_data/video_codecs.py.
+    # default, smaller files); see modattn_data/record/video_codecs.py.
     video_codec: str = DEFAULT_VIDEO_CODEC
-    # Parallel recording processes.
+    # Shards (datatrove tasks). Local: this many run at once, each with its share of the cores.
     workers: int = 1
-    # Continue an existing (or interrupted) dataset to `episodes` episodes.
+    # Where the shards run: local (this machine) or slurm (one array job, plus the aggregation job).
+    executor: str = "local"
+    # Slurm: partition, CPUs per task, time limit per task (HH:MM:SS), memory per CPU (GB).
+    slurm_partition: str | None = None
+    slurm_cpus_per_task: int = 4
+    slurm_time: str = "04:00:00"
+    slurm_mem_per_cpu_gb: int = 2
+    # Slurm: write the sbatch scripts into <root>.shards/ without submitting them.
+    dry_run: bool = False
+    # Continue an interrupted recording, or extend a finished dataset to `episodes` episodes.
     resume: bool = False
     # Which instruction phrasings to draw from: train, eval (held-out phrasings) or all.
     instructions: str = "train"
@@ -98,18 +137,18 @@ class RecordConfig:
 
     def validate(self) -> None:
         try:
-            robot_info(self.robot)
+            self.robot = robot_info(self.robot).name
         except ValueError as e:
             raise ConfigError(str(e)) from None
-        self.robot = robot_info(self.robot).name
         if self.task not in (*TASK_NAMES, "all"):
             raise ConfigError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
         if self.episodes < 1:
             raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
         if not self.root:
             raise ConfigError("--root is required: the directory the dataset is written to")
-        if not 16 <= self.camera_size <= 1024:
-            raise ConfigError(f"--camera-size must be between 16 and 1024 pixels, got {self.camera_size}")
+        lo, hi = CAMERA_SIZE_BOUNDS
+        if not lo <= self.camera_size <= hi:
+            raise ConfigError(f"--camera-size must be between {lo} and {hi} pixels, got {self.camera_size}")
         if self.camera_size % 2:
             raise ConfigError(f"--camera-size must be even (video encoding needs it), got {self.camera_size}")
         if self.workers < 1:
@@ -122,6 +161,12 @@ class RecordConfig:
             raise ConfigError(f"--instructions must be one of {', '.join(INSTRUCTION_SPLITS)}, got {self.instructions!r}")
         if not self.cameras:
             raise ConfigError("at least one camera is needed (--cameras workspace)")
+        if self.executor not in ("local", "slurm"):
+            raise ConfigError(f"--executor must be local or slurm, got {self.executor!r}")
+        if self.executor == "slurm" and not self.slurm_partition:
+            raise ConfigError("--executor slurm needs --slurm-partition (the partition the tasks run on)")
+        if self.slurm_cpus_per_task < 1:
+            raise ConfigError(f"--slurm-cpus-per-task must be >= 1, got {self.slurm_cpus_per_task}")
         if self.repo_id is None:
             self.repo_id = f"modattn/{self.robot}_{self.task}"
         root = Path(self.root).expanduser().resolve()
@@ -155,7 +200,7 @@ class EpisodeSpec:
     instruction: str
 
     @classmethod
-    def make(cls, cfg: RecordConfig, index: int) -> "EpisodeSpec":
+    def make(cls, cfg: RecordConfig, index: int) -> EpisodeSpec:
         rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, index]))
         task = cfg.tasks[index % len(cfg.tasks)]
         target = OBJECT_NAMES[int(rng.integers(len(OBJECT_NAMES)))]
@@ -165,114 +210,76 @@ class EpisodeSpec:
         return int(np.random.SeedSequence([cfg.seed, self.index, attempt]).generate_state(1)[0])
 
 
-def camera_features(camera_size: int, cameras: list[str]) -> dict:
-    """The recording's camera streams, one video feature per camera."""
-    return {
-        f"observation.images.{cam}": {
-            "dtype": "video",
-            "shape": (camera_size, camera_size, 3),
-            "names": ["height", "width", "channels"],
-        }
+def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str]) -> dict:
+    """The recording's features (docs/data_contract.md): camera videos, state, action, sim truth."""
+    feats = {
+        image_key(cam): {"dtype": "video", "shape": (camera_size, camera_size, 3), "names": ["height", "width", "channels"]}
         for cam in cameras
     }
-
-
-def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str]) -> dict:
-    feats = camera_features(camera_size, cameras)
-    feats.update(
-        {
-            "observation.state": {"dtype": "float32", "shape": (len(joint_names) + 1,), "names": joint_names + ["gripper"]},
-            "action": {"dtype": "float32", "shape": (7,), "names": list(ACTION_NAMES)},
-            "sim.ee_pos": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-            "sim.object_pos": {
-                "dtype": "float32",
-                "shape": (3 * len(OBJECT_NAMES),),
-                "names": [f"{o}_{a}" for o in OBJECT_NAMES for a in "xyz"],
-            },
-            "sim.target_pos": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-            "sim.target_index": {"dtype": "int64", "shape": (1,), "names": ["target_index"]},
-            "sim.task_index": {"dtype": "int64", "shape": (1,), "names": ["task_index"]},
-        }
-    )
+    feats.update({
+        STATE: {"dtype": "float32", "shape": (len(joint_names) + 1,), "names": joint_names + [GRIPPER_STATE_NAME]},
+        "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
+        SIM_EE_POS: {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+        SIM_OBJECT_POS: {"dtype": "float32", "shape": (3 * len(OBJECT_NAMES),),
+                         "names": [f"{o}_{a}" for o in OBJECT_NAMES for a in "xyz"]},
+        SIM_TARGET_POS: {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+        SIM_TARGET_INDEX: {"dtype": "int64", "shape": (1,), "names": ["target_index"]},
+        SIM_TASK_INDEX: {"dtype": "int64", "shape": (1,), "names": ["task_index"]},
+        SIM_LAYOUT_SEED: {"dtype": "int64", "shape": (1,), "names": ["layout_seed"]},
+    })
     return feats
 
 
-def step_frame(env, cameras: list[str], obs: dict, goal: np.ndarray, target_index: int, task_index: int,
-               instruction: str) -> dict:
-    """The dataset frame (`dataset_features`) of one control step: `obs` from `env.step`, `goal` the
-    expert's absolute pose target."""
-    objects = env.world_to_base(env.object_pos_world())
-    frame = {f"observation.images.{cam}": obs[f"{cam}_image"] for cam in cameras}
-    frame.update(
-        {
-            "observation.state": np.concatenate([env.arm_qpos(), [env.gripper_opening()]]).astype(np.float32),
-            "action": goal.astype(np.float32),
-            "sim.ee_pos": env.world_to_base(env.grip_site_pos_world()).astype(np.float32),
-            "sim.object_pos": objects.reshape(-1).astype(np.float32),
-            "sim.target_pos": objects[target_index].astype(np.float32),
-            "sim.target_index": np.array([target_index], dtype=np.int64),
-            "sim.task_index": np.array([task_index], dtype=np.int64),
-            "task": instruction,
-        }
-    )
-    return frame
+@contextmanager
+def _llvmpipe_threads(n: int):
+    """LP_NUM_THREADS=n while the scene's rendering context is created (Mesa's llvmpipe, what EGL
+    renders with without a GPU, reads it then), unless the user exported a value."""
+    if "LP_NUM_THREADS" in os.environ:
+        yield
+        return
+    os.environ["LP_NUM_THREADS"] = str(n)
+    try:
+        yield
+    finally:
+        del os.environ["LP_NUM_THREADS"]
 
 
 # ----------------------------------------------------------------------------------------------
-# One episode -> one part dataset
+# One scene, episodes -> one finalised LeRobot dataset each
 # ----------------------------------------------------------------------------------------------
 class EpisodeRecorder:
-    """Owns one scene and writes episodes as part datasets; one per process."""
+    """Owns one scene and writes episodes with LeRobot's writer; one per shard."""
 
-    def __init__(self, cfg: RecordConfig, processes: int = 1, start_helpers: Callable[[], object] | None = None):
-        """`processes`: how many recorders share the machine (one per worker). `start_helpers` runs
-        after the part writer has started and before the scene is built: the moment to start other
-        helper processes (they can still be forked, see processes.py)."""
+    def __init__(self, cfg: RecordConfig, threads: int = 1):
+        """`threads`: the cores this recorder may use, for rendering and for video encoding."""
         import datasets
 
         from modattn_data.sim.scene import make_env
 
-        datasets.disable_progress_bars()  # LeRobot's per-episode `map` bars would break up the recorder's bar
-        self.cfg = cfg
-        # Mesa's software rasteriser (llvmpipe, what EGL renders with on a machine without a GPU) and
-        # the video encoder each start one thread per core by default. Each recorder gets its share
-        # of the cores for both. With more than one core to itself, its part writer runs in the
-        # background and fills the cores the renderer leaves idle while the physics runs
-        # (docs/record.md: where the recorder spends its time). Alone on the machine, the writer
-        # keeps to one core (processes.helper_core), and its encoder to one thread there.
-        share = thread_budget(processes)
-        core = helper_core() if processes == 1 and share > 1 else None
-        self.encoder_threads = 1 if core is not None else share
-        render_threads = share
-        # Before the scene exists, so that the writer process can be forked (see processes.can_fork).
-        images = {key: f["shape"] for key, f in camera_features(cfg.camera_size, cfg.cameras).items()}
-        self.writer = PartWriter(background=share > 1, core=core, image_shapes=images)
-        try:
-            if start_helpers is not None:
-                start_helpers()
-            with _llvmpipe_threads(render_threads):
-                self.env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras),
-                                    render_samples=cfg.render_samples)
-                self.env.reset()
-        except BaseException:
-            self.writer.close()
-            raise
+        datasets.disable_progress_bars()  # LeRobot's per-episode `map` bars would break up the progress bar
+        quiet_ffmpeg_log()
+        self.cfg, self.threads = cfg, threads
+        with _llvmpipe_threads(threads):
+            self.env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras),
+                                render_samples=cfg.render_samples)
+            self.env.reset()
         self.joint_names = self.env.arm_joint_names()
-        self.features = dataset_features(cfg.camera_size, cfg.cameras, self.joint_names)
+        self.features = with_feature_meta(
+            dataset_features(cfg.camera_size, cfg.cameras, self.joint_names),
+            recording=self.recording_meta(), camera_calibration=self.camera_calibration(),
+        )
 
     def recording_meta(self) -> dict:
+        """How the recording was made (contract kind "recording"); `_check_compatible` compares it."""
         env, cfg = self.env, self.cfg
         robot = env.robots[0]
-        grip_site = robot.gripper["right"].important_sites["grip_site"]
         return {
             "robot": cfg.robot,
             "robosuite_robot": robot_info(cfg.robot).robosuite_name,
             "gripper": type(robot.gripper["right"]).__name__,
-            "grip_site": grip_site,
+            "grip_site": robot.gripper["right"].important_sites["grip_site"],
             "cameras": list(cfg.cameras),
             "camera_size": [cfg.camera_size, cfg.camera_size],
-            # how the images were rendered; datasets without this entry predate it (MuJoCo's 4
-            # samples and robosuite's 1%-reflective floor)
             "render": cfg.render_meta,
             "video_codec": cfg.video_codec,
             "fps": int(env.control_freq),
@@ -284,60 +291,24 @@ class EpisodeRecorder:
             "frame": "robot base (robot0_base body), metres",
         }
 
-    def record(self, index: int, part_dir: Path) -> dict:
-        """Record episode `index` into `part_dir` (atomically); returns its metadata. The part is
-        written in the background: it is on disk after the next `record` or after `flush`/`close`."""
-        from modattn_data.sim.episode import run_expert_episode
+    def camera_calibration(self) -> dict:
+        """camera -> its exact calibration (the calibration file's JSON), for the static cameras."""
+        from modattn_data.label.calibrate import calibration_from_sim
 
-        cfg, env, writer = self.cfg, self.env, self.writer
-        spec = EpisodeSpec.make(cfg, index)
-        tmp = part_dir.with_name(part_dir.name + ".tmp")
-        writer.begin(tmp, self.create_kwargs())
-        target_index = OBJECT_NAMES.index(spec.target)
-        task_index = TASK_NAMES.index(spec.task)
-
-        def on_step(obs: dict, goal: np.ndarray) -> None:
-            writer.add_frame(step_frame(env, cfg.cameras, obs, goal, target_index, task_index, spec.instruction))
-
-        failed = 0
-        for attempt in range(MAX_ATTEMPTS):
-            seed = spec.layout_seed(cfg, attempt)
-            result = run_expert_episode(env, spec.task, spec.target, seed, on_step=on_step)
-            if result.success:
-                break
-            failed += 1
-            logger.debug("episode %d attempt %d failed (%s)", index, attempt, result.final_state)
-            writer.discard()
-        else:
-            writer.abandon(tmp)
-            raise RuntimeError(
-                f"the {spec.task} expert failed {MAX_ATTEMPTS} times in a row on episode {index} "
-                f"({cfg.robot}, target {spec.target}); this robot may not suit the scene"
-            )
-        meta = {
-            "episode_index": index,
-            "robot": cfg.robot,
-            "task": spec.task,
-            "target": spec.target,
-            "target_index": target_index,
-            "instruction": spec.instruction,
-            "seed": cfg.seed,
-            "layout_seed": seed,
-            "attempt": attempt,
-            "failed_attempts": failed,
-            "layout": result.layout,
-            "expert_success": True,
-            "num_frames": result.num_frames,
-            "plan": result.plan_info,
-        }
-        writer.save(tmp, part_dir, {
-            EPISODES_META: json.dumps(meta) + "\n",
-            RECORDING_META: json.dumps(self.recording_meta(), indent=2) + "\n",
-        })
-        return meta
+        self.env.sim.forward()
+        out = {}
+        for cam in self.cfg.cameras:
+            try:
+                calib = calibration_from_sim(self.env.sim, cam, self.cfg.camera_size, self.cfg.camera_size, self.cfg.robot)
+            except ModAttnError as e:  # e.g. a camera that moves with the arm: no fixed calibration
+                logger.warning("no calibration stored for camera %s: %s", cam, e)
+                continue
+            # without its creation time: every shard (and a later --resume) must write the same features
+            out[cam] = {k: v for k, v in calib.to_dict().items() if k != "created"}
+        return out
 
     def create_kwargs(self) -> dict:
-        """`LeRobotDataset.create`'s arguments for one part (all but `root`)."""
+        """`LeRobotDataset.create`'s arguments (all but `root`)."""
         return dict(
             repo_id=self.cfg.repo_id,
             fps=int(self.env.control_freq),
@@ -345,88 +316,210 @@ class EpisodeRecorder:
             robot_type=self.cfg.robot,
             use_videos=True,
             video_backend="pyav",
-            # Encode frames while the simulation runs, instead of writing PNGs and encoding them at
-            # save_episode (docs/record.md: where the recorder spends its time).
+            # encode while the simulation runs, instead of writing PNGs and encoding at save_episode
+            # (the faster of the two on one core at 224 px)
             streaming_encoding=True,
-            encoder_threads=self.encoder_threads,
+            # LeRobot's streaming encoder drops a frame (with a warning) when its queue is full; a
+            # simulation waits for nobody, so the queue holds a whole episode instead
+            encoder_queue_maxsize=ENCODER_QUEUE_FRAMES,
+            encoder_threads=self.threads,
             rgb_encoder=rgb_encoder(self.cfg.video_codec),
         )
 
-    def flush(self) -> None:
-        """Wait until every recorded episode's part is on disk."""
-        self.writer.flush()
+    def record(self, index: int, out: Path) -> dict:
+        """Record episode `index` as a finalised dataset at `out` (written beside it, then renamed).
+        Returns its counts: frames and failed attempts."""
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        from modattn_data.sim.episode import run_expert_episode
+
+        cfg, env = self.cfg, self.env
+        spec = EpisodeSpec.make(cfg, index)
+        target_index, task_index = OBJECT_NAMES.index(spec.target), TASK_NAMES.index(spec.task)
+        tmp = out.with_name(out.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        dataset = LeRobotDataset.create(root=tmp, **self.create_kwargs())
+        seed = 0
+
+        def on_step(obs: dict, goal: np.ndarray) -> None:
+            objects = env.world_to_base(env.object_pos_world())
+            frame = {image_key(cam): obs[f"{cam}_image"] for cam in cfg.cameras}
+            frame.update({
+                STATE: np.concatenate([env.arm_qpos(), [env.gripper_opening()]]).astype(np.float32),
+                "action": goal.astype(np.float32),
+                SIM_EE_POS: env.world_to_base(env.grip_site_pos_world()).astype(np.float32),
+                SIM_OBJECT_POS: objects.reshape(-1).astype(np.float32),
+                SIM_TARGET_POS: objects[target_index].astype(np.float32),
+                SIM_TARGET_INDEX: np.array([target_index], dtype=np.int64),
+                SIM_TASK_INDEX: np.array([task_index], dtype=np.int64),
+                SIM_LAYOUT_SEED: np.array([seed], dtype=np.int64),
+                "task": spec.instruction,
+            })
+            dataset.add_frame(frame)
+
+        try:
+            for attempt in range(MAX_ATTEMPTS):
+                seed = spec.layout_seed(cfg, attempt)
+                result = run_expert_episode(env, spec.task, spec.target, seed, on_step=on_step)
+                if result.success:
+                    break
+                logger.debug("episode %d attempt %d failed (%s)", index, attempt, result.final_state)
+                dataset.clear_episode_buffer()
+            else:
+                raise ExpertError(
+                    f"the {spec.task} expert failed {MAX_ATTEMPTS} times in a row on episode {index} "
+                    f"({cfg.robot}, target {spec.target}); this robot may not suit the scene"
+                )
+            dataset.save_episode()
+            dataset.finalize()
+        except BaseException:
+            try:
+                dataset.finalize()
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        os.replace(tmp, out)
+        return {"frames": result.num_frames, "failed": attempt}
 
     def close(self) -> None:
-        try:
-            self.writer.close()
-        finally:
-            self.env.close()
+        self.env.close()
 
 
-@contextmanager
-def _llvmpipe_threads(n: int):
-    """LP_NUM_THREADS=n while the scene's rendering context is created (llvmpipe reads it then),
-    unless the user exported a value; restored afterwards."""
-    if "LP_NUM_THREADS" in os.environ:
-        yield
-        return
-    os.environ["LP_NUM_THREADS"] = str(n)
-    try:
-        yield
-    finally:
-        del os.environ["LP_NUM_THREADS"]
+# ----------------------------------------------------------------------------------------------
+# Shards: datatrove tasks
+# ----------------------------------------------------------------------------------------------
+def shards_dir(root: Path) -> Path:
+    return root.with_name(root.name + ".shards")
 
 
-_WORKER: EpisodeRecorder | None = None
+def shard_episodes(first: int, last: int, rank: int, world_size: int) -> range:
+    """The contiguous block of episodes [first, last) that shard `rank` of `world_size` records."""
+    n = last - first
+    return range(first + n * rank // world_size, first + n * (rank + 1) // world_size)
 
 
-def _worker_init(cfg: RecordConfig) -> None:
-    global _WORKER
-    helper_init()
-    _WORKER = EpisodeRecorder(cfg, processes=cfg.workers)
-    # The last episode's part is still being written when the pool stops this worker: flush it first.
-    # multiprocessing runs finalizers by exit priority when the worker exits; this one must run before
-    # the writer queues' own (priority 10), which stop the threads that send the requests. The scene
-    # is freed with the process: robosuite's `close` would run a full garbage collection of the
-    # worker's heap, CPU taken from the final merge, which runs meanwhile.
-    multiprocessing.util.Finalize(_WORKER, _WORKER.writer.close, exitpriority=100)
+def _episode_dir(shards: Path, rank: int, index: int) -> Path:
+    return shards / f"rank_{rank:05d}" / f"episode_{index:06d}"
 
 
-def _worker_features() -> dict:
-    assert _WORKER is not None
-    return _WORKER.features
+def _shard_dataset(shards: Path, rank: int) -> Path:
+    return shards / f"shard_{rank:05d}"
 
 
-def _worker_record(index: int, part_dir: str) -> dict:
-    assert _WORKER is not None
-    return _WORKER.record(index, Path(part_dir))
+def _is_dataset(root: Path) -> bool:
+    return (root / "meta" / "info.json").is_file()
+
+
+def _episodes_in(root: Path) -> int:
+    return json.loads((root / "meta" / "info.json").read_text())["total_episodes"] if _is_dataset(root) else 0
+
+
+def _aggregate(repo_id: str, sources: list[Path], out: Path, concatenate_videos: bool) -> None:
+    """LeRobot's `aggregate_datasets` of `sources` (in order) into `out`, written beside it and
+    renamed. One source is moved, not copied."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    if len(sources) == 1:
+        os.replace(sources[0], tmp)
+    else:
+        aggregate_datasets(repo_ids=[repo_id] * len(sources), aggr_repo_id=repo_id, roots=sources, aggr_root=tmp,
+                           concatenate_videos=concatenate_videos)
+    os.replace(tmp, out)
+
+
+def _quiet_datatrove(cfg: RecordConfig) -> None:
+    """Keep datatrove's per-task log lines (loguru, on stderr) off the progress bar of a local run;
+    a failing task still raises with its traceback. Slurm runs keep them (in the job's log files)."""
+    if cfg.executor == "local":
+        from loguru import logger as loguru_logger
+
+        loguru_logger.disable("datatrove")
+
+
+class RecordShard(PipelineStep):
+    """A datatrove task: records shard `rank`'s block of episodes, then aggregates them into
+    `<root>.shards/shard_<rank>/`. Finished episodes of an interrupted run are kept."""
+
+    name = "record shard"
+    type = "modattn"
+
+    def __init__(self, cfg: RecordConfig, first: int, last: int, threads: int):
+        super().__init__()
+        self.cfg, self.first, self.last, self.threads = cfg, first, last, threads
+
+    def run(self, data=None, rank: int = 0, world_size: int = 1):
+        _quiet_datatrove(self.cfg)
+        shards = shards_dir(Path(self.cfg.root))
+        if _is_dataset(_shard_dataset(shards, rank)):
+            return
+        episodes = shard_episodes(self.first, self.last, rank, world_size)
+        todo = [i for i in episodes if not _is_dataset(_episode_dir(shards, rank, i))]
+        progress = shards / "progress" / f"{rank:05d}.json"
+        progress.parent.mkdir(parents=True, exist_ok=True)
+        counts = {"episodes": 0, "failed": 0, "frames": 0}
+        if todo:
+            recorder = EpisodeRecorder(self.cfg, threads=self.threads)
+            try:
+                for i in todo:
+                    got = recorder.record(i, _episode_dir(shards, rank, i))
+                    counts = {"episodes": counts["episodes"] + 1, "failed": counts["failed"] + got["failed"],
+                              "frames": counts["frames"] + got["frames"]}
+                    progress.write_text(json.dumps(counts))
+                    self.stat_update("episodes")
+                    self.stat_update("failed_attempts", value=got["failed"])
+                    self.stat_update("frames", value=got["frames"])
+            finally:
+                recorder.close()
+        _aggregate(self.cfg.repo_id, [_episode_dir(shards, rank, i) for i in episodes], _shard_dataset(shards, rank),
+                   concatenate_videos=True)
+        shutil.rmtree(shards / f"rank_{rank:05d}", ignore_errors=True)
+
+
+class AggregateShards(PipelineStep):
+    """A datatrove task: the dataset at `root` (if any) and the shards, in rank order, become the
+    dataset at `root`; the shards and the plan are removed (datatrove's logs stay)."""
+
+    name = "aggregate shards"
+    type = "modattn"
+
+    def __init__(self, cfg: RecordConfig, world_size: int, last: int):
+        super().__init__()
+        self.cfg, self.world_size, self.last = cfg, world_size, last
+
+    def run(self, data=None, rank: int = 0, world_size: int = 1):
+        root = Path(self.cfg.root)
+        shards = shards_dir(root)
+        sources = [_shard_dataset(shards, r) for r in range(self.world_size)]
+        old = root.with_name(root.name + ".old")
+        if _episodes_in(root) != self.last:  # else aggregated already: a kill came before the clean-up
+            if missing := [s.name for s in sources if not _is_dataset(s)]:
+                raise ModAttnError(f"shards {missing} are missing in {shards}; rerun with --resume to record them")
+            if _is_dataset(root):  # extending a finished dataset: its episodes come first
+                os.replace(root, old)
+                sources.insert(0, old)
+            elif root.exists():
+                root.rmdir()  # an empty directory (validate refused anything else)
+            # the shards are packed already: copy their video files instead of re-muxing them into one
+            _aggregate(self.cfg.repo_id, sources, root, concatenate_videos=False)
+        shutil.rmtree(old, ignore_errors=True)
+        # the shards go; datatrove's logs stay (the executor writes its completion record there)
+        for shard in range(self.world_size):
+            shutil.rmtree(_shard_dataset(shards, shard), ignore_errors=True)
+        (shards / "plan.json").unlink(missing_ok=True)
 
 
 # ----------------------------------------------------------------------------------------------
 # The whole recording
 # ----------------------------------------------------------------------------------------------
-def parts_dir_for(root: Path) -> Path:
-    return root.with_name(root.name + ".parts")
-
-
-def _part_name(index: int) -> str:
-    return f"episode_{index:06d}"
-
-
-def _existing_episodes(root: Path) -> int:
-    info = root / "meta" / "info.json"
-    if not info.exists():
-        return 0
-    return int(json.loads(info.read_text())["total_episodes"])
-
-
-def _check_compatible(cfg: RecordConfig, meta_path: Path, features: dict) -> None:
-    """Refuse to extend a dataset recorded with another robot, fps, cameras or features."""
-    if not meta_path.exists():
-        raise ConfigError(f"{meta_path.parent.parent} is not a modattn recording ({meta_path.name} missing); choose another --root")
-    old = json.loads(meta_path.read_text())
+def _check_compatible(cfg: RecordConfig, root: Path, recording: dict | None) -> None:
+    """Refuse to extend a dataset recorded with other settings; the message lists each difference."""
+    if recording is None:
+        raise ConfigError(f"{root} is not a modattn recording (no recording metadata in meta/info.json); choose another --root")
     problems = []
-    for check in (
+    for key, new in (
         ("robot", cfg.robot),
         ("cameras", list(cfg.cameras)),
         ("camera_size", [cfg.camera_size, cfg.camera_size]),
@@ -434,439 +527,197 @@ def _check_compatible(cfg: RecordConfig, meta_path: Path, features: dict) -> Non
         ("seed", cfg.seed),
         ("instructions", cfg.instructions),
         ("render", cfg.render_meta),
-        # recordings without this entry predate the option and were written with LeRobot's default
-        ("video_codec", cfg.video_codec, "libsvtav1"),
+        ("video_codec", cfg.video_codec),
     ):
-        key, new, *missing = check
-        had = old.get(key, *missing)
-        if had != new:
-            problems.append(f"{key}: dataset has {had!r}, this run asks for {new!r}")
-    info_path = meta_path.parent / "info.json"
-    if info_path.exists():
-        info = json.loads(info_path.read_text())
-        if info.get("fps") != 20:
-            problems.append(f"fps: dataset has {info.get('fps')}, the recorder writes 20")
-        old_feats = {k: (v["dtype"], tuple(v["shape"])) for k, v in info["features"].items() if k in features}
-        new_feats = {k: (v["dtype"], tuple(v["shape"])) for k, v in features.items()}
-        if old_feats != new_feats:
-            problems.append(f"features differ: dataset has {sorted(old_feats)}, this run writes {sorted(new_feats)}")
+        if recording.get(key) != new:
+            problems.append(f"{key}: dataset has {recording.get(key)!r}, this run asks for {new!r}")
     if problems:
         raise ConfigError(
-            f"cannot resume {meta_path.parent.parent}: it was recorded with other settings ("
-            + "; ".join(problems)
+            f"cannot resume {root}: it was recorded with other settings (" + "; ".join(problems)
             + "). Use the same options as the first run, or another --root."
         )
 
 
-def _shard_name(first: int, last: int) -> str:
-    return f"shard_{first:06d}_{last:06d}"
-
-
-def finished_units(parts: Path) -> list[tuple[int, int, Path]]:
-    """The finished parts (one episode) and shards (consecutive episodes) in `parts`, as sorted
-    (first episode, last episode, folder); unfinished `.tmp` folders are not listed."""
-    units = []
-    if parts.exists():
-        for d in parts.iterdir():
-            if (episodes := _unit_range(d)) is not None:
-                units.append((*episodes, d))
-    return sorted(units)
-
-
-def _unit_range(d: Path) -> tuple[int, int] | None:
-    """(first, last) episode of a part or shard folder, None for any other name."""
-    m = re.fullmatch(r"episode_(\d{6})|shard_(\d{6})_(\d{6})", d.name)
-    if m is None:
-        return None
-    return (int(m[1]), int(m[1])) if m[1] else (int(m[2]), int(m[3]))
-
-
-def _drop_parts_inside_shards(parts: Path) -> None:
-    """A run killed between writing a shard and deleting its sources leaves both: keep the shard
-    (parts or smaller shards inside a larger shard are dropped)."""
-    units = finished_units(parts)
-    shards = [(a, b, d) for a, b, d in units if d.name.startswith("shard_")]
-    for a, b, d in units:
-        if any(lo <= a and b <= hi and s != d for lo, hi, s in shards):
-            shutil.rmtree(d, ignore_errors=True)
-
-
-def _aggregate(cfg: RecordConfig, sources: list[Path], out: Path, reindex: bool) -> None:
-    """Write `sources` (datasets of this recording, in episode order) as one dataset at `out`."""
-    # `aggregate_datasets` is what LeRobot's `merge_datasets` runs; called directly it works from the
-    # sources' metadata alone, without opening every source as a LeRobotDataset and re-opening the
-    # result; `appends_written_once` writes each of its files once instead of once per source
-    # (docs/record.md).
-    from lerobot.datasets.aggregate import aggregate_datasets
-
-    shutil.rmtree(out, ignore_errors=True)
-    if len(sources) == 1:
-        shutil.copytree(sources[0], out)
-    else:
-        with lerobot_speedups.episode_metadata_from_arrow(), lerobot_speedups.appends_written_once():
-            aggregate_datasets(
-                repo_ids=[cfg.repo_id] * len(sources), aggr_repo_id=cfg.repo_id, roots=sources, aggr_root=out
+def _plan(cfg: RecordConfig, root: Path) -> dict:
+    """Which episodes this run records in how many shards; an interrupted run's plan is kept."""
+    shards = shards_dir(root)
+    have = _episodes_in(root)
+    if (shards / "plan.json").exists():
+        plan = json.loads((shards / "plan.json").read_text())
+        if plan["last"] != cfg.episodes or plan["tasks"] != cfg.workers:
+            raise ConfigError(
+                f"{shards} holds an interrupted recording of episodes {plan['first']}..{plan['last'] - 1} in "
+                f"{plan['tasks']} shards; resume it with --episodes {plan['last']} --workers {plan['tasks']} "
+                f"--resume, or delete {shards}"
             )
-    episodes = []
-    for p in sources:
-        episodes += [json.loads(line) for line in (p / "meta" / EPISODES_META).read_text().splitlines() if line]
-    if reindex:
-        for new_index, ep in enumerate(episodes):
-            ep["episode_index"] = new_index
-    (out / "meta" / EPISODES_META).write_text("".join(json.dumps(e) + "\n" for e in episodes))
-    shutil.copy(sources[-1] / "meta" / RECORDING_META, out / "meta" / RECORDING_META)
+        return plan
+    if have > cfg.episodes:
+        raise ConfigError(f"{root} already holds {have} episodes, more than --episodes {cfg.episodes}")
+    return {"first": have, "last": cfg.episodes, "tasks": min(cfg.workers, cfg.episodes - have)}
 
 
-def _next_merge(units: list[tuple[int, int, Path]], final_stretch: bool) -> list[Path]:
-    """The sources of the next background merge among the finished `units` (sorted), or []."""
-    runs: list[list[tuple[int, int, Path]]] = []  # maximal runs of consecutive episodes
-    for unit in units:
-        if runs and unit[0] == runs[-1][-1][1] + 1:
-            runs[-1].append(unit)
-        else:
-            runs.append([unit])
-    if final_stretch:
-        longest = max(runs, key=len, default=[])
-        return [d for _, _, d in longest] if len(longest) > 1 else []
-    for run in runs:
-        same: list[tuple[int, int, Path]] = []  # consecutive units of one size
-        for unit in run:
-            if same and unit[1] - unit[0] != same[-1][1] - same[-1][0]:
-                same = []
-            same.append(unit)
-            if len(same) == SHARD_EPISODES:
-                return [d for _, _, d in same]
-    return []
+def _executors(cfg: RecordConfig, plan: dict):
+    """The datatrove executors of the shards and of the aggregation (which depends on them)."""
+    logs = shards_dir(Path(cfg.root)) / "logs"
+    record_step = RecordShard(cfg, plan["first"], plan["last"],
+                              threads=_threads(cfg, plan["tasks"]))
+    aggregate_step = AggregateShards(cfg, plan["tasks"], plan["last"])
+    if cfg.executor == "local":
+        from datatrove.executor import LocalPipelineExecutor
+
+        shards = LocalPipelineExecutor([record_step], tasks=plan["tasks"], workers=plan["tasks"],
+                                       logging_dir=str(logs / "record"))
+        return shards, LocalPipelineExecutor([aggregate_step], tasks=1, logging_dir=str(logs / "aggregate"),
+                                             depends=shards)
+    from datatrove.executor.slurm import SlurmPipelineExecutor
+
+    common = dict(partition=cfg.slurm_partition, cpus_per_task=cfg.slurm_cpus_per_task, time=cfg.slurm_time,
+                  mem_per_cpu_gb=cfg.slurm_mem_per_cpu_gb, venv_path=str(Path(sys.prefix) / "bin" / "activate"))
+    shards = SlurmPipelineExecutor([record_step], tasks=plan["tasks"], job_name="modattn_record",
+                                   logging_dir=str(logs / "record"), **common)
+    return shards, SlurmPipelineExecutor([aggregate_step], tasks=1, job_name="modattn_aggregate", depends=shards,
+                                         logging_dir=str(logs / "aggregate"), **common)
 
 
-def make_shard(cfg: RecordConfig, sources: list[Path]) -> Path:
-    """Merge consecutive finished parts and shards into one shard (atomically), then delete them.
-
-    Run in the background while recording goes on, so that the final merge reads a few shards
-    instead of one part per episode (each source costs LeRobot a metadata load and a file append;
-    docs/record.md)."""
-    first, last = _unit_range(sources[0])[0], _unit_range(sources[-1])[1]
-    shard = sources[0].with_name(_shard_name(first, last))
-    tmp = shard.with_name(shard.name + ".tmp")
-    _aggregate(cfg, sources, tmp, reindex=False)
-    os.replace(tmp, shard)
-    for d in sources:
-        shutil.rmtree(d, ignore_errors=True)
-    return shard
+def _threads(cfg: RecordConfig, tasks: int) -> int:
+    """Cores per shard: Slurm's CPUs per task, or this machine's cores shared by the shards at once."""
+    if cfg.executor == "slurm":
+        return cfg.slurm_cpus_per_task
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // tasks)
 
 
-def _await_parts(parts: Path, episodes: list[int], while_: Callable[[], bool]) -> None:
-    """Wait until `parts` holds every episode of `episodes` (as parts or shards), for as long as
-    `while_()` is true (the workers that write them are running)."""
-    wanted = set(episodes)
-    while while_():
-        if wanted <= {i for a, b, _ in finished_units(parts) for i in range(a, b + 1)}:
-            return
-        time.sleep(PARTS_POLL_S)
+def write_slurm_scripts(shards_executor, aggregate_executor) -> list[Path]:
+    """Dry run: the two sbatch scripts datatrove would submit (its own `get_launch_file_contents`),
+    written to each executor's logging dir as launch_script.slurm; nothing is submitted."""
+    paths = []
+    for ex in (shards_executor, aggregate_executor):
+        pickled = ex.logging_dir.resolve_paths("executor.pik")
+        script = ex.get_launch_file_contents(ex.get_sbatch_args(min(ex.tasks, ex.max_array_size)),
+                                             f"srun -l -n {ex.nodes_per_task} launch_pickled_pipeline {pickled}")
+        with ex.logging_dir.open("launch_script.slurm", "w") as f:
+            f.write(script)
+        paths.append(Path(ex.logging_dir.resolve_paths("launch_script.slurm")))
+    return paths
 
 
-def merge_parts(cfg: RecordConfig, root: Path, sources: list[Path]) -> None:
-    """Merge `root` (if it holds episodes) and the parts and shards `sources` into `root`, in order."""
-    sources = ([root] if _existing_episodes(root) else []) + list(sources)
-    merging = root.with_name(root.name + ".merging")
-    _aggregate(cfg, sources, merging, reindex=True)
-    old = root.with_name(root.name + ".old")
-    if root.exists():
-        os.replace(root, old)
-    os.replace(merging, root)
-    shutil.rmtree(old, ignore_errors=True)
+class _ProgressBar:
+    """tqdm bar (episodes done of N, success rate, frames/s), read from what the shards write."""
 
+    def __init__(self, cfg: RecordConfig, plan: dict):
+        from tqdm import tqdm
 
-class ShardMaker:
-    """Merges finished parts into shards in the background, one merge at a time (see `poll`). A
-    failed merge only leaves its sources as they were.
+        self.shards, self.plan = shards_dir(Path(cfg.root)), plan
+        self.bar = tqdm(total=cfg.episodes, unit="ep", disable=cfg.quiet, dynamic_ncols=True,
+                        desc=f"record {cfg.robot}/{cfg.task}")
+        for p in (self.shards / "progress").glob("*.json"):
+            p.unlink()  # counts of an earlier run
+        self.t0, self.stop = time.time(), threading.Event()
+        self.thread = threading.Thread(target=self._loop, daemon=True, name="modattn-progress")
 
-    `start("process")` starts a helper process now (forked on Linux: call it before this process
-    renders); `start("thread")` merges in a thread of this process, for when the recording runs in
-    worker processes and this one only waits for them."""
+    def done(self) -> int:
+        n = self.plan["first"]
+        for rank in range(self.plan["tasks"]):
+            eps = shard_episodes(self.plan["first"], self.plan["last"], rank, self.plan["tasks"])
+            if _is_dataset(_shard_dataset(self.shards, rank)):
+                n += len(eps)
+            else:
+                n += sum(_is_dataset(_episode_dir(self.shards, rank, i)) for i in eps)
+        return n
 
-    def __init__(self, cfg: RecordConfig, parts: Path):
-        self.cfg, self.parts = cfg, parts
-        self.pool: Executor | None = None
-        self.future = None
-        self.stretched = False  # the final-stretch merge has been considered
+    def update(self) -> None:
+        counts = [json.loads(p.read_text() or "{}") for p in (self.shards / "progress").glob("*.json")]
+        eps, failed, frames = (sum(c.get(k, 0) for c in counts) for k in ("episodes", "failed", "frames"))
+        if eps:
+            self.bar.set_postfix(success=f"{100 * eps / (eps + failed):.0f}%", failed=failed,
+                                 fps=f"{frames / max(time.time() - self.t0, 1e-9):.1f}")
+        self.bar.n = self.done()
+        self.bar.refresh()
 
-    def start(self, kind: str) -> "ShardMaker":
-        if kind == "process":
-            # beside a one-worker recording; at low priority on its writer's core, when it has one
-            self.pool = ProcessPoolExecutor(1, mp_context=process_context(), initializer=_merger_init,
-                                            initargs=(thread_budget(1) > 1, helper_core()))
-            self.pool.submit(int).result()  # start the process now, before any rendering context exists
-        elif kind == "thread":
-            self.pool = ThreadPoolExecutor(1, thread_name_prefix="modattn-shards")
-        else:
-            raise ValueError(f"unknown ShardMaker kind {kind!r}")
+    def _loop(self) -> None:
+        while not self.stop.wait(PROGRESS_POLL_S):
+            try:
+                self.update()
+            except (OSError, ValueError):  # a file being written; the next poll reads it
+                pass
+
+    def __enter__(self):
+        self.thread.start()
         return self
 
-    def poll(self, final_stretch: bool = False) -> None:
-        """Start the next merge, unless one is running: SHARD_EPISODES consecutive units of the same
-        size (parts, then shards of 8, of 64, ...), so that a long recording ends with few sources
-        for the final merge. `final_stretch` (no episode left to start): merge every consecutive
-        finished unit now, while the last episodes are recorded."""
-        if self.future is not None:
-            if not self.future.done():
-                return
-            self._collect()
-        # one merge of everything in the final stretch: a later one could still run at the end
-        run = _next_merge(finished_units(self.parts), final_stretch and not self.stretched)
-        self.stretched |= final_stretch
-        if run:
-            if self.pool is None:
-                self.start("thread")
-            self.future = self.pool.submit(make_shard, self.cfg, run)
-
-    def _collect(self) -> None:
-        try:
-            logger.debug("wrote %s", self.future.result())
-        except Exception as e:  # the parts stay; the final merge reads them instead
-            logger.warning("could not merge parts into a shard (%s); they are merged at the end", e)
-        self.future = None
-
-    def close(self) -> None:
-        """Wait for the merge in progress (if any) and stop the process."""
-        if self.future is not None:
-            self.future.exception()
-            self._collect()
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-            self.pool = None
-
-
-def _merger_init(background: bool, core: int | None) -> None:
-    import datasets
-
-    datasets.disable_progress_bars()
-    helper_init()
-    quiet_ffmpeg_log()
-    if background:
-        lower_priority(core)
-
-
-class EpisodeOrder:
-    """Which episode a worker that is free records next.
-
-    By index, so that consecutive parts can be merged into shards while recording goes on, except
-    for the last `final_window` episodes: each worker takes the next episode when it finishes one,
-    so the recording ends when the last episode does, while the other workers may have nothing left
-    to do. For those, the free worker gets the first episode of the order that would end them all
-    soonest (every order of the remaining ones is tried; each goes to the worker free first), given
-    when the running episodes are expected to end.
-
-    An episode's expected length in frames is the mean of this run's finished episodes of its task
-    (of all finished episodes while none of that task has); seconds per frame are those of the
-    finished episodes, failed attempts included. Until an episode has finished the order stays by
-    index. Which worker records an episode never changes it (it depends on the seed and its index).
-    """
-
-    MAX_SEARCH = 6  # remaining episodes whose every order is tried (6! = 720)
-
-    def __init__(self, cfg: RecordConfig, todo: list[int], final_window: int):
-        self._remaining = sorted(todo)
-        self._task = {i: EpisodeSpec.make(cfg, i).task for i in todo}
-        self._final_window = min(final_window, self.MAX_SEARCH)
-        self._frames: dict[str, list[int]] = {}
-        self._seconds = 0.0  # of the finished episodes
-        self._running: dict[int, float] = {}  # episode -> when it was handed out
-
-    def __len__(self) -> int:
-        return len(self._remaining)
-
-    def finished(self, meta: dict, now: float) -> None:
-        """Note that the episode of `meta` (from `EpisodeRecorder.record`) ended at time `now`."""
-        self._frames.setdefault(meta["task"], []).append(meta["num_frames"])
-        self._seconds += now - self._running.pop(meta["episode_index"], now)
-
-    def expected_frames(self, index: int) -> float:
-        lengths = self._frames.get(self._task[index]) or [n for ns in self._frames.values() for n in ns]
-        return float(np.mean(lengths)) if lengths else 0.0
-
-    def pop(self, now: float) -> int:
-        """The episode for a worker that is free at time `now` (it counts as started then)."""
-        frames = sum(n for ns in self._frames.values() for n in ns)
-        if len(self._remaining) > self._final_window or not frames:
-            chosen = self._remaining[0]
-        else:
-            per_frame = self._seconds / frames
-            seconds = {i: self.expected_frames(i) * per_frame for i in self._remaining}
-            # when each worker is free: this one now, the others when their episode should end
-            free = [now] + [max(start + self.expected_frames(i) * per_frame, now) for i, start in self._running.items()]
-
-            def end_of_all(order: tuple[int, ...]) -> float:
-                ends = sorted(free)
-                for i in order:
-                    heapq.heappush(ends, heapq.heappop(ends) + seconds[i])
-                return max(ends)
-
-            # min keeps the first of equal orders: the one by index
-            chosen = min(itertools.permutations(self._remaining), key=end_of_all)[0]
-        self._remaining.remove(chosen)
-        self._running[chosen] = now
-        return chosen
-
-
-def _record_episodes(cfg: RecordConfig, parts: Path, todo: list[int], recorder: EpisodeRecorder | None,
-                     pool: ProcessPoolExecutor | None, shards: ShardMaker) -> dict:
-    """Record the episodes `todo` as parts, in this process (`recorder`) or in the pool's workers."""
-    bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(todo), unit="ep", disable=cfg.quiet,
-               desc=f"record {cfg.robot}/{cfg.task}", dynamic_ncols=True)
-    stats = {"frames": 0, "failed": 0, "done": 0, "t0": time.time()}
-
-    def account(meta: dict) -> None:
-        stats["frames"] += meta["num_frames"]
-        stats["failed"] += meta["failed_attempts"]
-        stats["done"] += 1
-        rate = stats["done"] / (stats["done"] + stats["failed"])
-        fps = stats["frames"] / max(time.time() - stats["t0"], 1e-9)
-        bar.set_postfix(success=f"{100 * rate:.0f}%", failed=stats["failed"], fps=f"{fps:.1f}")
-        bar.update(1)
-
-    try:
-        if pool is None:
-            for n, i in enumerate(todo):
-                account(recorder.record(i, parts / _part_name(i)))
-                if n < len(todo) - 1:  # after the last episode, the final merge takes over
-                    shards.poll(final_stretch=n == len(todo) - 2)  # the next episode is the last
-        else:
-            order = EpisodeOrder(cfg, todo, final_window=2 * cfg.workers)
-            pending: set = set()
-
-            def submit() -> None:  # an episode for each free worker
-                while order and len(pending) < cfg.workers:
-                    i = order.pop(time.monotonic())
-                    pending.add(pool.submit(_worker_record, i, str(parts / _part_name(i))))
-
-            try:
-                submit()
-                while pending:
-                    # parts land on disk after their episode returns: look for merges now and then
-                    finished, pending = wait(pending, timeout=SHARD_POLL_S, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        meta = fut.result()
-                        order.finished(meta, time.monotonic())
-                        account(meta)
-                    submit()
-                    if pending:  # once all are done, the final merge takes over
-                        shards.poll(final_stretch=not order)  # none left to start
-            except BaseException:
-                for fut in pending:
-                    fut.cancel()
-                raise
-    finally:
-        bar.close()
-    return stats
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join()
+        if exc[0] is None:
+            self.bar.n = self.bar.total
+            self.bar.refresh()
+        self.bar.close()
 
 
 def record(cfg: RecordConfig) -> Path:
-    """Record `cfg.episodes` successful episodes into `cfg.root`; returns the dataset root."""
+    """Record `cfg.episodes` successful episodes into `cfg.root`; returns the dataset root (with
+    `--dry-run`, the shards folder that holds the sbatch scripts)."""
     cfg.validate()
     root = Path(cfg.root)
-    parts = parts_dir_for(root)
-    have = _existing_episodes(root)
-    dataset_exists = (root / "meta" / "info.json").exists()
-    if (dataset_exists or parts.exists()) and not cfg.resume:
-        what = f"a dataset with {have} episodes" if dataset_exists else "an interrupted recording"
-        raise ConfigError(
-            f"{root} already holds {what}; pass --resume to continue it to {cfg.episodes} episodes, "
-            "or choose another --root"
-        )
-    if root.exists() and not dataset_exists and any(root.iterdir()):
+    shards = shards_dir(root)
+    old = root.with_name(root.name + ".old")
+    if _is_dataset(old) and not _is_dataset(root):  # killed in the final aggregation: the dataset as it was
+        shutil.rmtree(root, ignore_errors=True)
+        os.replace(old, root)
+    if (_is_dataset(root) or (shards / "plan.json").exists()) and not cfg.resume:
+        what = "a dataset" if _is_dataset(root) else "an interrupted recording"
+        raise ConfigError(f"{root} already holds {what}; pass --resume to continue it to {cfg.episodes} episodes, "
+                          "or choose another --root")
+    if root.exists() and not _is_dataset(root) and any(root.iterdir()):
         raise ConfigError(f"{root} exists, is not empty and is not a LeRobot dataset; choose another --root")
-    if have > cfg.episodes:
-        raise ConfigError(f"{root} already holds {have} episodes, more than --episodes {cfg.episodes}")
-
-    for tmp in parts.glob("*.tmp"):
-        shutil.rmtree(tmp, ignore_errors=True)
-    _drop_parts_inside_shards(parts)
-    covered = {i for first, last, _ in finished_units(parts) for i in range(first, last + 1)}
-    todo = [i for i in range(have, cfg.episodes) if i not in covered]
-    parallel = cfg.workers > 1 and len(todo) > 1
-    shards = ShardMaker(cfg, parts)
-
-    recorder: EpisodeRecorder | None = None
-    pool: ProcessPoolExecutor | None = None
-    closing: threading.Thread | None = None  # the workers' pool, stopping
+    if _is_dataset(root):
+        info = json.loads((root / "meta" / "info.json").read_text())
+        _check_compatible(cfg, root, feature_meta(info["features"], "recording"))
+        if info["total_episodes"] == cfg.episodes and not (shards / "plan.json").exists():
+            logger.info("%s already holds %d episodes", root, cfg.episodes)
+            return root
+    if not (shards / "plan.json").exists():
+        shutil.rmtree(shards, ignore_errors=True)  # logs of a finished run: their completion records would skip shards
+    plan = _plan(cfg, root)
+    shards_executor, aggregate_executor = _executors(cfg, plan)
+    _quiet_datatrove(cfg)
+    logger.info("recording %s/%s: episodes %d..%d in %d shards (%s)", cfg.robot, cfg.task, plan["first"],
+                plan["last"] - 1, plan["tasks"], cfg.executor)
+    if cfg.executor == "slurm" and cfg.dry_run:
+        for path in write_slurm_scripts(shards_executor, aggregate_executor):
+            logger.info("wrote %s", path)
+        return shards
+    shards.mkdir(parents=True, exist_ok=True)
+    (shards / "plan.json").write_text(json.dumps(plan))
+    if cfg.executor == "slurm":
+        aggregate_executor.run()  # submits the shards first, then the aggregation as a dependent job
+        logger.info("submitted; the dataset appears at %s when the aggregation job ends", root)
+        return root
+    t0 = time.time()
     try:
-        # The scene's features decide compatibility with what is on disk. With workers, the first
-        # worker to start reports them, so that the main process builds no scene of its own.
-        if parallel:
-            pool = ProcessPoolExecutor(min(cfg.workers, len(todo)), mp_context=process_context(),
-                                       initializer=_worker_init, initargs=(cfg,))
-            features = pool.submit(_worker_features).result()
-            shards.start("thread")  # this process only waits for the workers
-        else:
-            # the shard merger starts before this process renders (see ShardMaker)
-            start = (lambda: shards.start("process")) if len(todo) >= SHARD_EPISODES else None
-            recorder = EpisodeRecorder(cfg, start_helpers=start)
-            features = recorder.features
-        if dataset_exists:
-            _check_compatible(cfg, root / "meta" / RECORDING_META, features)
-        for _, _, done in finished_units(parts):
-            _check_compatible(cfg, done / "meta" / RECORDING_META, features)
-        parts.mkdir(parents=True, exist_ok=True)
-        logger.info(
-            "recording %s/%s: %d episodes wanted, %d in the dataset, %d finished parts, %d to record",
-            cfg.robot, cfg.task, cfg.episodes, have, cfg.episodes - have - len(todo), len(todo),
-        )
-        stats = _record_episodes(cfg, parts, todo, recorder, pool, shards)
-        if pool is not None:
-            # Each worker writes its last part as it stops: merge as soon as the parts are on disk,
-            # while the workers go on closing their scenes and part writers.
-            closing = threading.Thread(target=pool.shutdown, name="modattn-workers-stop", daemon=True)
-            closing.start()
-            pool = None
+        with _ProgressBar(cfg, plan):
+            shards_executor.run()
     except KeyboardInterrupt:
-        n = sum(last - first + 1 for first, last, _ in finished_units(parts))
-        logger.warning("interrupted: %d finished episodes are kept in %s; rerun with --resume to continue", have + n, parts)
+        logger.warning("interrupted: finished episodes are kept in %s; rerun with --resume to continue", shards)
         raise
-    finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
-        if recorder is not None:
-            recorder.close()
-        shards.close()
-
-    try:
-        if closing is not None:
-            _await_parts(parts, todo, while_=closing.is_alive)
-        units = [(a, b, d) for a, b, d in finished_units(parts) if a >= have]
-        got = [i for a, b, _ in units for i in range(a, b + 1)]
-        if missing := sorted(set(range(have, cfg.episodes)) - set(got)):
-            raise RuntimeError(
-                f"episodes {missing} were recorded but their parts are not in {parts}: a part writer failed "
-                "(its error is above); rerun with --resume to record them again"
-            )
-        if got != list(range(have, cfg.episodes)):
-            raise RuntimeError(f"internal error: {parts} holds episodes {got}, expected {have}..{cfg.episodes - 1}")
-        if units:
-            t = time.time()
-            merge_parts(cfg, root, [d for _, _, d in units])
-            logger.info("merged %d episodes (%d parts and shards) into %s in %.1fs", len(got), len(units), root,
-                        time.time() - t)
-        shutil.rmtree(parts, ignore_errors=True)
-    finally:
-        if closing is not None:
-            closing.join()
-    elapsed = time.time() - stats["t0"]
-    logger.info(
-        "%s: %d episodes (%d recorded now, %d failed attempts discarded), %d frames in %.0fs",
-        root, cfg.episodes, stats["done"], stats["failed"], stats["frames"], elapsed,
-    )
+    aggregate_executor.run()
+    shutil.rmtree(shards, ignore_errors=True)
+    logger.info("%s: %d episodes in %.0fs", root, cfg.episodes, time.time() - t0)
     return root
 
 
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(RecordConfig, argv, prog="modattn-data record")
-    quiet_ffmpeg_log()  # the final merge's muxer notes
     try:
-        root = record(cfg)
+        out = record(cfg)
     except KeyboardInterrupt:
         return 130
-    echo(f"dataset written to {root}")
+    if cfg.executor == "slurm" and cfg.dry_run:
+        echo(f"sbatch scripts written to {out / 'logs'} (record/ and aggregate/launch_script.slurm); nothing submitted")
+    elif cfg.executor == "slurm":
+        echo(f"jobs submitted; the dataset will be written to {out}")
+    else:
+        echo(f"dataset written to {out}")
     return 0
 
 

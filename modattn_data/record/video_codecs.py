@@ -1,7 +1,7 @@
 """The video codecs `modattn-data record` writes camera streams with, as LeRobot encoder settings.
 
 * `h264` (the default): libx264 at its `ultrafast` preset, constant quality 20, a keyframe every 2
-  frames. On this scene's 224 px frames (`benchmarks/video_codecs.py`, figures in docs/record.md)
+  frames. On this scene's 224 px frames (measured with `benchmarks/video_codecs.py`)
   its quality is at least that of LeRobot's default (PSNR against the rendered frames); it encodes
   about 10 times faster, LeRobot's decoder reads one random frame in about half the time (a
   training sample's video decoding, `benchmarks/data_breakdown.py`: 10-25% less), and the files
