@@ -3,30 +3,22 @@ SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.modattn-setup
+# `make test` runs on these versions (LeRobot 0.6.1); `make lock` rewrites the file from .venv.
+LOCK := requirements/lock-lerobot-0.6.1.txt
+# `make test-latest`: a second environment with the newest LeRobot that pyproject.toml allows.
+VENV_LATEST := .venv-latest
+STAMP_LATEST := $(VENV_LATEST)/.modattn-setup
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: setup test demo clean-demo
+.PHONY: setup test demo clean-demo setup-latest test-latest lock
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml plugins/lerobot_policy_modattn/pyproject.toml scripts/find_python.sh
-	@set -e; \
-	if [ ! -x $(PY) ]; then \
-	  base=$$(PYTHON="$(PYTHON)" scripts/find_python.sh); \
-	  echo "creating $(VENV) with $$base"; \
-	  "$$base" -m venv $(VENV); \
-	fi; \
-	$(PY) -m pip install --quiet --upgrade pip; \
-	$(PY) -m pip install --quiet -e '.[test]'; \
-	$(PY) -m pip install --quiet --no-deps -e plugins/lerobot_policy_modattn; \
-	if $(PY) -m pip show opencv-python >/dev/null 2>&1; then \
-	  $(PY) -m pip uninstall --quiet -y opencv-python; \
-	  $(PY) -m pip install --quiet --force-reinstall --no-deps opencv-python-headless; \
-	fi; \
-	$(PY) -c "import cv2, mujoco, robosuite, pinocchio, lerobot, modattn_data, modattn_train, lerobot_policy_modattn; print('environment ready:', 'lerobot', lerobot.__version__, 'robosuite', robosuite.__version__, 'mujoco', mujoco.__version__)"; \
+$(STAMP): pyproject.toml $(LOCK) plugins/lerobot_policy_modattn/pyproject.toml scripts/find_python.sh scripts/setup_venv.sh
+	PYTHON="$(PYTHON)" scripts/setup_venv.sh $(VENV) $(LOCK)
 	touch $(STAMP)
 
 test: $(STAMP)
@@ -37,3 +29,19 @@ demo: $(STAMP)
 
 clean-demo:
 	rm -rf demo_out
+
+setup-latest: $(STAMP_LATEST)
+
+$(STAMP_LATEST): pyproject.toml plugins/lerobot_policy_modattn/pyproject.toml scripts/find_python.sh scripts/setup_venv.sh
+	rm -rf $(VENV_LATEST)
+	PYTHON="$(PYTHON)" scripts/setup_venv.sh $(VENV_LATEST)
+	touch $(STAMP_LATEST)
+
+test-latest: $(STAMP_LATEST)
+	$(VENV_LATEST)/bin/python -m pytest -q -p no:cacheprovider tests
+
+lock: $(STAMP)
+	{ echo "# Versions \`make setup\` / \`make test\` install with (pip constraints: pip install -e '.[test]' -c THIS)."; \
+	  echo "# Regenerate from a working .venv: make lock"; \
+	  $(PY) -m pip freeze --exclude-editable | grep -v -E '^(#|-e )'; } > $(LOCK).new
+	mv $(LOCK).new $(LOCK)

@@ -9,7 +9,6 @@ already there); `make clean-demo` starts over.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -17,16 +16,45 @@ import shlex
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from modattn_data.cli import echo
+from modattn_data.cli import echo, run_command
+from modattn_data.config import parse_config
+from modattn_data.errors import ConfigError, ModAttnError
 
 logger = logging.getLogger("modattn.demo")
 
 ROBOT = "panda"
 REPO_ID = "modattn/demo_panda"
+
+
+@dataclass
+class DemoConfig:
+    """Record, label, train and evaluate on the simulated scene (the `make demo` path)."""
+
+    # Folder for everything the demo writes.
+    out: str = "demo_out"
+    episodes: int = 24
+    camera_size: int = 128
+    # lerobot-train steps.
+    steps: int = 800
+    batch_size: int = 32
+    eval_episodes: int = 6
+    workers: int = 2
+
+    def validate(self) -> None:
+        for name in ("episodes", "steps", "batch_size", "eval_episodes", "workers"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not 16 <= self.camera_size <= 2048:
+            raise ConfigError(f"--camera-size must be between 16 and 2048 pixels, got {self.camera_size}")
+
+
+class StepFailed(ModAttnError):
+    """A demo step's command failed; the message holds the end of its log."""
 
 
 class Step:
@@ -48,7 +76,7 @@ class Step:
         self.times[name] = time.time() - t0
         if proc.returncode != 0:
             tail = "".join(open(log).readlines()[-25:])
-            raise SystemExit(f"demo step '{name}' failed (exit {proc.returncode}); last lines of {log}:\n{tail}")
+            raise StepFailed(f"demo step '{name}' failed (exit {proc.returncode}); last lines of {log}:\n{tail}")
         logger.info("[%s] done in %.0fs (log: %s)", name, self.times[name], log)
 
 
@@ -81,15 +109,10 @@ def training_curve(train_dir: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="demo_out")
-    p.add_argument("--episodes", type=int, default=24)
-    p.add_argument("--camera-size", type=int, default=128)
-    p.add_argument("--steps", type=int, default=800, help="lerobot-train steps")
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--eval-episodes", type=int, default=6)
-    p.add_argument("--workers", type=int, default=2)
-    args = p.parse_args(argv)
+    from modattn_data.lerobot_compat import tracking_off
+
+    args = parse_config(DemoConfig, argv, prog="python -m modattn_data.demo")
+    args.validate()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -113,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                        f"--dataset.repo_id={REPO_ID}", f"--dataset.root={labeled}",
                        "--dataset.video_backend=pyav", f"--output_dir={train}", f"--steps={args.steps}",
                        f"--batch_size={args.batch_size}", f"--save_freq={args.steps}", f"--log_freq={max(1, args.steps // 16)}",
-                       "--num_workers=1", "--policy.device=cpu", "--wandb.enable=false",
+                       "--num_workers=1", "--policy.device=cpu", tracking_off(),
                        "--policy.push_to_hub=false", f"--job_name=demo_{ROBOT}"], done=ckpt / "config.json")
     step.run("eval", [mdata, "eval", "--policy", str(ckpt), "--robot", ROBOT, "--episodes", str(args.eval_episodes),
                       "--out", str(out / "eval"), "--quiet"], done=out / "eval" / "results.json")
@@ -149,4 +172,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command("python -m modattn_data.demo", main))

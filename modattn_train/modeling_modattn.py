@@ -45,14 +45,17 @@ import torch.nn.functional as F  # noqa: N812
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.processor import TransitionKey, UnnormalizerProcessorStep, create_transition
+from lerobot.processor import (
+    TransitionKey,
+    UnnormalizerProcessorStep,
+    create_transition,
+)
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
 from modattn_data.contract import (
     LABEL_FEATURES,
     OBJECT_NAMES,
-    RECORDING_META,
     feature_meta,
 )
 from modattn_data.errors import ConfigError
@@ -96,12 +99,6 @@ logger = logging.getLogger(__name__)
 def _object_names_from_dataset(meta) -> list[str] | None:
     """The recording's object names (``objects`` of its recording metadata), None when unknown."""
     rec = feature_meta(meta.features, "recording")
-    if rec is None:  # datasets recorded before the recording metadata moved into the features
-        path = Path(meta.root) / "meta" / RECORDING_META
-        try:
-            rec = json.loads(path.read_text()) if path.is_file() else None
-        except json.JSONDecodeError:
-            rec = None
     for key in ("object_names", "objects"):
         names = (rec or {}).get(key)
         if isinstance(names, list) and names and all(isinstance(n, str) for n in names):

@@ -49,6 +49,7 @@ from modattn_data.contract import (
     with_feature_meta,
 )
 from modattn_data.hierarchy import HierarchySpec, default_hierarchy
+from modattn_data.lerobot_compat import tracking_off
 
 SIZE = 64
 EPISODES, FRAMES = 5, 8
@@ -233,7 +234,7 @@ def test_lerobot_edit_dataset_then_lerobot_train(labelled, tmp_path):
         "--operation.episode_indices=[0, 2]")
     assert feature_meta(_features(root), "hierarchy") == default_hierarchy().to_dict()
     run(bin_dir / "lerobot-train", "--policy.type=modattn", "--dataset.repo_id=local/cli_deleted",
-        f"--dataset.root={root}", "--dataset.video_backend=pyav", "--policy.device=cpu", "--wandb.enable=false",
+        f"--dataset.root={root}", "--dataset.video_backend=pyav", "--policy.device=cpu", tracking_off(),
         "--policy.push_to_hub=false", "--num_workers=0", "--steps=2", "--batch_size=4", "--save_freq=2",
         "--log_freq=1", f"--output_dir={tmp_path / 'train'}")
     ckpt = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from modattn_data.cli import main as modattn_data
+from modattn_data.lerobot_compat import tracking_off
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
@@ -28,7 +29,7 @@ def checkpoint(tmp_path_factory) -> Path:
     out = tmp / "train"
     proc = subprocess.run(
         [str(BIN / "lerobot-train"), "--policy.type=modattn", "--dataset.repo_id=local/lab", f"--dataset.root={lab}",
-         "--dataset.video_backend=pyav", "--policy.device=cpu", "--wandb.enable=false", "--policy.push_to_hub=false",
+         "--dataset.video_backend=pyav", "--policy.device=cpu", tracking_off(), "--policy.push_to_hub=false",
          "--num_workers=0", "--steps=2", "--batch_size=4", "--save_freq=2", f"--output_dir={out}"],
         env=ENV, capture_output=True, text=True, timeout=600,
     )
@@ -79,6 +80,10 @@ def test_lerobot_eval_runs_the_scene(checkpoint, tmp_path):
     overall = info["overall"]
     assert overall["n_episodes"] == 2
     assert 0.0 <= overall["pc_success"] <= 100.0
+    descriptions = out / "task_descriptions.json"  # LeRobot >= 0.7 records the policy's language input
+    if descriptions.exists():
+        for text in json.loads(descriptions.read_text()).values():
+            assert text not in ("pick", "push", "putdown", "all") and len(text.split()) >= 2, text
 
 
 def test_env_config_rejects_bad_names():
@@ -98,7 +103,7 @@ def test_env_config_rejects_bad_names():
 def test_gym_env_episodes_follow_the_seed():
     import gymnasium as gym
 
-    from modattn_data import lerobot_env
+    from modattn_data.eval import lerobot_env
     from modattn_data.eval.gym_env import GYM_ID, ModAttnGymEnv
 
     assert lerobot_env.GYM_ID == GYM_ID and GYM_ID in gym.registry
@@ -111,10 +116,12 @@ def test_gym_env_episodes_follow_the_seed():
             tasks.append(info["task"])
             assert obs["pixels"]["workspace"].shape == (32, 32, 3) and obs["pixels"]["workspace"].dtype.name == "uint8"
             assert obs["agent_pos"].shape == (8,)
-            assert env.task_description()
+            assert env.task_description == env.instruction and env.instruction
         assert tasks == ["pick", "push", "putdown"]
-        first = env.reset(seed=1)[0]["agent_pos"], env.task_description()
-        again = env.reset(seed=1)[0]["agent_pos"], env.task_description()
+        # LeRobot >= 0.7 reads `task_description` from what gym.make returns: no wrapper may hide it
+        assert gym.spec(GYM_ID).order_enforce is False
+        first = env.reset(seed=1)[0]["agent_pos"], env.task_description
+        again = env.reset(seed=1)[0]["agent_pos"], env.task_description
         assert first[1] == again[1]
         hold = np.concatenate([env.env.world_to_base(env.env.grip_site_pos_world()), [0, 0, 0, -1]])
         done = False
@@ -126,3 +133,42 @@ def test_gym_env_episodes_follow_the_seed():
             env.step(np.zeros(6))
     finally:
         env.close()
+
+
+def test_one_rollout_loop_for_eval_and_the_gym_env():
+    """The scripted expert, played through `Rollout` (what `modattn-data eval` runs) and through the
+    Gymnasium env, ends the same pick episode at the same step: once the predicate held SUCCESS_HOLD
+    steps, before the cap. Put-down is judged at the end only."""
+    from modattn_data.eval.gym_env import ModAttnGymEnv
+    from modattn_data.eval.rollout import MAX_STEPS, SUCCESS_HOLD, Rollout, draw_eval_episode
+    from modattn_data.sim.experts import make_expert
+
+    gym_env = ModAttnGymEnv(robot="panda", task="pick", camera_size=32)
+    try:
+        env = gym_env.env
+        episode = draw_eval_episode(0, 0, ("pick",), "eval")
+        rollout = Rollout(env, ("workspace",))
+        rollout.reset(episode)
+        expert = make_expert(episode.task, env, episode.target, np.random.default_rng(episode.layout_seed))
+        while not rollout.done:
+            rollout.step(expert.goal())
+        assert rollout.success and rollout.held == SUCCESS_HOLD and rollout.steps < MAX_STEPS["pick"]
+
+        obs, info = gym_env.reset(seed=0)
+        assert gym_env.instruction == episode.instruction and info["target"] == episode.target
+        assert obs["agent_pos"].shape == (8,)
+        expert = make_expert(episode.task, env, episode.target, np.random.default_rng(episode.layout_seed))
+        steps, terminated, truncated = 0, False, False
+        while not (terminated or truncated):
+            _, reward, terminated, truncated, info = gym_env.step(expert.goal())
+            steps += 1
+        assert terminated and not truncated and info["is_success"] and reward == 1.0
+        assert steps == rollout.steps
+
+        putdown = Rollout(env, ("workspace",), max_steps=4)
+        putdown.reset(draw_eval_episode(0, 2, ("pick", "push", "putdown"), "eval"))
+        while not putdown.done:
+            putdown.step(np.concatenate([env.world_to_base(env.grip_site_pos_world()), [np.pi, 0, 0, -1]]))
+        assert putdown.steps == 4 and putdown.truncated and not putdown.success
+    finally:
+        gym_env.close()

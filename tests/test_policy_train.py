@@ -17,13 +17,14 @@ import pytest
 import torch
 
 from modattn_data.cli import main as modattn_data
+from modattn_data.lerobot_compat import tracking_off
 from modattn_train.synthetic import make_synthetic_dataset
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
        "TOKENIZERS_PARALLELISM": "false"}
 COMMON = [
-    "--dataset.video_backend=pyav", "--policy.device=cpu", "--wandb.enable=false",
+    "--dataset.video_backend=pyav", "--policy.device=cpu", tracking_off(),
     "--policy.push_to_hub=false", "--num_workers=0", "--log_freq=4",
 ]
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import logging
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,19 +27,12 @@ from modattn_data.cli import echo
 from modattn_data.config import parse_config
 from modattn_data.contract import INSTRUCTION_SPLITS
 from modattn_data.errors import ConfigError
-from modattn_data.sim.experts import ScriptedExpert
-from modattn_data.sim.instructions import generate
-from modattn_data.sim.objects import OBJECT_NAMES
+from modattn_data.eval.rollout import EvalEpisode, Rollout, draw_eval_episode
 from modattn_data.sim.robots import robot_info
 from modattn_data.sim.scene import RENDER_SAMPLES
-from modattn_data.sim.tasks import TASK_NAMES, TaskMonitor
+from modattn_data.sim.tasks import TASK_NAMES
 
 logger = logging.getLogger(__name__)
-
-EVAL_SEED_OFFSET = 1_000_000  # evaluation layouts never coincide with recorded ones
-MAX_STEPS = {"pick": 200, "push": 220, "putdown": 320}
-SUCCESS_HOLD = 10  # pick/push end once the predicate has held for this many steps
-
 
 @dataclass
 class EvalConfig:
@@ -91,17 +83,6 @@ class EvalConfig:
         return TASK_NAMES if self.task == "all" else (self.task,)
 
 
-def draw_eval_episode(seed: int, index: int, tasks: tuple[str, ...], split: str) -> tuple[str, str, str, int]:
-    """Evaluation episode `index`: (task, target, instruction, layout seed), from (seed, index) alone
-    and disjoint from every recorded episode's seeds."""
-    rng = np.random.default_rng(np.random.SeedSequence([seed, EVAL_SEED_OFFSET + index]))
-    task = tasks[index % len(tasks)]
-    target = OBJECT_NAMES[int(rng.integers(len(OBJECT_NAMES)))]
-    instruction = generate(task, target, rng, split=split)
-    layout_seed = int(np.random.SeedSequence([seed, EVAL_SEED_OFFSET + index, 0]).generate_state(1)[0])
-    return task, target, instruction, layout_seed
-
-
 def load_policy(path: str, device: str):
     """A LeRobot policy and its pre/post-processors from a checkpoint folder."""
     from lerobot.configs.policies import PreTrainedConfig
@@ -130,48 +111,35 @@ def _camera_setup(policy) -> tuple[list[str], int]:
     return cams, size
 
 
-def _observation(env, obs: dict, cams: list[str], instruction: str) -> dict:
+def _policy_batch(rollout: Rollout, cams: list[str], instruction: str) -> dict:
+    """The rollout's observation as a LeRobot batch of one (images float in [0, 1], CHW)."""
     import torch
 
-    batch = {
-        f"observation.images.{c}": torch.from_numpy(np.ascontiguousarray(obs[f"{c}_image"])).permute(2, 0, 1)[None].float() / 255.0
-        for c in cams
-    }
-    state = np.concatenate([env.arm_qpos(), [env.gripper_opening()]]).astype(np.float32)
-    batch["observation.state"] = torch.from_numpy(state)[None]
+    images = rollout.images()
+    batch = {f"observation.images.{c}": torch.from_numpy(images[c]).permute(2, 0, 1)[None].float() / 255.0 for c in cams}
+    batch["observation.state"] = torch.from_numpy(rollout.state())[None]
     batch["task"] = [instruction]
     return batch
 
 
-def run_episode(env, policy, pre, post, cams, task, target, instruction, seed, frames=None, max_steps=None) -> dict:
+def run_episode(rollout: Rollout, episode: EvalEpisode, policy, pre, post, cams: list[str], frames: list | None = None) -> dict:
+    """Roll `policy` out for one evaluation episode; module errors (cm) against the simulator's truth
+    for policies that expose their modules (`select_action_with_modules`)."""
     import torch
 
-    from modattn_data.sim.episode import SETTLE_STEPS, reset_episode
-    from modattn_data.sim.experts import make_expert
-
-    obs = reset_episode(env, seed)
-    hold = make_expert(task, env, target).hold_action()
-    for _ in range(SETTLE_STEPS):
-        obs, _, _, _ = env.step(hold)
+    rollout.reset(episode)
     policy.reset()
-    monitor = TaskMonitor(task, target).start(env)
-    ti = OBJECT_NAMES.index(target)
     errs = {"TAR3D": [], "EE3D": [], "DISP": []}
-    held = 0
-    steps = 0
     with_modules = hasattr(policy, "select_action_with_modules")
-    for steps in range(1, (max_steps or MAX_STEPS[task]) + 1):
-        batch = pre(_observation(env, obs, cams, instruction))
+    while not rollout.done:
+        batch = pre(_policy_batch(rollout, cams, episode.instruction))
         with torch.inference_mode():
             if with_modules:
                 action, modules = policy.select_action_with_modules(batch)
             else:
                 action, modules = policy.select_action(batch), {}
-        action = post(action)
-        goal = action[0].detach().cpu().numpy().astype(np.float64)
-        env.sim.forward()
-        ee = env.world_to_base(env.grip_site_pos_world())
-        tgt = env.world_to_base(env.object_pos_world()[ti])
+        goal = post(action)[0].detach().cpu().numpy().astype(np.float64)
+        ee, tgt = rollout.ground_truth()
         for name, truth in (("TAR3D", tgt), ("EE3D", ee), ("DISP", tgt - ee)):
             value = modules.get(name)
             if isinstance(value, dict):  # ModAttn: {"value": metres, "attention_image": ...}
@@ -180,19 +148,15 @@ def run_episode(env, policy, pre, post, cams, task, target, instruction, seed, f
                 pred = np.asarray(value.detach().cpu() if hasattr(value, "detach") else value, dtype=np.float64)
                 errs[name].append(float(np.linalg.norm(pred.reshape(-1)[:3] - truth)))
         if frames is not None:
-            frames.append(obs[f"{cams[0]}_image"].copy())
-        obs, _, _, _ = env.step(ScriptedExpert.to_controller(goal))
-        monitor.update(env)
-        held = held + 1 if monitor.success else 0
-        if task != "putdown" and held >= SUCCESS_HOLD:
-            break
+            frames.append(rollout.images()[cams[0]].copy())
+        rollout.step(goal)
     return {
-        "task": task,
-        "target": target,
-        "instruction": instruction,
-        "seed": seed,
-        "success": bool(monitor.success),
-        "steps": steps,
+        "task": episode.task,
+        "target": episode.target,
+        "instruction": episode.instruction,
+        "seed": episode.layout_seed,
+        "success": rollout.success,
+        "steps": rollout.steps,
         **{f"{k}_cm": (100 * float(np.mean(v)) if v else None) for k, v in errs.items()},
     }
 
@@ -215,11 +179,11 @@ def evaluate(cfg: EvalConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     results = []
     t0 = time.time()
+    rollout = Rollout(env, cams, cfg.max_steps)
     for i in tqdm(range(cfg.episodes), desc=f"eval {cfg.robot}", unit="ep", disable=cfg.quiet):
-        task, target, instruction, seed = draw_eval_episode(cfg.seed, i, cfg.tasks, cfg.instructions)
+        episode = draw_eval_episode(cfg.seed, i, cfg.tasks, cfg.instructions)
         frames = [] if cfg.video else None
-        r = run_episode(env, policy, pre, post, cams, task, target, instruction, seed, frames, cfg.max_steps)
-        results.append(r)
+        results.append(run_episode(rollout, episode, policy, pre, post, cams, frames))
         if frames:
             _write_video(out / f"episode_{i:03d}.mp4", frames, int(env.control_freq))
     env.close()
@@ -276,4 +240,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    import sys
+
+    from modattn_data.cli import run_command
+
+    sys.exit(run_command("modattn-data eval", main))

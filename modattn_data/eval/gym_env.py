@@ -6,11 +6,13 @@
 Observations follow LeRobot's env conventions (`preprocess_observation`): ``pixels`` is a dict of
 uint8 HxWx3 camera images, ``agent_pos`` the joint vector + gripper opening (the recorder's
 ``observation.state``). The action is the recorder's: the absolute grip-site goal
-``[x, y, z, roll, pitch, yaw, gripper]`` in the robot base frame. ``task_description()`` is the
-episode's instruction; ``info["is_success"]`` is the task predicate of `modattn_data.sim.tasks`.
+``[x, y, z, roll, pitch, yaw, gripper]`` in the robot base frame. ``task_description`` (an
+attribute, which LeRobot 0.6 reads with ``env.call`` and 0.7 with ``getattr``) is the episode's
+instruction; ``info["is_success"]`` is the task predicate of `modattn_data.sim.tasks`.
 Episodes are drawn like `modattn-data eval`'s (held-out layouts and, by default, phrasings):
 ``reset(seed=i)`` gives evaluation episode `i` of the env's base ``seed`` (tasks cycle with `i`), and a
-reset without a seed the next episode.
+reset without a seed the next episode. The episode itself (settling, step caps, success rules) is
+`modattn_data.eval.rollout.Rollout`, the loop `modattn-data eval` runs.
 """
 
 from __future__ import annotations
@@ -18,7 +20,9 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from modattn_data.eval.closed_loop import MAX_STEPS, SUCCESS_HOLD
+from modattn_data.contract import INSTRUCTION_SPLITS
+from modattn_data.errors import ConfigError
+from modattn_data.eval.rollout import MAX_STEPS, Rollout, draw_eval_episode
 from modattn_data.sim.robots import robot_info
 from modattn_data.sim.tasks import TASK_NAMES
 
@@ -42,9 +46,14 @@ class ModAttnGymEnv(gym.Env):
     ):
         from modattn_data.sim.scene import make_env
 
-        info = robot_info(robot)  # ValueError listing the valid names
+        try:
+            info = robot_info(robot)
+        except ValueError as e:  # lists the valid names
+            raise ConfigError(str(e)) from None
         if task not in (*TASK_NAMES, "all"):
-            raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
+            raise ConfigError(f"unknown task {task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
+        if instructions not in INSTRUCTION_SPLITS:
+            raise ConfigError(f"unknown instructions {instructions!r}; valid: {', '.join(INSTRUCTION_SPLITS)}")
         self.robot = info.name
         self.tasks = TASK_NAMES if task == "all" else (task,)
         self.cameras = tuple(cameras)
@@ -65,69 +74,37 @@ class ModAttnGymEnv(gym.Env):
             }
         )
         self.action_space = gym.spaces.Box(-np.inf, np.inf, (7,), np.float32)
+        self.rollout = Rollout(self.env, self.cameras, max_steps)
         self.task = self.tasks[0]
         self.target = ""
         self.instruction = ""
-        self._monitor = None
-        self._obs = None
-        self._steps = 0
-        self._held = 0
 
-    # LeRobot reads these through `env.call(...)`.
+    @property
     def task_description(self) -> str:
+        """The episode's instruction: the policy's language input."""
         return self.instruction
 
-    def _observation(self, obs: dict) -> dict:
-        state = np.concatenate([self.env.arm_qpos(), [self.env.gripper_opening()]]).astype(np.float32)
-        return {
-            "pixels": {c: np.ascontiguousarray(obs[f"{c}_image"]) for c in self.cameras},
-            "agent_pos": state,
-        }
+    def _observation(self) -> dict:
+        return {"pixels": self.rollout.images(), "agent_pos": self.rollout.state()}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        from modattn_data.eval.closed_loop import draw_eval_episode
-        from modattn_data.sim.episode import SETTLE_STEPS, reset_episode
-        from modattn_data.sim.experts import make_expert
-        from modattn_data.sim.tasks import TaskMonitor
-
         super().reset(seed=seed)
         if seed is not None:  # LeRobot passes one seed per episode: it picks the episode
             self._episode = int(seed)
-        self.task, self.target, self.instruction, layout_seed = draw_eval_episode(
-            self._seed, self._episode, self.tasks, self.instructions
-        )
+        episode = draw_eval_episode(self._seed, self._episode, self.tasks, self.instructions)
         self._episode += 1
-        obs = reset_episode(self.env, layout_seed)
-        hold = make_expert(self.task, self.env, self.target).hold_action()
-        for _ in range(SETTLE_STEPS):
-            obs, _, _, _ = self.env.step(hold)
-        self._monitor = TaskMonitor(self.task, self.target).start(self.env)
-        self._obs = obs
-        self._steps = self._held = 0
-        return self._observation(obs), {"task": self.task, "target": self.target, "is_success": False}
+        self.task, self.target, self.instruction = episode.task, episode.target, episode.instruction
+        self.rollout.reset(episode)
+        return self._observation(), {"task": self.task, "target": self.target, "is_success": False}
 
     def step(self, action):
-        from modattn_data.sim.experts import ScriptedExpert
-
-        goal = np.asarray(action, dtype=np.float64).reshape(-1)
-        if goal.shape != (7,):
-            raise ValueError(f"action must be the 7-d goal [x, y, z, roll, pitch, yaw, gripper]; got shape {goal.shape}")
-        obs, _, _, _ = self.env.step(ScriptedExpert.to_controller(goal))
-        self._monitor.update(self.env)
-        self._obs = obs
-        self._steps += 1
-        self._held = self._held + 1 if self._monitor.success else 0
-        truncated = self._steps >= (self.max_steps or MAX_STEPS[self.task])
-        # as in `modattn-data eval`: pick and push succeed once the predicate has held for
-        # SUCCESS_HOLD steps (the episode ends there); put-down is judged when its time is up
-        if self.task == "putdown":
-            success = truncated and bool(self._monitor.success)
-        else:
-            success = self._held >= SUCCESS_HOLD
-        return self._observation(obs), float(success), success, truncated and not success, {"is_success": success}
+        self.rollout.step(action)
+        success = self.rollout.success
+        truncated = self.rollout.truncated and not success
+        return self._observation(), float(success), success, truncated, {"is_success": success}
 
     def render(self):
-        return None if self._obs is None else np.ascontiguousarray(self._obs[f"{self.cameras[0]}_image"])
+        return None if self.rollout.obs is None else self.rollout.images()[self.cameras[0]]
 
     def close(self):
         self.env.close()
@@ -135,7 +112,8 @@ class ModAttnGymEnv(gym.Env):
 
 def register() -> None:
     if GYM_ID not in gym.registry:
-        gym.register(GYM_ID, entry_point="modattn_data.eval.gym_env:ModAttnGymEnv")
+        # No OrderEnforcing wrapper, so that `task_description` is an attribute of what gym.make returns.
+        gym.register(GYM_ID, entry_point="modattn_data.eval.gym_env:ModAttnGymEnv", order_enforce=False)
 
 
 register()

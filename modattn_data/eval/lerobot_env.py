@@ -15,14 +15,24 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from modattn_data.contract import INSTRUCTION_SPLITS, RENDER_SAMPLES, TASK_NAMES
+from modattn_data.errors import ConfigError
 from modattn_data.sim.robots import ROBOTS, robot_info
 
 GYM_ID = "modattn/Table-v0"  # the id `modattn_data.eval.gym_env` registers
+GYM_ENTRY_POINT = "modattn_data.eval.gym_env:ModAttnGymEnv"
+
+# LeRobot makes the env with `gym.make(gym_id)` and reads the episode's instruction from its
+# `task_description` attribute: register the id here, where LeRobot's plugin import reaches (the
+# entry point is a string, so nothing heavy is imported until the env is made), without the
+# OrderEnforcing wrapper, which would hide that attribute.
+if GYM_ID not in gym.registry:
+    gym.register(GYM_ID, entry_point=GYM_ENTRY_POINT, order_enforce=False)
 
 
 @EnvConfig.register_subclass("modattn")
@@ -48,16 +58,16 @@ class ModAttnEnvConfig(EnvConfig):
         try:
             info = robot_info(self.robot)
         except ValueError:
-            raise ValueError(f"unknown --env.robot {self.robot!r}; valid robots: {', '.join(ROBOTS)}") from None
+            raise ConfigError(f"unknown --env.robot {self.robot!r}; valid robots: {', '.join(ROBOTS)}") from None
         self.robot = info.name
         if self.task not in (*TASK_NAMES, "all"):
-            raise ValueError(f"unknown --env.task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
+            raise ConfigError(f"unknown --env.task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
         if self.instructions not in INSTRUCTION_SPLITS:
-            raise ValueError(f"--env.instructions must be one of {', '.join(INSTRUCTION_SPLITS)}, got {self.instructions!r}")
+            raise ConfigError(f"--env.instructions must be one of {', '.join(INSTRUCTION_SPLITS)}, got {self.instructions!r}")
         if self.render_samples not in RENDER_SAMPLES:
-            raise ValueError(f"--env.render_samples must be one of {RENDER_SAMPLES}, got {self.render_samples}")
+            raise ConfigError(f"--env.render_samples must be one of {RENDER_SAMPLES}, got {self.render_samples}")
         if not 16 <= self.camera_size <= 2048:
-            raise ValueError(f"--env.camera_size must be between 16 and 2048 pixels, got {self.camera_size}")
+            raise ConfigError(f"--env.camera_size must be between 16 and 2048 pixels, got {self.camera_size}")
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(info.arm_dof + 1,)),

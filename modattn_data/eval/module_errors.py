@@ -1,7 +1,7 @@
 """Held-out module errors of a trained ModAttn checkpoint on a labelled dataset.
 
     python -m modattn_data.eval.module_errors --policy CKPT --root DATASET [--episodes 36 37 ...]
-        [--last-fraction 0.1] [--json OUT]
+        [--last-fraction 0.1] [--batch-size 32] [--repo-id ID] [--json OUT]
 
 Per frame (frames with ``label.valid``; 2-D metrics only where the point is visible):
 TAR3D / EE3D / DISP error (Euclidean, metres), LANG accuracy, TAR2D / EE2D attention peak on the
@@ -12,25 +12,77 @@ also given per target object (``per_target``).
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
-import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
 from modattn_data.cli import echo
-from modattn_data.errors import ModAttnError
+from modattn_data.config import parse_config
+from modattn_data.errors import ConfigError, DatasetError
 from modattn_data.hierarchy import IMAGE_PREFIX
 
 logger = logging.getLogger(__name__)
 
 
-class EvalError(ModAttnError, ValueError):
-    """Bad user input for the evaluation (printed as one line)."""
+@dataclass
+class ModuleErrorsConfig:
+    """Held-out module errors of a ModAttn checkpoint on a labelled dataset."""
+
+    # Checkpoint folder (<output_dir>/checkpoints/last/pretrained_model).
+    policy: Path | None = None
+    # Labelled LeRobot dataset (`modattn-data label`).
+    root: Path | None = None
+    # Repo id of the dataset (default: local/<root name>).
+    repo_id: str | None = None
+    # Episodes to evaluate (default: the last --last-fraction of the episodes).
+    episodes: list[int] | None = None
+    # Without --episodes: the last fraction of the episodes (held out from training).
+    last_fraction: float = 0.1
+    batch_size: int = 32
+    # Also write the result (JSON) here.
+    json: Path | None = None
+
+    def validate(self) -> None:
+        if self.policy is None:
+            raise ConfigError("--policy is required: a checkpoint folder (<output_dir>/checkpoints/last/pretrained_model)")
+        check_checkpoint(Path(self.policy))
+        if self.root is None:
+            raise ConfigError("--root is required: the labelled LeRobot dataset to evaluate on")
+        self.policy, self.root = Path(self.policy), Path(self.root)
+        info = labelled_dataset_info(self.root)
+        n = int(info["total_episodes"])
+        if not 0 < self.last_fraction <= 1:
+            raise ConfigError(f"--last-fraction must be in (0, 1], got {self.last_fraction}")
+        if self.batch_size < 1:
+            raise ConfigError(f"--batch-size must be >= 1, got {self.batch_size}")
+        bad = [e for e in self.episodes or [] if not 0 <= e < n]
+        if bad:
+            raise ConfigError(f"--episodes {bad} are not in {self.root} (it has episodes 0-{n - 1})")
+        if not self.episodes:
+            self.episodes = list(range(n - max(1, round(n * self.last_fraction)), n))
+
+
+def check_checkpoint(path: Path) -> None:
+    if not (path / "config.json").exists() or not (path / "model.safetensors").exists():
+        raise ConfigError(
+            f"{path} is not a policy checkpoint (config.json + model.safetensors); use "
+            "<output_dir>/checkpoints/last/pretrained_model"
+        )
+
+
+def labelled_dataset_info(root: Path) -> dict:
+    """The dataset's `meta/info.json`; raises unless it is a labelled LeRobot dataset."""
+    if not (root / "meta" / "info.json").is_file():
+        raise ConfigError(f"{root} is not a LeRobot dataset (no meta/info.json); pass the dataset's root folder")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    if "label.valid" not in info.get("features", {}):
+        raise DatasetError(f"{root} is not labelled: run `modattn-data label --root {root} --calib FILE` first")
+    return info
 
 
 def load_policy_and_processors(path: str | Path, device: str = "cpu"):
@@ -38,25 +90,23 @@ def load_policy_and_processors(path: str | Path, device: str = "cpu"):
     from modattn_train.modeling_modattn import ModAttnPolicy
 
     path = Path(path)
-    if not (path / "config.json").exists() or not (path / "model.safetensors").exists():
-        raise EvalError(
-            f"{path} is not a policy checkpoint (config.json + model.safetensors); use "
-            "<output_dir>/checkpoints/last/pretrained_model"
-        )
+    check_checkpoint(path)
     policy, pre, post = load_policy(str(path), device)
     if not isinstance(policy, ModAttnPolicy):
-        raise EvalError(f"{path} holds a {policy.config.type!r} policy; module errors need a ModAttn checkpoint")
+        raise ConfigError(f"{path} holds a {policy.config.type!r} policy; module errors need a ModAttn checkpoint")
     return policy, pre, post
 
 
 def episode_frames(root: Path, episodes: list[int], fps: int | None = None, chunk: int = 10, repo_id: str | None = None):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
+    if not (root / "meta" / "info.json").is_file():
+        raise ConfigError(f"{root} is not a LeRobot dataset (no meta/info.json); pass the dataset's root folder")
     meta = LeRobotDatasetMetadata(repo_id or f"local/{root.name}", root=root)
     fps = fps or meta.fps
     bad = [e for e in episodes if not 0 <= e < meta.total_episodes]
     if bad:
-        raise EvalError(f"episodes {bad} not in the dataset (it has {meta.total_episodes})")
+        raise ConfigError(f"episodes {bad} not in the dataset (it has {meta.total_episodes})")
     return LeRobotDataset(meta.repo_id, root=root, episodes=episodes, video_backend="pyav",
                           delta_timestamps={"action": [i / fps for i in range(chunk)]})
 
@@ -131,38 +181,31 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
     return result
 
 
+def module_errors(cfg: ModuleErrorsConfig) -> dict:
+    """Evaluate `cfg.policy` on `cfg.episodes` of `cfg.root`; writes `cfg.json` when given."""
+    cfg.validate()
+    policy, pre, post = load_policy_and_processors(cfg.policy)
+    ds = episode_frames(cfg.root, cfg.episodes, chunk=policy.config.chunk_size, repo_id=cfg.repo_id)
+    result = {"policy": str(cfg.policy), "dataset": str(cfg.root), "episodes": cfg.episodes,
+              **evaluate(policy, pre, post, ds, cfg.batch_size)}
+    if cfg.json:
+        Path(cfg.json).write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+PROG = "python -m modattn_data.eval.module_errors"
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m modattn_data.eval.module_errors", description=__doc__.split("\n")[0])
-    p.add_argument("--policy", type=Path, required=True, help="checkpoint folder (…/pretrained_model)")
-    p.add_argument("--root", type=Path, required=True, help="labelled LeRobot dataset")
-    p.add_argument("--repo-id", help="repo id of the dataset (default: local/<root name>)")
-    p.add_argument("--episodes", type=int, nargs="*", help="episodes to evaluate (default: --last-fraction)")
-    p.add_argument("--last-fraction", type=float, default=0.1,
-                   help="without --episodes: the last fraction of the episodes (held out from training)")
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--json", type=Path, help="write the result here")
-    ns = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        if not (ns.root / "meta" / "info.json").exists():
-            raise EvalError(f"{ns.root} is not a LeRobot dataset (no meta/info.json)")
-        info = json.loads((ns.root / "meta" / "info.json").read_text())
-        if "label.valid" not in info["features"]:
-            raise EvalError(f"{ns.root} is not labelled: run `modattn-data label` first")
-        n = int(info["total_episodes"])
-        episodes = ns.episodes or list(range(n - max(1, round(n * ns.last_fraction)), n))
-        policy, pre, post = load_policy_and_processors(ns.policy)
-        ds = episode_frames(ns.root, episodes, chunk=policy.config.chunk_size, repo_id=ns.repo_id)
-        result = {"policy": str(ns.policy), "dataset": str(ns.root), "episodes": episodes,
-                  **evaluate(policy, pre, post, ds, ns.batch_size)}
-    except EvalError as e:
-        logging.getLogger(__name__).error("module errors: %s", e)
-        return 2
-    echo(json.dumps(result, indent=2))
-    if ns.json:
-        ns.json.write_text(json.dumps(result, indent=2) + "\n")
+    cfg = parse_config(ModuleErrorsConfig, argv, prog=PROG)
+    echo(json.dumps(module_errors(cfg), indent=2))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    import sys
+
+    from modattn_data.cli import run_command
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    sys.exit(run_command(PROG, main))

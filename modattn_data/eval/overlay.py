@@ -1,22 +1,23 @@
 """`modattn-data render`: a video of an episode with the policy's module outputs overlaid (the paper's
 runtime figure): TAR2D's attention over the image (yellow), the object LANG picked (text), TAR3D
-(blue) and EE3D (red) projected into the image with the dataset's camera calibration (when the
-dataset has none, TAR2D's / EE2D's image-space outputs are drawn instead), and |DISP| in cm.
+(blue) and EE3D (red) projected into the image with the camera calibration the dataset was labelled
+with (when it has none, TAR2D's / EE2D's image-space outputs are drawn instead), and |DISP| in cm.
 
     modattn-data render --policy CKPT --root DATASET --episode 0 --out episode0.mp4 [--jsonl FILE]
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from modattn_data.cli import echo
+from modattn_data.config import parse_config
 from modattn_data.errors import ConfigError
 
 logger = logging.getLogger(__name__)
@@ -24,27 +25,61 @@ logger = logging.getLogger(__name__)
 YELLOW, BLUE, RED, WHITE = (0, 230, 255), (255, 80, 0), (0, 0, 255), (255, 255, 255)  # BGR
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="modattn-data render", description=__doc__.split("\n")[0])
-    p.add_argument("--policy", type=Path, required=True, help="checkpoint folder (…/pretrained_model)")
-    p.add_argument("--root", type=Path, required=True, help="LeRobot dataset with the episode")
-    p.add_argument("--repo-id", help="repo id of the dataset (default: local/<root name>)")
-    p.add_argument("--episode", type=int, default=0)
-    p.add_argument("--out", type=Path, required=True, help="output video (.mp4)")
-    p.add_argument("--size", type=int, default=448, help="rendered frame size in pixels")
-    p.add_argument("--attention-module", default="TAR2D", help="module whose image attention is drawn")
-    p.add_argument("--jsonl", type=Path, help="also write every frame's module outputs here")
-    p.add_argument("--instruction", help="replace the episode's instruction (free-form text works)")
-    return p
+@dataclass
+class RenderConfig:
+    """Render an episode with the policy's module outputs overlaid."""
+
+    # Checkpoint folder (<output_dir>/checkpoints/last/pretrained_model).
+    policy: Path | None = None
+    # LeRobot dataset with the episode.
+    root: Path | None = None
+    # Repo id of the dataset (default: local/<root name>).
+    repo_id: str | None = None
+    episode: int = 0
+    # Output video (.mp4).
+    out: Path | None = None
+    # Rendered frame size in pixels.
+    size: int = 448
+    # Module whose image attention is drawn.
+    attention_module: str = "TAR2D"
+    # Also write every frame's module outputs here (JSON lines).
+    jsonl: Path | None = None
+    # Replace the episode's instruction (free-form text works).
+    instruction: str | None = None
+
+    def validate(self) -> None:
+        if self.policy is None:
+            raise ConfigError("--policy is required: a checkpoint folder (<output_dir>/checkpoints/last/pretrained_model)")
+        self.policy = Path(self.policy)
+        if not self.policy.is_dir():
+            raise ConfigError(f"--policy {self.policy} is not a folder; pass <output_dir>/checkpoints/last/pretrained_model")
+        if self.root is None:
+            raise ConfigError("--root is required: the LeRobot dataset that holds the episode")
+        self.root = Path(self.root)
+        if not (self.root / "meta" / "info.json").is_file():
+            raise ConfigError(f"--root {self.root} is not a LeRobot dataset (no meta/info.json); pass the dataset's root folder")
+        if self.out is None:
+            raise ConfigError("--out FILE.mp4 is required: where to write the video")
+        self.out = Path(self.out)
+        if self.out.suffix.lower() != ".mp4":
+            raise ConfigError(f"--out {self.out}: the video is an mp4 file; use a .mp4 name")
+        if self.episode < 0:
+            raise ConfigError(f"--episode must be >= 0, got {self.episode}")
+        if self.size < 64:
+            raise ConfigError(f"--size must be at least 64 pixels, got {self.size}")
+        if self.jsonl is not None:
+            self.jsonl = Path(self.jsonl)
 
 
 def _projector(root: Path):
-    path = root / "meta" / "modattn_calibration.json"
-    if not path.exists():
-        return None
+    from modattn_data.contract import feature_meta
     from modattn_data.label.calibration import CameraCalibration
 
-    calib = CameraCalibration.load(path)
+    features = json.loads((root / "meta" / "info.json").read_text()).get("features", {})
+    data = (feature_meta(features, "labeling") or {}).get("calibration")  # the labels' calibration
+    if data is None:
+        return None
+    calib = CameraCalibration.from_dict(data)
 
     def project(points: np.ndarray) -> list[tuple[float, float] | None]:
         uv_px, in_front = calib.project(points.reshape(-1, 3))
@@ -106,22 +141,20 @@ def _jsonable(mods: dict, i: int) -> dict:
     return out
 
 
-def render(policy_path: Path, root: Path, episode: int, out: Path, size: int = 448,
-           attention_module: str = "TAR2D", jsonl: Path | None = None, instruction: str | None = None,
-           repo_id: str | None = None) -> Path:
+def render(cfg: RenderConfig) -> Path:
+    """Write `cfg.out` (and `cfg.jsonl`): the episode with the module outputs drawn on every frame."""
     import cv2
 
-    from modattn_data.eval.module_errors import EvalError, episode_frames, load_policy_and_processors
+    from modattn_data.eval.module_errors import episode_frames, load_policy_and_processors
 
-    try:
-        policy, pre, post = load_policy_and_processors(policy_path)
-        ds = episode_frames(root, [episode], chunk=policy.config.chunk_size, repo_id=repo_id)
-    except (EvalError, FileNotFoundError) as e:
-        raise ConfigError(str(e)) from None
-    if attention_module not in policy.spec.module_names:
-        raise ConfigError(f"--attention-module {attention_module} is not a module; modules: {policy.spec.module_names}")
-    project = _projector(root)
+    cfg.validate()
+    policy, pre, post = load_policy_and_processors(cfg.policy)
+    ds = episode_frames(cfg.root, [cfg.episode], chunk=policy.config.chunk_size, repo_id=cfg.repo_id)
+    if cfg.attention_module not in policy.spec.module_names:
+        raise ConfigError(f"--attention-module {cfg.attention_module} is not a module; modules: {', '.join(policy.spec.module_names)}")
+    project = _projector(cfg.root)
     cam = policy.config.camera_key
+    size, out = cfg.size, cfg.out
     out.parent.mkdir(parents=True, exist_ok=True)
     writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), float(ds.meta.fps), (size, size))
     if not writer.isOpened():
@@ -134,27 +167,21 @@ def render(policy_path: Path, root: Path, episode: int, out: Path, size: int = 4
             if raw[cam].dtype == torch.uint8:
                 raw[cam] = raw[cam].float() / 255.0
             images = (raw[cam].permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).astype(np.uint8)
-            if instruction:
-                raw["task"] = [instruction] * len(raw["task"])
+            if cfg.instruction:
+                raw["task"] = [cfg.instruction] * len(raw["task"])
             policy.predict_action_chunk(pre(raw))
             mods = policy.last_module_outputs
             for i in range(images.shape[0]):
-                writer.write(draw_frame(images[i], mods, i, size, attention_module, project))
+                writer.write(draw_frame(images[i], mods, i, size, cfg.attention_module, project))
                 records.append({"frame_index": int(raw["frame_index"][i]), "task": raw["task"][i], **_jsonable(mods, i)})
     writer.release()
-    if jsonl:
-        jsonl.write_text("".join(json.dumps(r) + "\n" for r in records))
+    if cfg.jsonl:
+        cfg.jsonl.write_text("".join(json.dumps(r) + "\n" for r in records))
     logger.info("wrote %s (%d frames)", out, len(records))
     return out
 
 
-def main(argv: list[str]) -> int:
-    ns = _parser().parse_args(argv)
-    if not ns.policy.is_dir():
-        raise ConfigError(f"--policy {ns.policy} is not a folder; pass <output_dir>/checkpoints/last/pretrained_model")
-    if ns.size < 64:
-        raise ConfigError("--size must be at least 64 pixels")
-    path = render(ns.policy, ns.root, ns.episode, ns.out, ns.size, ns.attention_module, ns.jsonl,
-                  ns.instruction, ns.repo_id)
+def main(argv: list[str] | None = None) -> int:
+    path = render(parse_config(RenderConfig, argv, prog="modattn-data render"))
     echo(f"wrote {path}")
     return 0

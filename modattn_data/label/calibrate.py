@@ -20,7 +20,6 @@ Detected corners are re-ordered into this frame in every image, whatever order O
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import re
@@ -30,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from modattn_data.cli import echo
+from modattn_data.config import parse_config
 from modattn_data.errors import ConfigError
 from modattn_data.label.calibration import CalibrationError, CameraCalibration
 
@@ -474,150 +474,136 @@ def calibrate_from_images(
 
 
 # ---------------------------------------------------------------------------------------------
-# CLI
+# Command line
 # ---------------------------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="modattn-data calibrate",
-        description="Write a camera calibration JSON (intrinsics, distortion, camera pose in the robot base frame).",
-    )
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--sim", action="store_true", help="exact calibration of the simulated scene's camera")
-    src.add_argument("--images", type=Path, metavar="DIR", help="folder of checkerboard images of a real camera")
-    p.add_argument("--robot", required=True, help="robot short name (panda, ur5e, kinova3, ...)")
-    p.add_argument("--camera", default="workspace", help="camera name (default: workspace)")
-    p.add_argument("--out", type=Path, required=True, metavar="FILE", help="output calibration JSON")
-    p.add_argument("--camera-size", type=int, default=None, help="--sim: square image size in pixels (default 224)")
-    p.add_argument("--board", metavar="COLSxROWS", help="--images: INNER corners of the checkerboard, e.g. 9x6")
-    p.add_argument("--square", type=float, metavar="METERS", help="--images: checker square size in metres")
-    pose = p.add_mutually_exclusive_group()
-    pose.add_argument("--board-pose", type=Path, metavar="FILE",
-                      help='--images: JSON {"image": NAME, "T_base_board": 4x4} (board at a known pose)')
-    pose.add_argument("--robot-poses", type=Path, metavar="FILE",
-                      help='--images: JSON {"T_base_ee": {NAME: 4x4, ...}} (hand-eye, board held by the EE)')
-    p.add_argument("--distortion", choices=DISTORTION_MODELS, default="opencv5",
-                   help="--images: distortion model to fit (default opencv5 = k1 k2 p1 p2 k3)")
-    return p
-
-
 @dataclass
 class CalibrateConfig:
-    """Options of `modattn-data calibrate` (see `build_parser` for their meaning)."""
+    """Write a camera calibration JSON (intrinsics, distortion, camera pose in the robot base frame)."""
 
-    robot: str
-    out: Path
+    # Robot short name (panda, ur5e, kinova3, ...); with --images any name (a robot labelled with --urdf).
+    robot: str = ""
+    # Output calibration JSON.
+    out: Path | None = None
+    # Camera name.
     camera: str = "workspace"
+    # The exact calibration of the simulated scene's camera.
     sim: bool = False
-    camera_size: int | None = None  # --sim only; default 224
+    # --sim: square image size in pixels (default 224).
+    camera_size: int | None = None
+    # Folder of checkerboard images of a real camera.
     images: Path | None = None
+    # --images: INNER corners of the checkerboard, COLSxROWS (e.g. 9x6).
     board: str | None = None
+    # --images: checker square size in metres.
     square: float | None = None
+    # --images: JSON {"image": NAME, "T_base_board": 4x4} (the board at a known pose in the base frame).
     board_pose: Path | None = None
+    # --images: JSON {"T_base_ee": {NAME: 4x4, ...}} (hand-eye, the board held by the end effector).
     robot_poses: Path | None = None
+    # --images: distortion model to fit: opencv5 (k1 k2 p1 p2 k3), radial2 (k1 k2) or none.
     distortion: str = "opencv5"
 
+    def validate(self) -> None:
+        from modattn_data.sim.robots import ROBOTS, robot_info
 
-def parse_config(argv: list[str] | None) -> CalibrateConfig:
-    ns = build_parser().parse_args(argv)
-    cfg = CalibrateConfig(**vars(ns))
-    validate_config(cfg)
-    return cfg
-
-
-def validate_config(cfg: CalibrateConfig) -> None:
-    from modattn_data.sim.robots import ROBOTS, robot_info
-
-    if not cfg.robot.strip():
-        raise ConfigError("--robot must not be empty")
-    if cfg.sim:
+        if self.sim == (self.images is not None):
+            raise ConfigError(
+                "give exactly one source: --sim (the simulated camera) or --images DIR (checkerboard images of a real camera)"
+            )
+        if not self.robot.strip():
+            raise ConfigError(f"--robot is required: the robot whose base frame the pose is in ({', '.join(ROBOTS)}, ...)")
         try:
-            cfg.robot = robot_info(cfg.robot).name
+            self.robot = robot_info(self.robot).name
         except ValueError as e:
-            raise ConfigError(str(e)) from None
-    else:
-        try:
-            cfg.robot = robot_info(cfg.robot).name
-        except ValueError:
+            if self.sim:
+                raise ConfigError(str(e)) from None
             # A real set-up may use a robot this package has no simulated model of (labelled with --urdf).
             logger.warning("robot %r is not one of the built-in robots (%s); the calibration names it as given",
-                           cfg.robot, ", ".join(ROBOTS))
-            cfg.robot = cfg.robot.strip()
-    if not cfg.camera.strip():
-        raise ConfigError("--camera must not be empty")
-    if cfg.out.exists() and cfg.out.is_dir():
-        raise ConfigError(f"--out {cfg.out} is a directory; give a file name such as {cfg.out / 'calib.json'}")
-    if cfg.out.suffix.lower() != ".json":
-        raise ConfigError(f"--out {cfg.out}: the calibration is a JSON file; use a .json name")
-    if cfg.sim:
-        for flag in ("images", "board", "square", "board_pose", "robot_poses"):
-            if getattr(cfg, flag) is not None:
-                raise ConfigError(f"--{flag.replace('_', '-')} is for --images; --sim reads the simulated camera")
-        if cfg.camera_size is None:
-            cfg.camera_size = 224
-        if not 16 <= cfg.camera_size <= 2048:
-            raise ConfigError(f"--camera-size must be between 16 and 2048 pixels, got {cfg.camera_size}")
-        return
-    if cfg.camera_size is not None:
-        raise ConfigError("--camera-size is for --sim; with --images the image size is that of the images")
-    if cfg.images is None:
-        raise ConfigError("give --sim (the simulated camera) or --images DIR (checkerboard images of a real camera)")
-    if cfg.board is None or cfg.square is None:
-        raise ConfigError("--images needs --board COLSxROWS (inner corners) and --square METERS")
-    if cfg.board_pose is None and cfg.robot_poses is None:
-        raise ConfigError(
-            "--images needs the camera's pose source: --board-pose FILE (one image of the board at a known pose "
-            "in the robot base frame) or --robot-poses FILE (end-effector pose per image, board held by the gripper)"
-        )
+                           self.robot, ", ".join(ROBOTS))
+            self.robot = self.robot.strip()
+        if not self.camera.strip():
+            raise ConfigError("--camera must not be empty (the simulated scene's camera is `workspace`)")
+        if self.out is None:
+            raise ConfigError("--out FILE is required: where to write the calibration JSON (e.g. calibration/my_camera.json)")
+        self.out = Path(self.out)
+        if self.out.is_dir():
+            raise ConfigError(f"--out {self.out} is a directory; give a file name such as {self.out / 'calib.json'}")
+        if self.out.suffix.lower() != ".json":
+            raise ConfigError(f"--out {self.out}: the calibration is a JSON file; use a .json name")
+        if self.sim:
+            for flag in ("images", "board", "square", "board_pose", "robot_poses"):
+                if getattr(self, flag) is not None:
+                    raise ConfigError(f"--{flag.replace('_', '-')} is for --images; --sim reads the simulated camera")
+            if self.camera_size is None:
+                self.camera_size = 224
+            if not 16 <= self.camera_size <= 2048:
+                raise ConfigError(f"--camera-size must be between 16 and 2048 pixels, got {self.camera_size}")
+            return
+        if self.camera_size is not None:
+            raise ConfigError("--camera-size is for --sim; with --images the image size is that of the images")
+        if self.board is None or self.square is None:
+            raise ConfigError("--images needs --board COLSxROWS (inner corners, e.g. 9x6) and --square METERS (e.g. 0.025)")
+        if self.board_pose is not None and self.robot_poses is not None:
+            raise ConfigError("give one of --board-pose FILE or --robot-poses FILE, not both")
+        if self.board_pose is None and self.robot_poses is None:
+            raise ConfigError(
+                "--images needs the camera's pose source: --board-pose FILE (one image of the board at a known pose "
+                "in the robot base frame) or --robot-poses FILE (end-effector pose per image, board held by the gripper)"
+            )
+        if self.distortion not in DISTORTION_MODELS:
+            raise ConfigError(f"--distortion {self.distortion!r}: choose one of {', '.join(DISTORTION_MODELS)}")
+        parse_board(self.board, self.square)
 
 
 def run_sim(cfg: CalibrateConfig) -> CameraCalibration:
+    """Write the simulated camera's calibration to `cfg.out`."""
+    cfg.validate()
     calib = sim_calibration(cfg.robot, cfg.camera, cfg.camera_size)
     calib.save(cfg.out)
-    echo(f"wrote {cfg.out}: simulated camera {calib.camera!r} of {cfg.robot}, {calib.width}x{calib.height}, "
-          f"f = {calib.fx:.3f} px, camera at {np.round(calib.camera_position, 4).tolist()} m in the base frame")
     return calib
 
 
 def run_images(cfg: CalibrateConfig) -> ImageCalibrationResult:
+    """Calibrate from checkerboard images and write the calibration to `cfg.out`."""
+    cfg.validate()
     board = parse_board(cfg.board, cfg.square)
-    files = list_images(cfg.images)
-    board_pose = read_board_pose(cfg.board_pose) if cfg.board_pose else None
-    robot_poses = read_robot_poses(cfg.robot_poses) if cfg.robot_poses else None
+    files = list_images(Path(cfg.images))
+    board_pose = read_board_pose(Path(cfg.board_pose)) if cfg.board_pose else None
+    robot_poses = read_robot_poses(Path(cfg.robot_poses)) if cfg.robot_poses else None
     names = sorted(p.name for p in files)
     if board_pose is not None and board_pose[0] not in names:
         raise ConfigError(f"--board-pose: image {board_pose[0]!r} is not among the images in {cfg.images} "
-                       f"({', '.join(names)})")
+                          f"({', '.join(names)})")
     if robot_poses is not None and not set(robot_poses) & set(names):
         raise ConfigError(f"--robot-poses: none of its image names ({', '.join(sorted(robot_poses))}) "
-                       f"is an image in {cfg.images}")
+                          f"is an image in {cfg.images}")
     images, unreadable = load_gray_images(files)
     result = calibrate_from_images(
         images, board, cfg.robot, cfg.camera, board_pose=board_pose, robot_poses=robot_poses,
         distortion_model=cfg.distortion, unreadable=unreadable,
     )
-    calib = result.calibration
-    calib.save(cfg.out)
-    for name, why in sorted(result.failed.items()):
-        echo(f"skipped {name}: {why}")
-    worst = max(result.per_image_rms, key=result.per_image_rms.get)
-    echo(f"calibrated {calib.width}x{calib.height} from {len(result.used)} images: reprojection RMS "
-          f"{calib.reprojection_rms_px:.3f} px (worst image {worst}: {result.per_image_rms[worst]:.3f} px)")
-    echo(f"fx {calib.fx:.2f}  fy {calib.fy:.2f}  cx {calib.cx:.2f}  cy {calib.cy:.2f}  distortion "
-          f"{[round(d, 5) for d in calib.distortion]}")
-    if result.hand_eye_residual_mm is not None:
-        echo(f"hand-eye consistency: board origin in the EE frame spreads {result.hand_eye_residual_mm:.2f} mm RMS")
-    echo(f"wrote {cfg.out} ({calib.source}): camera at {np.round(calib.camera_position, 4).tolist()} m "
-          "in the base frame")
+    result.calibration.save(cfg.out)
     return result
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        cfg = parse_config(argv)
-    except SystemExit as e:  # argparse has printed its message (or --help)
-        return int(e.code or 0)
+    cfg = parse_config(CalibrateConfig, argv, prog="modattn-data calibrate")
     if cfg.sim:
-        run_sim(cfg)
-    else:
-        run_images(cfg)
+        calib = run_sim(cfg)
+        echo(f"wrote {cfg.out}: simulated camera {calib.camera!r} of {cfg.robot}, {calib.width}x{calib.height}, "
+             f"f = {calib.fx:.3f} px, camera at {np.round(calib.camera_position, 4).tolist()} m in the base frame")
+        return 0
+    result = run_images(cfg)
+    calib = result.calibration
+    for name, why in sorted(result.failed.items()):
+        echo(f"skipped {name}: {why}")
+    worst = max(result.per_image_rms, key=result.per_image_rms.get)
+    echo(f"calibrated {calib.width}x{calib.height} from {len(result.used)} images: reprojection RMS "
+         f"{calib.reprojection_rms_px:.3f} px (worst image {worst}: {result.per_image_rms[worst]:.3f} px)")
+    echo(f"fx {calib.fx:.2f}  fy {calib.fy:.2f}  cx {calib.cx:.2f}  cy {calib.cy:.2f}  distortion "
+         f"{[round(d, 5) for d in calib.distortion]}")
+    if result.hand_eye_residual_mm is not None:
+        echo(f"hand-eye consistency: board origin in the EE frame spreads {result.hand_eye_residual_mm:.2f} mm RMS")
+    echo(f"wrote {cfg.out} ({calib.source}): camera at {np.round(calib.camera_position, 4).tolist()} m "
+         "in the base frame")
     return 0

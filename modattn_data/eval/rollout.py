@@ -1,0 +1,133 @@
+"""The evaluation episode: the one rollout loop behind `modattn-data eval` and the Gymnasium /
+`lerobot-eval` env (`modattn_data.eval.gym_env`).
+
+An evaluation episode is drawn from ``(seed, index)`` alone (`draw_eval_episode`: task, target,
+instruction and layout seed, disjoint from every recorded episode). `Rollout` plays it in a scene:
+
+* ``reset(episode)`` — the seeded layout, then `SETTLE_STEPS` steps holding the arm's pose while the
+  objects settle (as the recorder does), then the task's success monitor starts;
+* ``images()`` / ``state()`` — the observation: uint8 HxWx3 camera images and the recorder's
+  ``observation.state`` (arm joints + gripper opening);
+* ``step(goal)`` — one control step towards an absolute grip-site goal
+  ``[x, y, z, roll, pitch, yaw, gripper]`` in the robot base frame (the recorder's action);
+* ``success`` / ``truncated`` / ``done`` — pick and push succeed once the task predicate has held for
+  `SUCCESS_HOLD` consecutive steps (the episode ends there); put-down is judged when its time is up.
+  Each task has its own step cap (`MAX_STEPS`) unless ``max_steps`` overrides it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from modattn_data.errors import ConfigError
+from modattn_data.sim.objects import OBJECT_NAMES
+from modattn_data.sim.tasks import TASK_NAMES
+
+EVAL_SEED_OFFSET = 1_000_000  # evaluation layouts never coincide with recorded ones
+MAX_STEPS = {"pick": 200, "push": 220, "putdown": 320}
+SUCCESS_HOLD = 10  # pick/push end once the predicate has held for this many steps
+JUDGED_AT_END = ("putdown",)  # tasks whose success is the predicate at the end of the episode
+
+
+@dataclass(frozen=True)
+class EvalEpisode:
+    task: str
+    target: str
+    instruction: str
+    layout_seed: int
+
+
+def draw_eval_episode(seed: int, index: int, tasks: tuple[str, ...], split: str) -> EvalEpisode:
+    """Evaluation episode `index` of base `seed` (tasks cycle with `index`), from (seed, index) alone
+    and disjoint from every recorded episode's seeds; `split` picks the instruction phrasings."""
+    from modattn_data.sim.instructions import generate
+
+    unknown = [t for t in tasks if t not in TASK_NAMES]
+    if unknown or not tasks:
+        raise ConfigError(f"unknown tasks {unknown}; valid tasks: {', '.join(TASK_NAMES)}")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, EVAL_SEED_OFFSET + index]))
+    task = tasks[index % len(tasks)]
+    target = OBJECT_NAMES[int(rng.integers(len(OBJECT_NAMES)))]
+    instruction = generate(task, target, rng, split=split)
+    layout_seed = int(np.random.SeedSequence([seed, EVAL_SEED_OFFSET + index, 0]).generate_state(1)[0])
+    return EvalEpisode(task, target, instruction, layout_seed)
+
+
+class Rollout:
+    """Plays evaluation episodes in a `ModAttnTableEnv` (see the module doc)."""
+
+    def __init__(self, env, cameras: tuple[str, ...] | list[str], max_steps: int | None = None):
+        self.env = env
+        self.cameras = tuple(cameras)
+        self.max_steps = max_steps
+        self.episode: EvalEpisode | None = None
+        self.obs: dict | None = None
+        self.steps = 0
+        self.held = 0  # consecutive steps the task predicate has held
+        self._monitor = None
+
+    def reset(self, episode: EvalEpisode) -> None:
+        from modattn_data.sim.episode import SETTLE_STEPS, reset_episode
+        from modattn_data.sim.experts import make_expert
+        from modattn_data.sim.tasks import TaskMonitor
+
+        self.episode = episode
+        obs = reset_episode(self.env, episode.layout_seed)
+        hold = make_expert(episode.task, self.env, episode.target).hold_action()
+        for _ in range(SETTLE_STEPS):
+            obs, _, _, _ = self.env.step(hold)
+        self._monitor = TaskMonitor(episode.task, episode.target).start(self.env)
+        self.obs = obs
+        self.steps = self.held = 0
+
+    # -- observation ---------------------------------------------------------------------------
+    def images(self) -> dict[str, np.ndarray]:
+        """{camera: uint8 (H, W, 3) image} of the current step."""
+        return {c: np.ascontiguousarray(self.obs[f"{c}_image"]) for c in self.cameras}
+
+    def state(self) -> np.ndarray:
+        """The recorder's `observation.state`: arm joint angles + gripper opening, float32."""
+        return np.concatenate([self.env.arm_qpos(), [self.env.gripper_opening()]]).astype(np.float32)
+
+    def ground_truth(self) -> tuple[np.ndarray, np.ndarray]:
+        """(grip-site position, target object position) in the robot base frame, metres, from the
+        simulator (after `sim.forward()`, so bodies match the joints)."""
+        self.env.sim.forward()
+        ee = self.env.world_to_base(self.env.grip_site_pos_world())
+        target = self.env.world_to_base(self.env.object_pos_world()[OBJECT_NAMES.index(self.episode.target)])
+        return ee, target
+
+    # -- stepping and judging -----------------------------------------------------------------
+    @property
+    def step_cap(self) -> int:
+        return self.max_steps or MAX_STEPS[self.episode.task]
+
+    def step(self, goal) -> None:
+        """One control step towards the absolute goal `[x, y, z, roll, pitch, yaw, gripper]`."""
+        from modattn_data.sim.experts import ScriptedExpert
+
+        if self.episode is None:
+            raise RuntimeError("reset() the rollout before stepping it")
+        goal = np.asarray(goal, dtype=np.float64).reshape(-1)
+        if goal.shape != (7,):
+            raise ValueError(f"action must be the 7-d goal [x, y, z, roll, pitch, yaw, gripper]; got shape {goal.shape}")
+        self.obs, _, _, _ = self.env.step(ScriptedExpert.to_controller(goal))
+        self._monitor.update(self.env)
+        self.steps += 1
+        self.held = self.held + 1 if self._monitor.success else 0
+
+    @property
+    def truncated(self) -> bool:
+        return self.steps >= self.step_cap
+
+    @property
+    def success(self) -> bool:
+        if self.episode.task in JUDGED_AT_END:
+            return self.truncated and bool(self._monitor.success)
+        return self.held >= SUCCESS_HOLD
+
+    @property
+    def done(self) -> bool:
+        return self.success or self.truncated
