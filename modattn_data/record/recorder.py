@@ -50,6 +50,10 @@ from pathlib import Path
 import numpy as np
 from datatrove.pipeline.base import PipelineStep
 
+# Imported before any scene renders: on LeRobot 0.7 this loads torch's triton, which crashes the
+# process when it is first loaded after Mesa's software renderer (llvmpipe) has started.
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
 from modattn_data.cli import echo
 from modattn_data.config import parse_config
 from modattn_data.contract import (
@@ -329,8 +333,6 @@ class EpisodeRecorder:
     def record(self, index: int, out: Path) -> dict:
         """Record episode `index` as a finalised dataset at `out` (written beside it, then renamed).
         Returns its counts: frames and failed attempts."""
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
         from modattn_data.sim.episode import run_expert_episode
 
         cfg, env = self.cfg, self.env
