@@ -22,6 +22,8 @@ COMMANDS = {
     "label": ("modattn_data.label.labeler", "add attention-supervision labels to a LeRobot dataset"),
     "eval": ("modattn_data.eval.closed_loop", "roll out a trained policy in the simulated scene"),
     "render": ("modattn_data.eval.overlay", "render an episode with the policy's module outputs overlaid"),
+    "describe-robot": ("modattn_data.label.describe", "write a robot description (joints, units, gripper) for a dataset and a URDF/MJCF model"),
+    "view": ("modattn_data.label.view", "write an episode of a labelled dataset as an mp4 with the label points drawn"),
 }
 
 

@@ -137,6 +137,141 @@ def grip_site_offset(gripper_class: str, robosuite_robot: str | None = None) -> 
     return p + R @ ps
 
 
+# -- reading robot models -----------------------------------------------------------------------
+# MJCF sections that FK does not need and that reference files or names Pinocchio may not resolve.
+_MJCF_DROP = ("asset", "actuator", "sensor", "tendon", "equality", "contact", "keyframe", "extension",
+              "custom", "visual", "statistic")
+_POSE_ATTRS = ("pos", "quat", "euler", "axisangle", "xyaxes", "zaxis")
+
+
+def _inline_includes(root: ET.Element, here: Path, seen: tuple[Path, ...] = ()) -> None:
+    """Replace every ``<include file=...>`` by the children of the included file's root (MuJoCo's rule)."""
+    for parent in list(root.iter()):
+        for i, child in enumerate(list(parent)):
+            if child.tag != "include":
+                continue
+            target = (here / child.get("file", "")).resolve()
+            if not target.is_file():
+                raise KinematicsError(f"{here}: <include file={child.get('file')!r}> not found ({target}); "
+                                      "give the robot's own model file instead of the scene")
+            if target in seen:
+                raise KinematicsError(f"{target} includes itself")
+            sub = ET.parse(target).getroot()
+            _inline_includes(sub, target.parent, seen + (target,))
+            idx = list(parent).index(child)
+            parent.remove(child)
+            for k, el in enumerate(list(sub)):
+                parent.insert(idx + k, el)
+
+
+def _find_body(root: ET.Element, name: str) -> tuple[ET.Element, list[ET.Element]] | None:
+    """The body (or the body holding the site) named ``name`` and its ancestors from worldbody down."""
+    def walk(el: ET.Element, path: list[ET.Element]):
+        for child in el:
+            if child.tag == "body":
+                if child.get("name") == name:
+                    return child, path
+                found = walk(child, path + [child])
+                if found is not None:
+                    return found
+            elif child.tag == "site" and child.get("name") == name and el.tag == "body":
+                return el, path[:-1] if path else []
+        return None
+
+    wb = root.find("worldbody")
+    return walk(wb, []) if wb is not None else None
+
+
+def prepare_mjcf(path: Path, base_frame: str | None = None, ee_frame: str | None = None) -> str:
+    """MJCF text that Pinocchio's parser reads, for FK only, from a robot or scene file.
+
+    * ``<include>`` files are inlined (a scene that includes the robot);
+    * several top-level ``<default>`` blocks (which MuJoCo accepts, Pinocchio does not) are merged;
+    * geoms, assets (meshes, textures), actuators, sensors, ... are removed: FK needs bodies, joints
+      and sites only, so missing, ``package://`` or relative mesh files do not matter;
+    * only the arm's subtree is kept: the body ``base_frame``, else the top-level body that holds
+      ``ee_frame``; it becomes the root, at the identity (so FK is in that body's frame), and a free
+      joint of that body (a movable base) is dropped. Other bodies (table, objects with free joints)
+      are removed.
+    """
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise KinematicsError(f"{path} is not valid XML: {e}") from None
+    if root.tag != "mujoco":
+        raise KinematicsError(f"{path}: the root element is <{root.tag}>, not <mujoco>; a .xml model must be MJCF")
+    _inline_includes(root, path.parent)
+    for tag in _MJCF_DROP:
+        for el in root.findall(tag):
+            root.remove(el)
+    defaults = root.findall("default")
+    for extra in defaults[1:]:
+        for child in list(extra):
+            defaults[0].append(child)
+        root.remove(extra)
+    for parent in list(root.iter()):
+        for child in list(parent):
+            if child.tag in ("geom", "light", "camera") and parent.tag != "default":
+                parent.remove(child)
+    for comp in root.findall("compiler"):
+        for attr in ("meshdir", "texturedir", "assetdir"):
+            comp.attrib.pop(attr, None)
+    wb = root.find("worldbody")
+    if wb is None:
+        raise KinematicsError(f"{path} has no <worldbody>")
+    pick = base_frame or ee_frame
+    if pick is not None:
+        found = _find_body(root, pick)
+        if found is None:
+            bodies = [b.get("name") for b in wb.iter("body") if b.get("name")]
+            field = "base_frame" if base_frame else "ee_frame"
+            raise KinematicsError(f"{path} has no body or site {pick!r} ({field}); bodies: {', '.join(bodies)}")
+        body, ancestors = found
+        if base_frame is None:  # the top-level body holding the EE
+            body = ancestors[0] if ancestors else body
+            ancestors = []
+        childclass = next((a.get("childclass") for a in reversed(ancestors) if a.get("childclass")), None)
+        if childclass and not body.get("childclass"):
+            body.set("childclass", childclass)
+        for attr in _POSE_ATTRS:
+            body.attrib.pop(attr, None)
+        for j in list(body):
+            if j.tag == "freejoint" or (j.tag == "joint" and j.get("type") == "free"):
+                body.remove(j)
+        for child in list(wb):
+            wb.remove(child)
+        wb.append(body)
+    return ET.tostring(root, encoding="unicode")
+
+
+def load_model(path: str | Path, base_frame: str | None = None, ee_frame: str | None = None) -> pin.Model:
+    """A Pinocchio model of the arm from a URDF (``.urdf``) or MJCF (``.xml``) file.
+
+    URDF: read as is (Pinocchio does not open meshes for the kinematic model). MJCF: through
+    :func:`prepare_mjcf`. Errors say what to change."""
+    import tempfile
+
+    path = Path(path)
+    if not path.is_file():
+        raise KinematicsError(f"robot model file {path} does not exist")
+    suffix = path.suffix.lower()
+    if suffix not in (".urdf", ".xml"):
+        raise KinematicsError(f"{path}: expected a .urdf or an MJCF .xml robot description")
+    try:
+        if suffix == ".urdf":
+            return pin.buildModelFromUrdf(str(path))
+        text = prepare_mjcf(path, base_frame=base_frame, ee_frame=ee_frame)
+        with tempfile.TemporaryDirectory() as d:
+            tmp = Path(d) / path.name
+            tmp.write_text(text)
+            return pin.buildModelFromMJCF(str(tmp))
+    except KinematicsError:
+        raise
+    except Exception as e:  # pinocchio raises RuntimeError / ValueError with its own message
+        raise KinematicsError(f"Pinocchio cannot read {path}: {e}; if it is a scene, give the arm's base body "
+                              "(base_frame) or the robot's own model file") from e
+
+
 @dataclass
 class _JointStep:
     parent: int  # index into the chain (-1 = base)
@@ -156,11 +291,14 @@ class ArmKinematics:
     tool_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     source: str = ""
     gripper: str | None = None
+    base_frame: str | None = None  # frame the EE is expressed in (None: the model's root frame)
 
     def __post_init__(self) -> None:
         self.tool_offset = np.asarray(self.tool_offset, dtype=np.float64).reshape(3)
         self._frame_id = self._find_frame(self.ee_frame)
-        self._joint_ids = list(range(1, self.model.njoints))
+        # only the joints between the root and the EE frame drive the EE (a gripper's finger joints do not)
+        self._joint_ids = list(self.model.supports[self.model.frames[self._frame_id].parentJoint])[1:]
+        self._base_inv = self._base_transform()
         for jid in self._joint_ids:
             j = self.model.joints[jid]
             if j.shortname() not in {**_REVOLUTE, **_REVOLUTE_UNBOUNDED, **_PRISMATIC} and j.shortname() not in (
@@ -177,26 +315,19 @@ class ArmKinematics:
     # -- construction ----------------------------------------------------------------------------
     @classmethod
     def from_file(
-        cls, path: str | Path, ee_frame: str = DEFAULT_EE_FRAME, tool_offset=(0.0, 0.0, 0.0), gripper=None
-    ) -> "ArmKinematics":
-        path = Path(path)
-        if not path.is_file():
-            raise KinematicsError(f"robot model file {path} does not exist")
-        try:
-            if path.suffix.lower() == ".urdf":
-                model = pin.buildModelFromUrdf(str(path))
-            elif path.suffix.lower() == ".xml":
-                model = pin.buildModelFromMJCF(str(path))
-            else:
-                raise KinematicsError(f"{path}: expected a .urdf or an MJCF .xml robot description")
-        except KinematicsError:
-            raise
-        except Exception as e:  # pinocchio raises RuntimeError / ValueError with its own message
-            raise KinematicsError(f"Pinocchio cannot read {path}: {e}") from e
-        return cls(model=model, ee_frame=ee_frame, tool_offset=np.asarray(tool_offset), source=str(path), gripper=gripper)
+        cls, path: str | Path, ee_frame: str = DEFAULT_EE_FRAME, tool_offset=(0.0, 0.0, 0.0), gripper=None,
+        base_frame: str | None = None,
+    ) -> ArmKinematics:
+        """Build from a URDF or MJCF file (see :func:`load_model` for the variants it accepts).
+
+        ``base_frame``: the body / link whose frame the labels are in (default: the model's root, for
+        an MJCF the top-level body that holds ``ee_frame``)."""
+        model = load_model(path, base_frame=base_frame, ee_frame=ee_frame)
+        return cls(model=model, ee_frame=ee_frame, tool_offset=np.asarray(tool_offset), source=str(path), gripper=gripper,
+                   base_frame=base_frame)
 
     @classmethod
-    def for_robosuite(cls, robosuite_name: str, gripper: str | None = None) -> "ArmKinematics":
+    def for_robosuite(cls, robosuite_name: str, gripper: str | None = None) -> ArmKinematics:
         """robosuite robot (e.g. ``Panda``) with its grasp site as the end-effector point.
 
         ``gripper`` is a robosuite gripper class name; default: the robot's default gripper.
@@ -212,6 +343,25 @@ class ArmKinematics:
         arm = cls.from_file(robosuite_robot_xml(robosuite_name), DEFAULT_EE_FRAME, offset, gripper=gripper)
         logger.info("%s: EE = frame %s + %s grip_site offset %s", robosuite_name, DEFAULT_EE_FRAME, gripper, offset)
         return arm
+
+    def _base_transform(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(R, p) of the root frame in the base frame, for a base frame fixed to the model's root."""
+        if not self.base_frame:
+            return None
+        root_names = {self.model.frames[0].name}
+        ids = [i for i, f in enumerate(self.model.frames) if f.name == self.base_frame]
+        if not ids:
+            if self.base_frame in root_names:
+                return None
+            names = [f.name for f in self.model.frames if f.type in (pin.BODY, pin.FIXED_JOINT)]
+            raise KinematicsError(f"the robot model has no base frame {self.base_frame!r} (description field "
+                                  f"base_frame); frames: {', '.join(names)}")
+        f = self.model.frames[ids[0]]
+        if f.parentJoint != 0:
+            raise KinematicsError(f"base_frame {self.base_frame!r} moves with joint {self.model.names[f.parentJoint]}; "
+                                  "the base frame must be fixed to the model's root")
+        R, p = np.array(f.placement.rotation), np.array(f.placement.translation)
+        return R.T, -R.T @ p
 
     def _find_frame(self, name: str) -> int:
         ids = [i for i, f in enumerate(self.model.frames) if f.name == name]
@@ -247,7 +397,7 @@ class ArmKinematics:
                     p=np.array(placement.translation),
                     kind=kind,
                     axis=axis,
-                    q_col=jid - 1,
+                    q_col=self._joint_ids.index(jid),
                 )
             )
         return chain
@@ -256,6 +406,20 @@ class ArmKinematics:
     @property
     def joint_names(self) -> list[str]:
         return [self.model.names[j] for j in self._joint_ids]
+
+    @property
+    def joint_limits(self) -> np.ndarray:
+        """(n_joints, 2) lower / upper position limits of the EE chain's joints (radians or metres);
+        ±inf where the model sets none (unbounded joints, or a URDF ``continuous`` joint)."""
+        out = np.full((len(self._joint_ids), 2), [-np.inf, np.inf])
+        for k, jid in enumerate(self._joint_ids):
+            j = self.model.joints[jid]
+            if j.nq != 1:
+                continue
+            lo, hi = float(self.model.lowerPositionLimit[j.idx_q]), float(self.model.upperPositionLimit[j.idx_q])
+            if np.isfinite(lo) and np.isfinite(hi) and abs(lo) < 1e6 and abs(hi) < 1e6 and hi > lo:
+                out[k] = (lo, hi)
+        return out
 
     def state_columns(self, state_names: list[str]) -> np.ndarray:
         """Column of each model joint in ``observation.state``, matched by name.
@@ -322,6 +486,8 @@ class ArmKinematics:
             out = np.broadcast_to(local, (n, 3)).copy()
         else:
             out = ps[-1] + Rs[-1] @ local
+        if self._base_inv is not None:
+            out = out @ self._base_inv[0].T + self._base_inv[1]
         out[~np.isfinite(q).all(axis=1)] = np.nan
         return out
 
@@ -344,4 +510,6 @@ class ArmKinematics:
             pin.updateFramePlacement(self.model, data, self._frame_id)
             M = data.oMf[self._frame_id]
             out[i] = M.translation + M.rotation @ self.tool_offset
+            if self._base_inv is not None:
+                out[i] = self._base_inv[0] @ out[i] + self._base_inv[1]
         return out

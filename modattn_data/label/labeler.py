@@ -1,10 +1,11 @@
 """`modattn-data label`: add attention-supervision labels (``label.*``) to a LeRobot dataset.
 
-    modattn-data label --root DIR [--calib FILE] [--robot R | --urdf PATH --ee-frame NAME]
-                       [--out DIR | --inplace] [--preview N] [--hierarchy SPEC.json] [--neighbours]
+    modattn-data label --root DIR [--calib FILE] [--robot R | --description FILE | --urdf PATH --ee-frame NAME]
+                       [--targets FILE] [--out DIR | --inplace] [--preview N] [--hierarchy SPEC.json] [--neighbours]
 
 Works the same on simulated and real datasets: the end-effector comes from Pinocchio FK of
-``observation.state``, the image points from the calibration (``--calib``, or the camera calibration
+``observation.state`` read through a robot description (``modattn_data.label.robot_description``:
+joint names, units, gripper), the image points from the calibration (``--calib``, or the camera calibration
 a recording of ``modattn-data record`` carries); ``sim.*`` is read only for the target position rule
 (see ``modattn_data.label.compute`` and docs/labeling.md). The labelled dataset is a new LeRobot
 dataset written with ``lerobot.datasets.dataset_tools.modify_features`` (videos copied, not
@@ -17,7 +18,6 @@ which LeRobot's own dataset tools (delete / split / merge episodes, ``lerobot-ed
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import logging
@@ -45,7 +45,7 @@ from modattn_data.contract import (
     uv_key,
     with_feature_meta,
 )
-from modattn_data.errors import ConfigError
+from modattn_data.errors import ConfigError, DatasetError, ModAttnError
 
 logger = logging.getLogger(__name__)
 
@@ -53,81 +53,89 @@ logger = logging.getLogger(__name__)
 
 @dataclass
 class LabelConfig:
-    root: Path
-    calib: Path | None = None  # default: the recording's calibration of the camera
-    robot: str | None = None  # short name (modattn_data.sim.robots.ROBOTS); default: from the recording
-    urdf: Path | None = None  # URDF or MJCF of another robot
-    ee_frame: str | None = None  # end-effector frame of --urdf
-    tool_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # in the EE frame, for --urdf
-    gripper: str | None = None  # robosuite gripper class; default: recording meta / robot default
-    out: Path | None = None  # default: <root>_labeled
+    """Add attention-supervision labels (label.*) to a LeRobot dataset (written as a new dataset)."""
+
+    # Source LeRobot dataset directory.
+    root: Path | None = None
+    # Camera calibration JSON (modattn-data calibrate); default: the one the recording carries.
+    calib: Path | None = None
+    # Built-in robot (panda, ur5e, kinova3, iiwa, sawyer, jaco, so101, so100); default: the recording's robot.
+    robot: str | None = None
+    # Robot description JSON (docs/labeling.md; `modattn-data describe-robot` writes one).
+    description: Path | None = None
+    # URDF or MJCF of a robot that is not built in, joints named as in observation.state, radians (needs --ee-frame).
+    urdf: Path | None = None
+    # End-effector frame of --urdf.
+    ee_frame: str | None = None
+    # TCP offset X Y Z in the --ee-frame frame, metres (with --urdf).
+    tool_offset: tuple[float, float, float] | None = None
+    # robosuite gripper class of a simulated robot (default: the recording's, else the robot's default).
+    gripper: str | None = None
+    # Per-episode target file (JSON: a 3-D point, a pixel + depth, or the TCP at a frame, per episode).
+    targets: Path | None = None
+    # Labelled dataset directory (default: <root>_labeled).
+    out: Path | None = None
+    # Replace the source dataset by the labelled one.
     inplace: bool = False
+    # Repo id of the labelled dataset (default: local/<out dir name>).
     repo_id: str | None = None
+    # Write N preview PNGs to <out>/previews/.
     preview: int = 0
-    preview_grid: tuple[int, int] = (28, 28)
+    # Patch grid drawn in the previews, HxW or N (default 28x28, the paper's).
+    preview_grid: str = "28x28"
+    # Hierarchy spec JSON (default: the paper's hierarchy).
     hierarchy: Path | None = None
+    # Mark the labels to use the point's patch plus its 8 neighbours (the paper's real-data labels).
     neighbours: bool = False
-    camera: str | None = None  # default: the calibration's camera
+    # Camera key suffix (observation.images.<camera>); default: the calibration's.
+    camera: str | None = None
+    # Label even when the end effector projects outside the image in most frames (a camera that does not see it).
+    allow_offscreen: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("root", "calib", "urdf", "out", "hierarchy"):
+        for name in ("root", "calib", "description", "urdf", "targets", "out", "hierarchy"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
                 setattr(self, name, Path(value))
 
+    @property
+    def grid(self) -> tuple[int, int]:
+        return parse_grid(self.preview_grid)
+
+    def validate(self) -> None:
+        validate_config(self)
+
 
 # -- argument parsing ----------------------------------------------------------------------------
-def _grid(text: str) -> tuple[int, int]:
-    parts = text.lower().split("x")
-    try:
-        vals = tuple(int(p) for p in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"grid must be N or HxW (e.g. 28 or 7x7), got {text!r}") from None
+def parse_grid(text) -> tuple[int, int]:
+    """``N`` or ``HxW`` (or an (H, W) pair) -> (H, W)."""
+    if isinstance(text, (tuple, list)):
+        vals = tuple(int(v) for v in text)
+    else:
+        try:
+            vals = tuple(int(p) for p in str(text).lower().split("x"))
+        except ValueError:
+            raise ConfigError(f"--preview-grid must be N or HxW (e.g. 28 or 7x7), got {text!r}") from None
     if len(vals) == 1:
         vals = (vals[0], vals[0])
     if len(vals) != 2 or min(vals) <= 0:
-        raise argparse.ArgumentTypeError(f"grid must be N or HxW with positive sizes, got {text!r}")
+        raise ConfigError(f"--preview-grid must be N or HxW with positive sizes, got {text!r}")
     return vals  # type: ignore[return-value]
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="modattn-data label", description=__doc__.split("\n\n")[0])
-    p.add_argument("--root", type=Path, required=True, help="source LeRobot dataset directory")
-    p.add_argument("--calib", type=Path,
-                   help="camera calibration JSON (modattn-data calibrate); default: the one the recording carries")
-    p.add_argument("--robot", help="robot short name (panda, ur5e, kinova3, ...); default: the recording's robot")
-    p.add_argument("--urdf", type=Path, help="URDF or MJCF of a robot that is not built in (needs --ee-frame)")
-    p.add_argument("--ee-frame", help="end-effector frame name in --urdf")
-    p.add_argument("--tool-offset", type=float, nargs=3, metavar=("X", "Y", "Z"), default=(0.0, 0.0, 0.0),
-                   help="TCP offset in the --ee-frame frame, metres (with --urdf)")
-    p.add_argument("--gripper", help="robosuite gripper class (default: the recording's, else the robot's default)")
-    out = p.add_mutually_exclusive_group()
-    out.add_argument("--out", type=Path, help="labelled dataset directory (default: <root>_labeled)")
-    out.add_argument("--inplace", action="store_true", help="replace the source dataset by the labelled one")
-    p.add_argument("--repo-id", help="repo id of the labelled dataset (default: local/<out dir name>)")
-    p.add_argument("--preview", type=int, default=0, metavar="N", help="write N preview PNGs to <out>/previews/")
-    p.add_argument("--preview-grid", type=_grid, default=(28, 28), metavar="HxW",
-                   help="patch grid drawn in the previews (default 28x28, the paper's)")
-    p.add_argument("--hierarchy", type=Path, help="hierarchy spec JSON (default: the paper's hierarchy)")
-    p.add_argument("--neighbours", action="store_true",
-                   help="mark the labels to use the point's patch plus its 8 neighbours (the paper's real-data labels)")
-    p.add_argument("--camera", help="camera key suffix (observation.images.<camera>); default: the calibration's")
-    return p
-
-
 def parse_config(argv: list[str]) -> LabelConfig:
-    ns = build_parser().parse_args(argv)
-    cfg = LabelConfig(
-        root=ns.root, calib=ns.calib, robot=ns.robot, urdf=ns.urdf, ee_frame=ns.ee_frame,
-        tool_offset=tuple(ns.tool_offset), gripper=ns.gripper, out=ns.out, inplace=ns.inplace,
-        repo_id=ns.repo_id, preview=ns.preview, preview_grid=ns.preview_grid, hierarchy=ns.hierarchy,
-        neighbours=ns.neighbours, camera=ns.camera,
-    )
+    from modattn_data.config import parse_config as parse
+
+    cfg = parse(LabelConfig, argv, prog="modattn-data label")
+    cfg.__post_init__()
     validate_config(cfg)
     return cfg
 
 
 def validate_config(cfg: LabelConfig) -> None:
+    """Options that cannot work together, or inputs that do not exist (ConfigError, before anything is read)."""
+    if cfg.root is None:
+        raise ConfigError("--root DIR is required: the LeRobot dataset to label")
     if not (cfg.root / "meta" / "info.json").is_file():
         raise ConfigError(
             f"{cfg.root} is not a LeRobot dataset (no meta/info.json); record one with `modattn-data record` "
@@ -135,14 +143,27 @@ def validate_config(cfg: LabelConfig) -> None:
         )
     if cfg.calib is not None and not cfg.calib.is_file():
         raise ConfigError(f"calibration file {cfg.calib} does not exist; write one with `modattn-data calibrate`")
-    if cfg.urdf is not None and cfg.robot is not None:
-        raise ConfigError("pass either --robot or --urdf, not both")
+    given = [f"--{n}" for n in ("robot", "description", "urdf") if getattr(cfg, n) is not None]
+    if len(given) > 1:
+        raise ConfigError(f"pass one of --robot, --description, --urdf, not {' and '.join(given)}")
     if cfg.urdf is not None and not cfg.ee_frame:
         raise ConfigError("--urdf needs --ee-frame NAME (the end-effector frame of that model)")
     if cfg.urdf is None and cfg.ee_frame:
-        raise ConfigError("--ee-frame is only used with --urdf")
+        raise ConfigError("--ee-frame is only used with --urdf (a description file has ee_frame)")
+    if cfg.urdf is None and cfg.tool_offset is not None:
+        raise ConfigError("--tool-offset is only used with --urdf (a description file has tool_offset)")
+    if cfg.gripper is not None and (cfg.urdf is not None or cfg.description is not None):
+        raise ConfigError(f"--gripper (a robosuite gripper class) does not apply with {given[0]}: its EE point is "
+                          "the model's EE frame plus the tool offset (the description's tool_offset / --tool-offset)")
+    if cfg.description is not None and not cfg.description.is_file():
+        raise ConfigError(f"robot description {cfg.description} does not exist (`modattn-data describe-robot` writes one)")
+    if cfg.targets is not None and not cfg.targets.is_file():
+        raise ConfigError(f"target file {cfg.targets} does not exist")
     if cfg.preview < 0:
         raise ConfigError(f"--preview must be >= 0, got {cfg.preview}")
+    parse_grid(cfg.preview_grid)
+    if cfg.inplace and cfg.out is not None:
+        raise ConfigError("pass either --out DIR or --inplace, not both")
     if cfg.out is not None and cfg.out.resolve() == cfg.root.resolve():
         raise ConfigError("--out is the source dataset; use --inplace to replace it")
 
@@ -198,32 +219,70 @@ def _image_size(feature: dict) -> tuple[int, int]:
 
 
 # -- set-up: robot model, calibration, hierarchy -------------------------------------------------
-def build_arm(cfg: LabelConfig, recording: dict, info: dict):
-    from modattn_data.label.kinematics import ArmKinematics, KinematicsError
-    from modattn_data.sim.robots import robot_info
+def choose_description(cfg: LabelConfig, recording: dict, info: dict):
+    """The robot description to label with: --description, --urdf (names as in the state, radians),
+    --robot, else the recording's robot (its ``recording`` metadata, else ``info.json``'s robot_type)."""
+    from modattn_data.label.compute import DEFAULT_GRIPPER, DEFAULT_TARGET_RULE
+    from modattn_data.label.robot_description import (
+        RobotDescription,
+        builtin_description,
+        load_description,
+    )
 
-    try:
-        if cfg.urdf is not None:
-            return ArmKinematics.from_file(cfg.urdf, cfg.ee_frame, cfg.tool_offset), None
-        name = cfg.robot or recording.get("robot") or info.get("robot_type")
-        if not name:
-            raise ConfigError("the dataset does not name its robot; pass --robot R (or --urdf PATH --ee-frame NAME)")
+    if cfg.description is not None:
+        return load_description(cfg.description)
+    if cfg.urdf is not None:
+        return RobotDescription(name=str(recording.get("robot") or info.get("robot_type") or cfg.urdf.stem),
+                                model=str(cfg.urdf.resolve()), ee_frame=str(cfg.ee_frame),
+                                tool_offset=tuple(cfg.tool_offset or (0.0, 0.0, 0.0)), joints=None,
+                                gripper=DEFAULT_GRIPPER, target=DEFAULT_TARGET_RULE, source=str(cfg.urdf))
+    name = cfg.robot or recording.get("robot") or info.get("robot_type")
+    if not name:
+        raise ConfigError("the dataset does not name its robot; pass --robot R, --description FILE "
+                          "or --urdf PATH --ee-frame NAME")
+    desc = builtin_description(str(name))
+    data_robot = recording.get("robot")
+    if cfg.robot and data_robot:
         try:
-            rinfo = robot_info(str(name))
-        except ValueError as e:
-            raise ConfigError(f"{e}; for another robot pass --urdf PATH --ee-frame NAME") from None
-        data_robot = recording.get("robot")
-        if cfg.robot and data_robot and robot_info(str(data_robot)).name != rinfo.name:
+            recorded = builtin_description(str(data_robot)).name
+        except ConfigError:
+            recorded = str(data_robot)
+        if recorded != desc.name:
             raise ConfigError(f"--robot {cfg.robot} but the dataset was recorded with {data_robot}")
-        gripper = cfg.gripper or recording.get("gripper")
-        arm = ArmKinematics.for_robosuite(rinfo.robosuite_name, gripper=gripper)
-        rec_offset = recording.get("grasp_site_offset")
-        if rec_offset is not None and np.abs(np.asarray(rec_offset, float) - arm.tool_offset).max() > 1e-6:
-            logger.warning("the recording's grasp-site offset %s differs from the gripper model's %s; using the model's",
-                           rec_offset, arm.tool_offset.tolist())
-        return arm, rinfo.name
+    if cfg.gripper is not None and desc.robosuite_robot is None:
+        raise ConfigError(f"--gripper (a robosuite gripper class) does not apply to {desc.name}, whose EE point is "
+                          f"the model's {desc.ee_frame!r} frame plus its tool offset")
+    return desc
+
+
+def build_arm(cfg: LabelConfig, recording: dict, info: dict, desc=None):
+    """(ArmKinematics, robot name, description)."""
+    from modattn_data.label.kinematics import ArmKinematics, KinematicsError
+
+    if desc is None:
+        desc = choose_description(cfg, recording, info)
+    try:
+        if desc.robosuite_robot is not None:
+            gripper = cfg.gripper or desc.robosuite_gripper or recording.get("gripper")
+            arm = ArmKinematics.for_robosuite(desc.robosuite_robot, gripper=gripper)
+            rec_offset = recording.get("grasp_site_offset")
+            if rec_offset is not None and np.abs(np.asarray(rec_offset, float) - arm.tool_offset).max() > 1e-6:
+                logger.warning("the recording's grasp-site offset %s differs from the gripper model's %s; using the model's",
+                               rec_offset, arm.tool_offset.tolist())
+        else:
+            arm = ArmKinematics.from_file(desc.model_path(), desc.ee_frame, desc.tool_offset, base_frame=desc.base_frame)
     except KinematicsError as e:
-        raise ConfigError(str(e)) from None
+        where = f" ({desc.source})" if desc.source and not desc.source.startswith("builtin:") else ""
+        raise ConfigError(f"{e}{where}") from None
+    return arm, desc.name, desc
+
+
+def _description_entry(desc) -> dict:
+    """The description as stored in ``labeling``: the model file by name (not where it was on this machine)."""
+    d = desc.to_dict()
+    if ":" not in d["model"]:
+        d["model"] = Path(d["model"]).name
+    return d
 
 
 def read_recording_meta(root: Path, features: dict) -> dict:
@@ -312,8 +371,8 @@ def label_dataset(cfg: LabelConfig) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from modattn_data.label.calibration import CalibrationMismatch
-    from modattn_data.label.compute import LabelInputs, compute_labels
-    from modattn_data.label.kinematics import KinematicsError
+    from modattn_data.label.compute import LabelInputs, compute_labels, read_target_file
+    from modattn_data.label.robot_description import builtin_description
 
     t0 = time.perf_counter()
     validate_config(cfg)
@@ -339,21 +398,27 @@ def label_dataset(cfg: LabelConfig) -> Path:
     if cam_key not in features:
         raise ConfigError(f"{root} has no {cam_key} (the calibration's camera {camera!r}); image features: {visual}; "
                           "pass --camera or a calibration for one of them")
-    arm, robot_name = build_arm(cfg, recording, info)
-    data_robot = recording.get("robot") or robot_name or info.get("robot_type")
+    arm, robot_name, desc = build_arm(cfg, recording, info)
+    data_robot = recording.get("robot") or info.get("robot_type") or robot_name
     try:
-        calib.check_matches(image_size=_image_size(features[cam_key]), robot=str(data_robot) if data_robot else None)
+        calib.check_matches(image_size=_image_size(features[cam_key]))
     except CalibrationMismatch as e:
         raise ConfigError(str(e)) from None
-    try:
-        arm.state_columns(state_names)
-    except KinematicsError as e:
-        raise ConfigError(str(e)) from None
+    accepted = desc.names() | {str(n).lower() for n in (data_robot, robot_name) if n}
+    for n in (data_robot, robot_name):  # a built-in robot's other names (LeRobot's robot_type, ...)
+        with contextlib.suppress(ConfigError):
+            accepted |= builtin_description(str(n)).names() if n else set()
+    if calib.robot and calib.robot.lower() not in accepted:
+        raise ConfigError(
+            f"the calibration is for robot {calib.robot!r} but the data is from robot {data_robot!r}; use the "
+            f"calibration made for it, or set the calibration file's \"robot\" to one of {sorted(accepted)}"
+        )
+    desc.state_columns(arm.joint_names, state_names)  # names that do not match: stop before reading the data
     spec = load_hierarchy(cfg)
     check_hierarchy(spec, set(features) | set(LABEL_FEATURES))
 
     # columns
-    wanted = [STATE, "episode_index"]
+    wanted = [STATE, "episode_index", "frame_index"]
     optional = [ACTION, SIM_TARGET_POS, SIM_OBJECT_POS, SIM_TARGET_INDEX]
     wanted += [k for k in optional if k in features]
     cols = read_columns(root, features, wanted)
@@ -366,18 +431,28 @@ def label_dataset(cfg: LabelConfig) -> Path:
         sim_target_pos=cols.get(SIM_TARGET_POS),
         sim_object_pos=cols.get(SIM_OBJECT_POS),
         sim_target_index=cols[SIM_TARGET_INDEX].reshape(-1) if SIM_TARGET_INDEX in cols else None,
+        frame_index=cols["frame_index"].reshape(-1),
     )
+    entries = read_target_file(cfg.targets) if cfg.targets is not None else None
     try:
-        labels, report = compute_labels(inputs, arm, calib)
+        labels, report = compute_labels(inputs, arm, calib, description=desc, target_entries=entries, check=True,
+                                        allow_offscreen=cfg.allow_offscreen)
+    except ModAttnError as e:
+        raise DatasetError(f"{root}: {e}") from None
     except ValueError as e:
         raise ConfigError(f"{root}: {e}") from None
     t_labels = time.perf_counter() - t0
     if report.n_invalid_joints:
         logger.warning("%d of %d frames have NaN/inf joint values: flagged %s = 0, labels NaN",
                        report.n_invalid_joints, report.n_frames, LABEL_VALID)
-    if report.episodes_without_grasp:
-        logger.warning("the gripper never closes in episode(s) %s: no target there (%s = 0)",
-                       report.episodes_without_grasp, LABEL_VALID)
+    if report.no_target_reason:
+        logger.warning("%d of %d frames have no target (%s = 0, EE labels kept): %s",
+                       report.n_no_target, report.n_frames, LABEL_VALID, report.no_target_reason)
+    if not (labels[LABEL_VALID] > 0).any():
+        why = "; ".join(r for r in (
+            f"{report.n_invalid_joints} of {report.n_frames} frames have NaN/inf joint values" if report.n_invalid_joints else "",
+            report.no_target_reason) if r)
+        raise DatasetError(f"{root}: no frame gets valid labels ({why}); nothing was written")
     logger.info("labels for %d frames in %.2f s (target rule: %s; EE visible %.1f%%, target visible %.1f%%)",
                 report.n_frames, t_labels, report.target_rule, 100 * report.ee_visible_fraction,
                 100 * report.target_visible_fraction)
@@ -393,6 +468,7 @@ def label_dataset(cfg: LabelConfig) -> Path:
         "tool_offset": arm.tool_offset.tolist(),
         "camera": camera,
         "target_rule": report.target_rule,
+        "description": _description_entry(desc),
         "neighbours": bool(cfg.neighbours),
         # the calibration's numbers and provenance, not when its file was written
         "calibration": {k: v for k, v in calib.to_dict().items() if k != "created"},
@@ -446,7 +522,7 @@ def label_dataset(cfg: LabelConfig) -> Path:
     if cfg.preview:
         from modattn_data.label.preview import write_previews
 
-        write_previews(out, cam_key, cfg.preview, cfg.preview_grid, neighbours=1 if cfg.neighbours else 0)
+        write_previews(out, cam_key, cfg.preview, cfg.grid, neighbours=1 if cfg.neighbours else 0)
     logger.info("labelled dataset written to %s in %.1f s", out, time.perf_counter() - t0)
     return out
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from modattn_data.contract import LABEL_VALID, uv_key
+from modattn_data.contract import LABEL_VALID, uv_key, visible_key
 from modattn_data.label.compute import neighbour_patches, patch_index
 
 logger = logging.getLogger(__name__)
@@ -48,14 +48,22 @@ def render_preview(rgb: np.ndarray, labels: dict[str, np.ndarray], grid_hw, neig
 
 
 def write_previews(root: Path, cam_key: str, n: int, grid_hw=(28, 28), neighbours: int = 0) -> list[Path]:
-    """Write ``n`` PNGs of evenly spaced valid frames to ``<root>/previews/``."""
+    """Write ``n`` PNGs of evenly spaced frames to ``<root>/previews/``: frames where both points are
+    visible, else where the EE is, else any frame with EE labels (a frame without labels shows nothing)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset(repo_id=f"local/{root.name}", root=root, video_backend="pyav")
     hf = ds.hf_dataset.with_format("numpy")
-    valid = np.flatnonzero(np.asarray(hf[LABEL_VALID]).reshape(-1) > 0)
+    ok = np.asarray(hf[LABEL_VALID]).reshape(-1) > 0
+    ee_vis = np.asarray(hf[visible_key("ee")]).reshape(-1) > 0
+    tg_vis = np.asarray(hf[visible_key("target")]).reshape(-1) > 0
+    valid = np.array([], dtype=np.int64)
+    for pick in (ok & ee_vis & tg_vis, ee_vis & tg_vis, ee_vis, ok):
+        valid = np.flatnonzero(pick)
+        if valid.size >= min(n, 1):
+            break
     if valid.size == 0:
-        logger.warning("no valid frame to preview")
+        logger.warning("no frame with a visible labelled point to preview")
         return []
     picks = valid[np.unique(np.linspace(0, valid.size - 1, num=min(n, valid.size)).round().astype(int))]
     out_dir = root / "previews"
