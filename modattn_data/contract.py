@@ -78,15 +78,6 @@ def visible_key(point: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# Files in a dataset's meta/ folder
-# ---------------------------------------------------------------------------------------------
-RECORDING_META = "modattn_recording.json"  # how the recording was made (robot, cameras, render, codec)
-EPISODES_META = "modattn_episodes.jsonl"  # one line per episode: task, target, layout, seeds
-CALIBRATION_META = "modattn_calibration.json"  # the camera calibration the labels were made with
-LABELING_META = "modattn_labeling.json"  # how the labels were made (robot model, target rule)
-HIERARCHY_META = "modattn_hierarchy.json"  # the hierarchy spec (modules, inputs, targets)
-
-# ---------------------------------------------------------------------------------------------
 # Where the project's metadata lives inside a dataset
 # ---------------------------------------------------------------------------------------------
 # LeRobot's own tools (lerobot-edit-dataset, merge / split / delete_episodes, aggregate_datasets)

@@ -1,6 +1,6 @@
 """`make demo`: the whole path on the built-in simulated scene, small enough for 2 CPU cores.
 
-record (Panda, all three tasks) -> calibrate (the simulated camera) -> label -> lerobot-train
+record (Panda, all three tasks) -> label (with the calibration the recording carries) -> lerobot-train
 (ModAttn, small preset) -> evaluate in the scene, each through the real command a user would type;
 their output goes to <out>/logs/. Ends with a summary a person can read, also written to
 <out>/summary.md. Re-running continues where it stopped (each step is skipped when its result is
@@ -119,7 +119,6 @@ def main(argv: list[str] | None = None) -> int:
     step = Step(out)
     data = out / "data" / f"{ROBOT}_all"
     labeled = out / "data" / f"{ROBOT}_all_labeled"
-    calib = out / f"calib_{ROBOT}_workspace_{args.camera_size}.json"
     train = out / "train"
     ckpt = train / "checkpoints" / "last" / "pretrained_model"
     t_start = time.time()
@@ -128,10 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     step.run("record", [mdata, "record", "--robot", ROBOT, "--task", "all", "--episodes", str(args.episodes),
                         "--root", str(data), "--repo-id", REPO_ID, "--camera-size", str(args.camera_size),
                         "--workers", str(args.workers), "--quiet"], done=data / "meta" / "info.json")
-    step.run("calibrate", [mdata, "calibrate", "--sim", "--robot", ROBOT, "--camera", "workspace",
-                           "--camera-size", str(args.camera_size), "--out", str(calib)], done=calib)
-    step.run("label", [mdata, "label", "--root", str(data), "--calib", str(calib), "--out", str(labeled),
-                       "--preview", "4"], done=labeled / "meta" / "modattn_hierarchy.json")
+    # the recording carries its camera's calibration: label needs no --calib
+    step.run("label", [mdata, "label", "--root", str(data), "--out", str(labeled), "--preview", "4"],
+             done=labeled / "meta" / "info.json")
     step.run("train", [bin_path("lerobot-train"), "--policy.type=modattn", "--policy.preset=small",
                        f"--dataset.repo_id={REPO_ID}", f"--dataset.root={labeled}",
                        "--dataset.video_backend=pyav", f"--output_dir={train}", f"--steps={args.steps}",

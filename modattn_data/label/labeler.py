@@ -31,11 +31,9 @@ import numpy as np
 from modattn_data.cli import echo
 from modattn_data.contract import (
     ACTION,
-    EPISODES_META,
     LABEL_FEATURES,
     LABEL_PREFIX,
     LABEL_VALID,
-    RECORDING_META,
     SIM_OBJECT_POS,
     SIM_TARGET_INDEX,
     SIM_TARGET_POS,
@@ -285,14 +283,11 @@ def _description_entry(desc) -> dict:
     return d
 
 
-def read_recording_meta(root: Path, features: dict) -> dict:
+def read_recording_meta(features: dict) -> dict:
     """How the dataset was recorded (``modattn-data record``: robot, gripper, cameras, ...), {} if unknown.
 
-    From ``observation.state``'s feature info; datasets recorded before that carry it as a meta file."""
-    rec = feature_meta(features, "recording")
-    if rec is None and (root / "meta" / RECORDING_META).is_file():
-        rec = _read_json(root / "meta" / RECORDING_META)
-    return dict(rec or {})
+    From ``observation.state``'s feature info (``contract.feature_meta``)."""
+    return dict(feature_meta(features, "recording") or {})
 
 
 def load_calibration(cfg: LabelConfig, features: dict, recording: dict):
@@ -379,7 +374,7 @@ def label_dataset(cfg: LabelConfig) -> Path:
     root = cfg.root
     info = _read_json(root / "meta" / "info.json")
     features = info.get("features", {})
-    recording = read_recording_meta(root, features)
+    recording = read_recording_meta(features)
 
     if STATE not in features:
         raise ConfigError(
@@ -508,10 +503,6 @@ def label_dataset(cfg: LabelConfig) -> Path:
     else:
         logger.warning("no valid frame: no statistics for the label features")
     write_stats(stats, out)
-    # meta files of recordings that predate the recording metadata in the features
-    for name in (RECORDING_META, EPISODES_META):
-        if (root / "meta" / name).is_file():
-            shutil.copy2(root / "meta" / name, out / "meta" / name)
 
     if cfg.inplace:
         old = cfg.root.with_name(cfg.root.name + ".labeling-old")
