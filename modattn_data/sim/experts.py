@@ -1,43 +1,140 @@
-"""Scripted experts: one motion plan per task, replayed as absolute end-effector pose goals.
+"""Reactive scripted experts: at every control step, the next goal from the current simulator state.
 
-An expert looks at the scene once (object poses at the start of the episode), plans a sequence of
-waypoints in the robot base frame — position, gripper yaw, gripper command — and then emits, at
-every control step, the next goal on a straight-line, speed-limited path between waypoints. The
-goal is what robosuite's OSC controller receives and what the recorder stores as `action`:
-`[x, y, z, roll, pitch, yaw, gripper]`, gripper -1 open … +1 closed.
+An expert is a *phase machine* over the simulator state. At every control step `goal()` reads the
+scene (the target's pose, the grip site's pose and speed, the finger-pad gap, contacts, the grasp),
+decides which phase the task is in from conditions on that state alone, and emits the next absolute
+grip-site goal `[x, y, z, roll, pitch, yaw, gripper]` in the robot base frame (gripper -1 open …
++1 closed) — what robosuite's OSC controller receives and what the recorder stores as `action`.
+Nothing is replayed: from any state the arm can be in (including one a policy led it to) the
+expert gives the right next goal, and when the target moved or slipped the targets move with it
+(the grasp yaw is re-chosen from the target's current pose and its neighbours at every step).
 
-The gripper always points down; its yaw is chosen so that the fingers close across the object's
-narrow side (for boxes and the loaf) and keep as far as possible from the neighbouring objects.
+Bounded speed. A phase has a *target* pose and a speed v. The goal is the current grip-site
+position moved towards the target by at most ``v * LEAD_TIME`` (and the yaw by at most
+``YAW_LEAD``): the OSC (kp 600, critically damped) then moves the arm at about v, and once the
+target is within that lead the goal *is* the target. The recorded goals are as smooth as the arm's
+own path — never a jump to a distant target. The gripper always points straight down; its yaw is
+chosen so that the fingers close across the target's narrow side (boxes, the loaf) with the most
+room to the neighbouring objects, the one of ``yaw + k*pi`` nearest the arm's home yaw.
+
+Phases and their transitions: conditions on the state, checked in this order at every step (the
+phase names are what `phase` and `plan.info["phases"]` report).
+
+Pick (``PickExpert``; also the grasp of put-down). "Held": both finger pads touch the target, or
+the fingers are closed on its width and some gripper geom touches it; "firm": held, and the fingers
+have stopped closing or the target is already off the table.
+
+* ``lift`` / ``hold`` — firm: raise straight up until the target's lowest point is `lift_height`
+  above the table, then hold it there.
+* ``close`` — grasped, or the grip site at the grasp point (8 mm vertically, 1 cm horizontally),
+  or stopped within 1.5 cm above it (the hand on a tall target's top), or the fingers already
+  closing within 2.5 cm of it (pad gap not open, still wider than the target): hold, close.
+* ``reopen`` — the fingers closed past the target's width without holding it (a missed or slipped
+  grasp): open while rising to the pre-grasp height; the approach then starts again from wherever
+  the target now is.
+* ``descend`` — open, yaw within 0.12 rad of the grasp yaw, at most 1 cm above the pre-grasp point
+  (5 cm over the grasp point) and as near the target's axis as the open fingers allow (half the
+  pad gap beyond the target's width less 5 mm, clipped to 1.2–3 cm): down to the grasp point at
+  10 cm/s, the horizontal goal following the target.
+* approach, otherwise (gripper open) — ``rise`` (farther than 4 cm from the pre-grasp point, 5 cm
+  once below the transit height, and below it: straight up to `TRANSIT_HEIGHT`); ``above`` (over
+  the target at the transit height); ``lower`` (within 1 cm, within 4 cm once below the transit
+  height, or within 3 cm with the arm stopped — a wrist joint at its limit over a far target comes
+  off it lower down: down to the pre-grasp point); ``align`` (otherwise: over it at the current
+  height). Below the pre-grasp point and not aligned: ``rise`` back to it.
+
+Push (``PushExpert``; gripper closed throughout; the push direction `d` is chosen once, from the
+layout when the expert starts, for the most clearance; the push line follows the target).
+
+* ``back off`` / ``retreat`` — the target advanced `distance` along `d` from where it started (once
+  it has, 4 cm less, so that a target rocking back does not call the gripper back): at the target's
+  foot, back off along the table (rising while touching a tall target would tip it); then rise
+  12 cm behind it.
+* ``push`` — the grip site at push height (2 cm), behind the target along `d` and on its line
+  (1.5 cm; 2.5 cm once in contact): forward along the line at 6 cm/s, correcting sideways.
+* approach, otherwise — ``rise`` / ``above`` / ``align`` / ``lower`` as above, to the point behind
+  the target at push height (behind it, sideways corrections happen at push height).
+
+Put-down (``PutDownExpert``; the target yaw is its start yaw ± a quarter turn, whichever leaves the
+wrist nearer home; the target goes back down on its start spot).
+
+* held: ``release`` (turned to within 0.1 rad and its bottom within 1 cm of the table: open);
+  firm: ``lift`` (less than 5 cm up with turning left: straight up), ``rotate`` (towards the
+  target yaw, rising to `lift_height`, over the start spot), ``place`` (turned: down over the start
+  spot until the bottom is 4 mm above the table); else the pick phases (still closing).
+* not held: ``release`` / ``retreat`` (turned ≥ 55°, lifted once, resting on the table: open until
+  the fingers clear it, then rise 10 cm above its top); ``let go`` (not resting: open, wait); else
+  the pick phases.
+
+State with no sound action. Before deciding, `failure_reason()` checks for states the expert cannot
+recover from: the target off the table (outside it, or more than 3 cm below its top), tipped over
+(lying on the table untouched more than 25° off upright; for a pick the cube may lie on any face),
+or, untouched, beyond the arm's reach. Then `failed` is true, `failure` says why, `done()` is
+true and `goal()` holds the arm where it is, gripper open.
+
+`done()` is a state condition: the task achieved and held for `DONE_HOLD` steps (pick: grasped,
+bottom at least `lift_height` - 3 cm above the table; push: advanced, gripper 11 cm up; put-down:
+turned ≥ 55°, lifted once, resting, untouched, gripper 7 cm above its top), a failure, or the step
+cap `MAX_STEPS`. `plan.info` holds what was decided (grasp yaw or push direction, the phase
+sequence, `replans` — how often the expert went back to approaching — and any `failure`).
+
+Memory. Besides the counters for `done()`, an expert remembers only what its task is defined by:
+the target's start pose (push progress, the quarter turn, the put-down spot), whether the target
+was lifted (put-down) or pushed the full distance (push). Everything else is read from the state
+at each step, so the same state gives the same goal whatever happened before (a fresh expert
+gives it too).
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from modattn_data.sim.objects import OBJECT_INFO, OBJECT_NAMES
-from modattn_data.sim.scene import TABLE_TOP_Z, ModAttnTableEnv
+from modattn_data.sim.scene import TABLE_SIZE, TABLE_TOP_Z, ModAttnTableEnv
+
+logger = logging.getLogger(__name__)
 
 OPEN, CLOSED = -1.0, 1.0
-TRANSIT_HEIGHT = 0.25  # above the table: clears the tallest object (16 cm) with the fingers
+TRANSIT_HEIGHT = 0.20  # above the table: clears the tallest object (16 cm) with the fingers
+LEAD_TIME = 0.12  # s: goal lead per unit speed (the OSC moves the arm at about lead / LEAD_TIME)
+YAW_LEAD = 0.2  # rad: yaw lead (the wrist turns at about 1 rad/s)
+DONE_HOLD = 5  # steps the task condition must hold before done()
+MAX_STEPS = {"pick": 300, "push": 320, "putdown": 450}
+MAX_REACH = 0.85  # m, horizontal distance from the base beyond which the expert gives up
+MAX_TILT = np.deg2rad(25)
 
 
-@dataclass
-class Waypoint:
-    pos: np.ndarray  # grip-site goal, base frame
-    yaw: float  # finger-axis angle about the base z axis
-    gripper: float  # OPEN or CLOSED
-    speed: float = 0.35  # m/s along the path to this waypoint
-    hold: int = 0  # extra control steps spent at the waypoint
-    name: str = ""
+_APPROACH_PHASES = {"rise", "above", "align", "lower", "reopen"}
+_LATER_PHASES = {"descend", "close", "lift", "hold", "push", "rotate", "place", "release", "back off"}
 
 
 @dataclass
 class Plan:
-    waypoints: list[Waypoint]
+    """What the expert decided, for the episode record (`EpisodeResult.plan_info`)."""
+
     info: dict = field(default_factory=dict)
+
+
+@dataclass
+class State:
+    """The simulator state one decision reads (base frame, metres, radians)."""
+
+    ee: np.ndarray  # grip-site position
+    ee_yaw: float  # finger-axis yaw
+    ee_speed: float  # grip-site linear speed, m/s
+    obj: np.ndarray  # target body position
+    obj_yaw: float  # target body x-axis yaw
+    tilt: float  # target body z axis vs vertical
+    height: float  # target's lowest point above the table
+    grasped: bool  # both finger pads touch the target
+    touched: bool  # any gripper collision geom (fingers, pads, palm) touches the target
+    gap: float  # distance between the finger pads' centres
+    finger_speed: float  # fastest finger joint, in joint ranges per second
 
 
 def down_rotation(yaw: float, finger_axis_site: np.ndarray) -> np.ndarray:
@@ -66,8 +163,18 @@ def wrap_angle(a: float) -> float:
     return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
+def _toward(cur: np.ndarray, target: np.ndarray, max_step: float) -> np.ndarray:
+    delta = target - cur
+    n = float(np.linalg.norm(delta))
+    return target.copy() if n <= max_step else cur + delta * (max_step / n)
+
+
 class ScriptedExpert:
-    """Base class: turns a `Plan` into one absolute OSC goal per control step."""
+    """Base class: state reading, geometry helpers, the bounded-speed goal and `done()`.
+
+    Interface used by the recorder and the evaluation: `goal()` (one call per control step),
+    `done()`, `to_controller(goal)`, `hold_action()`, `failed` / `failure`, `phase`, `plan.info`.
+    """
 
     task: str = ""
 
@@ -76,34 +183,82 @@ class ScriptedExpert:
             raise ValueError(f"unknown target {target!r}; valid objects: {', '.join(OBJECT_NAMES)}")
         self.env = env
         self.target = target
+        self.index = OBJECT_NAMES.index(target)
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.dt = 1.0 / env.control_freq
-        self.finger_axis_site, self._open_half_width = self._finger_geometry()
-        self.start = self._start()
-        self.plan = self.make_plan()
-        self._goals = self._interpolate(self.plan.waypoints)
-        self._t = 0
+        env.sim.forward()
+        self._gripper = env.robots[0].gripper["right"]
+        m = env.sim.model
+        self._pad_geoms = [m.geom_name2id(self._gripper.important_geoms[k][0]) for k in ("left_fingerpad", "right_fingerpad")]
+        robot = env.robots[0]
+        self._finger_qvel = np.array(robot._ref_gripper_joint_vel_indexes["right"])
+        jids = [m.joint_name2id(n) for n in self._gripper.joints]
+        self._finger_range = np.maximum(np.abs(m.jnt_range[jids, 1] - m.jnt_range[jids, 0]), 1e-6)
+        # Every collision geom of the gripper (fingers, pads, palm): `touched` means any of them.
+        root = m.body_name2id(self._gripper.root_body)
+        under = np.zeros(m.nbody, dtype=bool)
+        for b in range(m.nbody):
+            a = b
+            while a not in (root, 0):
+                a = m.body_parentid[a]
+            under[b] = a == root
+        self._gripper_geoms = {g for g in range(m.ngeom) if under[m.geom_bodyid[g]]}
+        self._target_geoms = {m.geom_name2id(n) for n in env.objects[target].contact_geoms}
+        self.finger_axis_site, self.open_gap, self.home_yaw = self._home_geometry()
+        self._open_half_width = 0.5 * self.open_gap
+        self.start_obj = self.object_pos(target).copy()
+        self.start_obj_yaw = self.object_yaw(target)
+        self.steps = 0
+        self.phase = "start"
+        self.failure: str | None = None
+        self._held = 0
+        self.plan = Plan({"reactive": True, "phases": [], "replans": 0})
+
+    # -- geometry that does not depend on the episode's state ---------------------------------------
+    def _home_geometry(self) -> tuple[np.ndarray, float, float]:
+        """Closing axis of the fingers in the grip-site frame, the open pad gap and the home yaw,
+        from the robot's initial joint positions (a scratch copy of the model's data, so that the
+        result is the same whatever state the arm is in when the expert is made)."""
+        env, robot = self.env, self.env.robots[0]
+        model = env.sim.model._model
+        data = mujoco.MjData(model)
+        data.qpos[:] = env.sim.data.qpos
+        data.qpos[robot._ref_joint_pos_indexes] = robot.init_qpos
+        # The fingers fully open: each finger joint at the limit nearer its initial position, or
+        # all at the other limits, whichever leaves the pads further apart.
+        m = env.sim.model
+        jids = [m.joint_name2id(n) for n in self._gripper.joints]
+        lo, hi = m.jnt_range[jids, 0], m.jnt_range[jids, 1]
+        init = np.array(self._gripper.init_qpos)
+        near = np.where(np.abs(init - hi) < np.abs(init - lo), hi, lo)
+        best = None
+        for q in (near, lo + hi - near):
+            data.qpos[robot._ref_gripper_joint_pos_indexes["right"]] = q
+            mujoco.mj_kinematics(model, data)
+            pads = data.geom_xpos[self._pad_geoms[0]].copy(), data.geom_xpos[self._pad_geoms[1]].copy()
+            if best is None or np.linalg.norm(pads[0] - pads[1]) > np.linalg.norm(best[0] - best[1]):
+                best = pads
+        left, right = best
+        sid = robot.eef_site_id["right"]
+        site_mat = data.site_xmat[sid].reshape(3, 3)
+        axis = site_mat.T @ (left - right)
+        axis[2] = 0.0
+        axis /= np.linalg.norm(axis)
+        base_rot = env.base_pose[:3, :3]
+        f = base_rot.T @ site_mat @ axis
+        return axis, float(np.linalg.norm(left - right)), float(np.arctan2(f[1], f[0]))
 
     # -- scene queries (base frame) ----------------------------------------------------------------
-    def _finger_geometry(self) -> tuple[np.ndarray, float]:
-        """Closing axis of the fingers in the grip-site frame, and half the open pad distance."""
-        env = self.env
-        g = env.robots[0].gripper["right"]
-        m, d = env.sim.model, env.sim.data
-        left = d.geom_xpos[m.geom_name2id(g.important_geoms["left_fingerpad"][0])]
-        right = d.geom_xpos[m.geom_name2id(g.important_geoms["right_fingerpad"][0])]
-        axis = env.grip_site_mat_world().T @ (left - right)
-        axis[2] = 0.0
-        return axis / np.linalg.norm(axis), 0.5 * float(np.linalg.norm(left - right))
-
     def object_pos(self, name: str) -> np.ndarray:
         return self.env.world_to_base(self.env.object_pos_world()[OBJECT_NAMES.index(name)])
 
+    def _object_rot_base(self, name: str) -> np.ndarray:
+        q = self.env.object_quat_world()[OBJECT_NAMES.index(name)]
+        return self.env.base_pose[:3, :3].T @ Rotation.from_quat(q, scalar_first=True).as_matrix()
+
     def object_yaw(self, name: str) -> float:
         """Yaw of the object's body x axis in the base frame."""
-        q = self.env.object_quat_world()[OBJECT_NAMES.index(name)]
-        rot_w = Rotation.from_quat(q, scalar_first=True).as_matrix()
-        rot_b = self.env.base_pose[:3, :3].T @ rot_w
+        rot_b = self._object_rot_base(name)
         return float(np.arctan2(rot_b[1, 0], rot_b[0, 0]))
 
     @property
@@ -113,10 +268,46 @@ class ScriptedExpert:
     def others(self) -> list[str]:
         return [n for n in OBJECT_NAMES if n != self.target]
 
-    def grasp_yaw_candidates(self) -> np.ndarray:
+    def read_state(self) -> State:
+        """The state one decision reads (after `sim.forward()`, so bodies match the joints)."""
+        env = self.env
+        env.sim.forward()
+        m, d = env.sim.model, env.sim.data
+        base_rot = env.base_pose[:3, :3]
+        rot = base_rot.T @ env.grip_site_mat_world()
+        f = rot @ self.finger_axis_site
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(m._model, d._data, mujoco.mjtObj.mjOBJ_SITE, env.robots[0].eef_site_id["right"], vel, 0)
+        rot_o = self._object_rot_base(self.target)
+        left, right = d.geom_xpos[self._pad_geoms[0]], d.geom_xpos[self._pad_geoms[1]]
+        qv = np.abs(np.array(d.qvel[self._finger_qvel])) / self._finger_range
+        return State(
+            ee=env.world_to_base(env.grip_site_pos_world()),
+            ee_yaw=float(np.arctan2(f[1], f[0])),
+            ee_speed=float(np.linalg.norm(vel[3:])),
+            obj=self.object_pos(self.target),
+            obj_yaw=float(np.arctan2(rot_o[1, 0], rot_o[0, 0])),
+            tilt=float(np.arccos(np.clip(rot_o[2, 2], -1.0, 1.0))),
+            height=float(env.object_bottom_z(self.target) - TABLE_TOP_Z),
+            grasped=env.is_grasping(self.target),
+            touched=self._touches(),
+            gap=float(np.linalg.norm(np.array(left) - np.array(right))),
+            finger_speed=float(qv.max()) if qv.size else 0.0,
+        )
+
+    def _touches(self) -> bool:
+        """Any gripper geom (palm included) in contact with the target."""
+        d = self.env.sim.data
+        for c in d.contact[: d.ncon]:
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if (g1 in self._gripper_geoms and g2 in self._target_geoms) or (g2 in self._gripper_geoms and g1 in self._target_geoms):
+                return True
+        return False
+
+    def grasp_yaw_candidates(self, obj_yaw: float | None = None) -> np.ndarray:
         """Finger-axis yaws that grasp the target across a narrow side, within [-pi/2, pi/2]."""
         info = OBJECT_INFO[self.target]
-        base = self.object_yaw(self.target)
+        base = self.object_yaw(self.target) if obj_yaw is None else obj_yaw
         half = self.env.object_half_extents(self.target)
         if info.graspable_yaw_period is None:
             cands = np.linspace(-np.pi / 2, np.pi / 2, 13)[:-1]
@@ -124,7 +315,7 @@ class ScriptedExpert:
             # Close along the body axis with the smaller half extent.
             narrow = base if half[0] <= half[1] else base + np.pi / 2
             step = info.graspable_yaw_period
-            cands = np.array([wrap_angle(narrow + k * step) for k in range(int(round(2 * np.pi / step)))])
+            cands = np.array([wrap_angle(narrow + k * step) for k in range(round(2 * np.pi / step))])
         cands = np.array([wrap_angle(c) for c in cands])
         # The finger axis is symmetric under a half turn: fold into [-pi/2, pi/2).
         cands = np.where(cands >= np.pi / 2, cands - np.pi, cands)
@@ -140,63 +331,116 @@ class ScriptedExpert:
             best = min(best, float(np.min(np.linalg.norm(points_xy - c, axis=-1)) - r))
         return best
 
-    def best_grasp_yaw(self, finger_reach: float) -> float:
-        c = self.object_pos(self.target)[:2]
+    def best_grasp_yaw(self, finger_reach: float, s: State | None = None) -> float:
+        """The grasp yaw with the most room to the neighbours (ties: the smaller wrist turn, then
+        the one the fingers already have), near the home yaw."""
+        c = (s.obj if s is not None else self.object_pos(self.target))[:2]
+        cands = self.grasp_yaw_candidates(s.obj_yaw if s is not None else None)
         scores = []
-        cands = self.grasp_yaw_candidates()
         for yaw in cands:
             f = np.array([np.cos(yaw), np.sin(yaw)])
-            pts = np.stack([c + f * s for s in np.linspace(-finger_reach, finger_reach, 9) if abs(s) > 0.02])
-            # Prefer small wrist rotations when clearance is equal.
-            scores.append(min(self.clearance(pts), 0.08) - 0.01 * abs(yaw))
-        return float(cands[int(np.argmax(scores))])
+            pts = np.stack([c + f * k for k in np.linspace(-finger_reach, finger_reach, 9) if abs(k) > 0.02])
+            score = min(self.clearance(pts), 0.08) - 0.01 * abs(yaw)
+            if s is not None:
+                # Hysteresis: keep the yaw the fingers already have when it is nearly as good.
+                score += 0.004 * (abs(wrap_angle(2 * (s.ee_yaw - yaw))) < 0.2)
+            scores.append(score)
+        return self.near_home(float(cands[int(np.argmax(scores))]))
 
     @property
     def finger_reach(self) -> float:
         """Half the distance between the open finger pads, plus a margin for the pads themselves."""
         return max(self._open_half_width, 0.04) + 0.015
 
-    def grasp_z(self) -> float:
+    def grasp_z(self, s: State | None = None) -> float:
         info = OBJECT_INFO[self.target]
-        bottom = self.object_pos(self.target)[2] - self.env.object_bottom_offset(self.target)
+        obj_z = s.obj[2] if s is not None else self.object_pos(self.target)[2]
+        # An object pressed into the table (soft contact) does not pull the grasp point down.
+        bottom = max(obj_z - self.env.object_bottom_offset(self.target), self.table_z)
         height = min(info.grasp_height, self.env.object_height(self.target) - 0.015)
         return float(max(bottom + height, self.table_z + 0.012))
 
-    # -- plan -> goals -----------------------------------------------------------------------------
-    def make_plan(self) -> Plan:
+    def object_width(self, yaw: float, s: State) -> float:
+        """Width of the target along the finger axis at `yaw`."""
+        half = self.env.object_half_extents(self.target)
+        if OBJECT_INFO[self.target].graspable_yaw_period is None:
+            return float(2 * min(half[0], half[1]))
+        a = yaw - s.obj_yaw
+        return float(2 * (abs(np.cos(a)) * half[0] + abs(np.sin(a)) * half[1]))
+
+    def near_home(self, yaw: float) -> float:
+        """The finger axis is symmetric under a half turn: of yaw + k*pi, the one nearest the
+        arm's home yaw, so that the wrist never spins needlessly."""
+        return float(yaw + np.pi * np.round((self.home_yaw - yaw) / np.pi))
+
+    # -- failure: states with no sound action --------------------------------------------------------
+    def failure_reason(self, s: State) -> str | None:
+        """Why the expert has no sound action left in state `s` (None when it has one)."""
+        world = self.env.object_pos_world()[self.index]
+        if abs(world[0]) > TABLE_SIZE[0] / 2 + 0.02 or abs(world[1]) > TABLE_SIZE[1] / 2 + 0.02 or s.height < -0.03:
+            return "the target fell off the table"
+        if not s.touched and s.height < 0.02 and self._tipped(s):
+            return "the target tipped over"
+        if not s.touched and float(np.linalg.norm(s.obj[:2])) > MAX_REACH:
+            return "the target is beyond the arm's reach"
+        return None
+
+    def _tipped(self, s: State) -> bool:
+        if self.target == "cube" and self.task == "pick":
+            # Any face down will do for a pick: the tilt off the nearest face normal.
+            rot = self._object_rot_base(self.target)
+            return float(np.arccos(np.clip(np.max(np.abs(rot[2, :])), -1.0, 1.0))) > MAX_TILT
+        return s.tilt > MAX_TILT
+
+    @property
+    def failed(self) -> bool:
+        """True once the expert found a state with no sound action (see `failure`)."""
+        return self.failure is not None
+
+    # -- the decision ---------------------------------------------------------------------------------
+    def decide(self, s: State) -> tuple[str, np.ndarray, float, float, float]:
+        """(phase, target position, speed m/s, target yaw, gripper) for state `s`."""
         raise NotImplementedError
 
-    def _start(self) -> Waypoint:
-        pos = self.env.world_to_base(self.env.grip_site_pos_world())
-        rot = self.env.base_pose[:3, :3].T @ self.env.grip_site_mat_world()
-        f = rot @ self.finger_axis_site
-        return Waypoint(pos, float(np.arctan2(f[1], f[0])), OPEN, name="start")
+    def achieved(self, s: State) -> bool:
+        """The task is done in state `s` (the arm may still be retreating)."""
+        raise NotImplementedError
 
-    def near_start(self, yaw: float) -> float:
-        """The finger axis is symmetric under a half turn: of yaw + k*pi, the one nearest the
-        arm's starting yaw, so that the wrist never spins needlessly."""
-        ref = self.start.yaw
-        return float(yaw + np.pi * np.round((ref - yaw) / np.pi))
+    def goal(self) -> np.ndarray:
+        """The next goal for the current state: [x, y, z, roll, pitch, yaw, gripper] in the base frame."""
+        s = self.read_state()
+        self.steps += 1
+        if self.failure is None:
+            self.failure = self.failure_reason(s)
+            if self.failure is not None:
+                logger.debug("%s expert: %s (step %d)", self.task, self.failure, self.steps)
+                self.plan.info["failure"] = self.failure
+        if self.failure is not None:
+            phase, target, speed, yaw, grip = "failed", s.ee, 0.0, s.ee_yaw, OPEN
+        else:
+            phase, target, speed, yaw, grip = self.decide(s)
+        self._held = self._held + 1 if self.failure is None and self.achieved(s) else 0
+        if phase != self.phase:
+            if self.phase in _LATER_PHASES and phase in _APPROACH_PHASES:
+                self.plan.info["replans"] += 1  # back to approaching: the target moved, slipped or was missed
+            phases = self.plan.info["phases"]
+            if len(phases) < 64:
+                phases.append([self.steps, phase])
+            self.phase = phase
+        pos = _toward(s.ee, np.asarray(target, float), speed * LEAD_TIME)
+        yaw_goal = s.ee_yaw + float(np.clip(wrap_angle(yaw - s.ee_yaw), -YAW_LEAD, YAW_LEAD))
+        rpy = rotation_to_rpy(self.goal_rotation(yaw_goal, s))
+        return np.concatenate([pos, rpy, [grip]]).astype(np.float32)
 
-    def transit(self, gripper: float) -> Waypoint:
-        """Straight up from the start to a height that clears every object, before moving sideways."""
-        pos = self.start.pos.copy()
-        pos[2] = max(pos[2], self.table_z + TRANSIT_HEIGHT)
-        return Waypoint(pos, self.start.yaw, gripper, speed=0.3, name="transit")
+    def goal_rotation(self, yaw_goal: float, s: State) -> np.ndarray:
+        """Goal orientation (base frame) for a finger-axis yaw goal: pointing straight down."""
+        return down_rotation(yaw_goal, self.finger_axis_site)
 
-    def _interpolate(self, waypoints: list[Waypoint]) -> list[tuple[np.ndarray, float, float]]:
-        goals: list[tuple[np.ndarray, float, float]] = []
-        prev = self.start
-        for wp in waypoints:
-            dist = float(np.linalg.norm(wp.pos - prev.pos))
-            dyaw = wp.yaw - prev.yaw
-            n = max(1, int(np.ceil(max(dist / (wp.speed * self.dt), abs(dyaw) / (1.2 * self.dt)))))
-            for k in range(1, n + 1):
-                a = k / n
-                goals.append((prev.pos + a * (wp.pos - prev.pos), prev.yaw + a * dyaw, wp.gripper))
-            goals.extend([(wp.pos.copy(), wp.yaw, wp.gripper)] * wp.hold)
-            prev = wp
-        return goals
+    def done(self) -> bool:
+        """The task achieved and held `DONE_HOLD` steps, no sound action left, or the step cap."""
+        if self.failure is None and self.steps == 0:
+            self.failure = self.failure_reason(self.read_state())
+        return self.failure is not None or self._held >= DONE_HOLD or self.steps >= MAX_STEPS[self.task]
 
     def hold_action(self) -> np.ndarray:
         """Controller action that keeps the arm where it is, gripper open."""
@@ -204,25 +448,30 @@ class ScriptedExpert:
         rot = self.env.base_pose[:3, :3].T @ self.env.grip_site_mat_world()
         return self.to_controller(np.concatenate([pos, rotation_to_rpy(rot), [OPEN]]))
 
-    @property
-    def num_steps(self) -> int:
-        return len(self._goals)
-
-    def done(self) -> bool:
-        return self._t >= len(self._goals)
-
-    def goal(self) -> np.ndarray:
-        """The next goal as recorded: [x, y, z, roll, pitch, yaw, gripper] in the base frame."""
-        pos, yaw, grip = self._goals[min(self._t, len(self._goals) - 1)]
-        self._t += 1
-        rpy = rotation_to_rpy(down_rotation(yaw, self.finger_axis_site))
-        return np.concatenate([pos, rpy, [grip]]).astype(np.float32)
-
     @staticmethod
     def to_controller(goal: np.ndarray) -> np.ndarray:
         """Recorded goal -> robosuite absolute OSC action [x, y, z, rotvec, gripper]."""
         rotvec = Rotation.from_matrix(rpy_to_rotation(goal[3:6])).as_rotvec()
         return np.concatenate([goal[:3], rotvec, goal[6:7]])
+
+    # -- shared approach ----------------------------------------------------------------------------
+    def approach(self, s: State, point: np.ndarray, above_z: float, yaw: float, grip: float,
+                 low_ok: bool = False) -> tuple[str, np.ndarray, float, float, float]:
+        """Reach `point` from above: rise, move over it at the transit height, align, go down.
+        `low_ok`: lateral corrections near `point` may happen at its height (push, behind the target)."""
+        safe_z = self.table_z + TRANSIT_HEIGHT
+        e_xy = float(np.linalg.norm(s.ee[:2] - point[:2]))
+        if e_xy > (0.05 if s.ee[2] < above_z - 0.01 else 0.04) and not (low_ok and e_xy < 0.06 and abs(s.ee[2] - point[2]) < 0.02):
+            if s.ee[2] < safe_z - 0.03:
+                return "rise", np.array([s.ee[0], s.ee[1], safe_z]), 0.3, yaw, grip
+            return "above", np.array([point[0], point[1], max(above_z, safe_z)]), 0.4, yaw, grip
+        if s.ee[2] < point[2] - 0.015 and not low_ok:
+            return "rise", np.array([s.ee[0], s.ee[1], point[2]]), 0.2, yaw, grip
+        stuck = s.ee_speed < 0.01 and e_xy <= 0.03  # e.g. a wrist joint at its limit: going down frees it
+        if e_xy <= 0.01 or (e_xy <= 0.04 and s.ee[2] < above_z - 0.01) or stuck or (low_ok and s.ee[2] < point[2] + 0.02):
+            return "lower", point.copy(), 0.2, yaw, grip
+        z = float(np.clip(s.ee[2], point[2], max(above_z, point[2])))
+        return "align", np.array([point[0], point[1], z]), 0.2, yaw, grip
 
 
 class PickExpert(ScriptedExpert):
@@ -231,51 +480,119 @@ class PickExpert(ScriptedExpert):
     task = "pick"
     lift_height = 0.15
 
-    def grasp_waypoints(self, yaw: float) -> list[Waypoint]:
-        c = self.object_pos(self.target)
-        z = self.grasp_z()
-        above = np.array([c[0], c[1], max(z + 0.12, self.table_z + 0.2)])
-        pre = np.array([c[0], c[1], z + 0.05])
-        at = np.array([c[0], c[1], z])
-        return [
-            self.transit(OPEN),
-            Waypoint(above, yaw, OPEN, speed=0.4, hold=3, name="above"),
-            Waypoint(pre, yaw, OPEN, speed=0.25, hold=6, name="pre-grasp"),
-            Waypoint(at, yaw, OPEN, speed=0.1, hold=6, name="grasp"),
-            Waypoint(at, yaw, CLOSED, hold=12, name="close"),
-        ]
+    def pick_phase(self, s: State) -> tuple[str, np.ndarray, float, float, float]:
+        """Grasp the target (the pick phases up to and including ``lift``)."""
+        g_z = self.grasp_z(s)
+        if self.firm(s):
+            up = s.ee[2] + (self.lift_height - s.height)
+            phase = "lift" if s.height < self.lift_height - 0.01 else "hold"
+            return phase, np.array([s.ee[0], s.ee[1], up]), 0.15, s.ee_yaw, CLOSED
+        yaw = self.best_grasp_yaw(self.finger_reach, s)
+        self.plan.info["grasp_yaw"] = yaw
+        width = self.object_width(yaw, s)
+        e_xy = float(np.linalg.norm(s.ee[:2] - s.obj[:2]))
+        dz = s.ee[2] - g_z
+        # Open: fully, or stopped and clear of the target (some grippers stop short of the joint limits).
+        is_open = s.gap >= self.open_gap - 0.01 or (s.finger_speed < 0.05 and s.gap >= width + 0.008)
+        closing = not is_open and s.gap > width - 0.002
+        stalled = e_xy < 0.012 and dz < 0.015 and s.ee_speed < 0.01
+        if s.grasped or (abs(dz) < 0.008 and e_xy < 0.01) or stalled or (closing and e_xy < 0.025 and abs(dz) < 0.03):
+            return "close", np.array([s.ee[0], s.ee[1], g_z]), 0.05, s.ee_yaw, CLOSED
+        if self.missed(s, width):
+            pre_z = g_z + 0.05
+            return "reopen", np.array([s.ee[0], s.ee[1], max(s.ee[2], pre_z)]), 0.1, s.ee_yaw, OPEN
+        pre_z = g_z + 0.05
+        yaw_err = abs(wrap_angle(yaw - s.ee_yaw))
+        grasp = np.array([s.obj[0], s.obj[1], g_z])
+        # Horizontal error the open fingers tolerate around the target (1.2 to 3 cm): a wide
+        # gripper goes down even where the arm cannot get closer (a wrist joint at its limit).
+        tol = float(np.clip(0.5 * (s.gap - width) - 0.005, 0.012, 0.03))
+        if is_open and yaw_err < 0.12 and s.ee[2] <= pre_z + 0.01 and e_xy <= tol:
+            return "descend", grasp, 0.1, yaw, OPEN
+        above_z = max(g_z + 0.12, self.table_z + TRANSIT_HEIGHT)
+        return self.approach(s, np.array([s.obj[0], s.obj[1], pre_z]), above_z, yaw, OPEN)
 
-    def make_plan(self) -> Plan:
-        yaw = self.near_start(self.best_grasp_yaw(self.finger_reach))
-        wps = self.grasp_waypoints(yaw)
-        up = wps[-1].pos + np.array([0.0, 0.0, self.lift_height])
-        wps.append(Waypoint(up, yaw, CLOSED, speed=0.15, hold=8, name="lift"))
-        return Plan(wps, {"grasp_yaw": yaw})
+    def held(self, s: State) -> bool:
+        """Grasped, or closed on the target's width and touching it (one pad's contact may flicker)."""
+        if s.grasped:
+            return True
+        width = self.object_width(s.ee_yaw, s)
+        return bool(s.touched and width - 0.015 < s.gap < width + 0.012)
+
+    def firm(self, s: State) -> bool:
+        """Held, and the fingers have stopped closing (or the target is already off the table)."""
+        return self.held(s) and (s.finger_speed < 0.3 or s.height > 0.003)
+
+    def missed(self, s: State, width: float) -> bool:
+        """The fingers closed past the target's width without holding it."""
+        return bool((not s.touched and s.gap < width - 0.002) or s.gap < width - 0.015)
+
+    def decide(self, s: State):
+        return self.pick_phase(s)
+
+    def achieved(self, s: State) -> bool:
+        return bool(s.grasped and s.height >= self.lift_height - 0.03)  # the predicate asks for 8 cm
 
 
 class PutDownExpert(PickExpert):
-    """Pick the target, rotate it a quarter turn in the air, and place it back down."""
+    """Pick the target, turn it a quarter turn in the air, place it back down and release it."""
 
     task = "putdown"
     lift_height = 0.10
     turn = np.pi / 2
+    turned_enough = np.deg2rad(55)  # the predicate asks for 45 degrees
 
-    def make_plan(self) -> Plan:
-        yaw = self.near_start(self.best_grasp_yaw(self.finger_reach))
-        wps = self.grasp_waypoints(yaw)
-        at = wps[-1].pos
-        up = at + np.array([0.0, 0.0, self.lift_height])
-        # Turn back towards the arm's starting yaw: the wrist stays near its home configuration.
-        new_yaw = yaw - self.turn if yaw >= self.start.yaw else yaw + self.turn
-        down = at + np.array([0.0, 0.0, 0.008])
-        wps += [
-            Waypoint(up, yaw, CLOSED, speed=0.15, hold=2, name="lift"),
-            Waypoint(up, new_yaw, CLOSED, hold=2, name="rotate"),
-            Waypoint(down, new_yaw, CLOSED, speed=0.1, hold=3, name="lower"),
-            Waypoint(down, new_yaw, OPEN, hold=10, name="release"),
-            Waypoint(down + np.array([0.0, 0.0, 0.12]), new_yaw, OPEN, speed=0.2, hold=5, name="retreat"),
-        ]
-        return Plan(wps, {"grasp_yaw": yaw, "place_yaw": new_yaw})
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.lifted = False
+
+    def turn_left(self, s: State) -> float:
+        """Object yaw still to turn (signed), towards the start yaw ± a quarter turn: the one that
+        leaves the wrist nearer its home yaw (constant while the grasp holds)."""
+        options = [self.start_obj_yaw + self.turn, self.start_obj_yaw - self.turn]
+        deltas = [wrap_angle(o - s.obj_yaw) for o in options]
+        costs = [abs(s.ee_yaw + dl - self.home_yaw) for dl in deltas]
+        return float(deltas[int(np.argmin(costs))])
+
+    def turned(self, s: State) -> float:
+        return abs(wrap_angle(s.obj_yaw - self.start_obj_yaw))
+
+    def decide(self, s: State):
+        held = self.held(s)
+        if held and s.height >= 0.04:
+            self.lifted = True
+        if held:
+            left = self.turn_left(s)
+            if abs(left) <= 0.1 and s.height <= 0.01:
+                return "release", s.ee.copy(), 0.05, s.ee_yaw, OPEN
+            if self.firm(s):
+                # Where the grip site must be for the target to stand over its start spot.
+                anchor = self.start_obj[:2] + (s.ee[:2] - s.obj[:2])
+                if abs(left) > 0.1:
+                    up = s.ee[2] + (self.lift_height - s.height)
+                    if s.height < 0.05:
+                        return "lift", np.array([s.ee[0], s.ee[1], up]), 0.15, s.ee_yaw, CLOSED
+                    return "rotate", np.array([anchor[0], anchor[1], up]), 0.1, s.ee_yaw + left, CLOSED
+                down = s.ee[2] - (s.height - 0.004)
+                return "place", np.array([anchor[0], anchor[1], down]), 0.1, s.ee_yaw + left, CLOSED
+            return self.pick_phase(s)  # the fingers are still closing
+        resting = abs(s.height) <= 0.015
+        if self.lifted and self.turned(s) >= self.turned_enough and resting:
+            if s.touched or s.gap < self.object_width(s.ee_yaw, s) + 0.01:
+                return "release", s.ee.copy(), 0.05, s.ee_yaw, OPEN
+            top = self.table_z + self.env.object_height(self.target)
+            return "retreat", np.array([s.ee[0], s.ee[1], top + 0.10]), 0.2, s.ee_yaw, OPEN
+        if s.height > 0.02:
+            # Held by one finger or falling: let go and wait.
+            return "let go", s.ee.copy(), 0.05, s.ee_yaw, OPEN
+        return self.pick_phase(s)
+
+    def achieved(self, s: State) -> bool:
+        top = self.table_z + self.env.object_height(self.target)
+        return bool(
+            self.lifted and self.turned(s) >= self.turned_enough and abs(s.height) <= 0.015
+            and not s.touched and s.ee[2] >= top + 0.07
+        )
 
 
 class PushExpert(ScriptedExpert):
@@ -284,7 +601,14 @@ class PushExpert(ScriptedExpert):
     task = "push"
     distance = 0.10
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.direction = self.push_direction()
+        self.pushed = False  # the target has advanced `distance` (task progress)
+        self.plan.info["push_direction"] = self.direction.tolist()
+
     def push_direction(self) -> np.ndarray:
+        """The push direction with the most clearance, chosen from the layout when the expert starts."""
         c = self.object_pos(self.target)[:2]
         r = self.env.footprint_radius(self.target)
         best, best_score = None, -np.inf
@@ -293,7 +617,7 @@ class PushExpert(ScriptedExpert):
             end = c + d * self.distance
             start = c - d * (r + 0.045)
             # Points the object sweeps and the gripper passes through.
-            path = np.stack([c + d * s for s in np.linspace(-(r + 0.06), self.distance + r, 14)])
+            path = np.stack([c + d * k for k in np.linspace(-(r + 0.06), self.distance + r, 14)])
             side = np.array([-d[1], d[0]])
             swept = np.concatenate([path, path + side * r, path - side * r])
             score = min(self.clearance(swept), 0.06)
@@ -310,28 +634,43 @@ class PushExpert(ScriptedExpert):
                 best, best_score = d, score
         return best
 
-    def make_plan(self) -> Plan:
-        c = self.object_pos(self.target)
-        r = self.env.footprint_radius(self.target)
-        d2 = self.push_direction()
+    def progress(self, s: State) -> float:
+        return float((s.obj[:2] - self.start_obj[:2]) @ self.direction)
+
+    def decide(self, s: State):
+        d2 = self.direction
         d = np.array([d2[0], d2[1], 0.0])
-        yaw = wrap_angle(float(np.arctan2(d[1], d[0])) + np.pi / 2)  # fingers across the push direction
-        yaw = self.near_start(yaw)
+        side = np.array([-d2[1], d2[0], 0.0])
+        r = self.env.footprint_radius(self.target)
+        yaw = self.near_home(wrap_angle(float(np.arctan2(d2[1], d2[0])) + np.pi / 2))
         z_push = self.table_z + 0.02
-        start = c - d * (r + 0.045)
-        start[2] = z_push
-        above = start.copy()
-        above[2] = max(self.table_z + 0.2, c[2] + 0.15)
-        end = start + d * (self.distance + 0.02)
-        wps = [
-            self.transit(CLOSED),
-            Waypoint(above, yaw, CLOSED, speed=0.4, hold=3, name="above"),
-            Waypoint(start, yaw, CLOSED, speed=0.2, hold=6, name="lower"),
-            Waypoint(end, yaw, CLOSED, speed=0.06, hold=2, name="push"),
-            Waypoint(end - d * 0.03, yaw, CLOSED, speed=0.08, name="back off"),
-            Waypoint(end - d * 0.03 + np.array([0.0, 0.0, 0.12]), yaw, CLOSED, speed=0.2, hold=3, name="retreat"),
-        ]
-        return Plan(wps, {"push_direction": d2.tolist()})
+        c = np.array([s.obj[0], s.obj[1], z_push])
+        rel = s.ee - c
+        along, lateral = float(rel @ d), float(rel @ side)
+        in_push_region = abs(s.ee[2] - z_push) < 0.02 and -(r + 0.08) <= along <= -0.01
+        in_contact = along > -(r + 0.02)
+        progress = self.progress(s)
+        if progress >= self.distance - 0.005:
+            self.pushed = True
+        # Done pushing; a target that rocks back a few millimetres once pushed (the bottle) does
+        # not call the gripper back, one moved back by 4 cm does.
+        if progress >= self.distance - 0.005 or (self.pushed and progress >= self.distance - 0.04):
+            back = c - d * (r + 0.07)
+            if s.ee[2] < z_push + 0.03 and along > -(r + 0.05):
+                # Still at the target's foot: back off along the table first; rising while the
+                # fingers touch a tall target (the milk) would tip it over.
+                return "back off", np.array([back[0], back[1], z_push]), 0.08, s.ee_yaw, CLOSED
+            back[2] = z_push + 0.12
+            return "retreat", back, 0.2, s.ee_yaw, CLOSED
+        if in_push_region and abs(lateral) <= (0.025 if in_contact else 0.015):
+            ahead = c + d * (along + 0.05)
+            return "push", ahead, 0.06, yaw, CLOSED
+        behind = c - d * (r + 0.045)
+        above_z = max(self.table_z + TRANSIT_HEIGHT, s.obj[2] + 0.15)
+        return self.approach(s, behind, above_z, yaw, CLOSED, low_ok=along < -(r + 0.02))
+
+    def achieved(self, s: State) -> bool:
+        return bool(self.progress(s) >= self.distance - 0.03 and s.ee[2] >= self.table_z + 0.11)
 
 
 EXPERTS: dict[str, type[ScriptedExpert]] = {

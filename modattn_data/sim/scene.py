@@ -21,13 +21,15 @@ import robosuite.macros as macros
 from robosuite.controllers import load_composite_controller_config
 from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
 from robosuite.models.arenas import TableArena
+from robosuite.models.robots.manipulators import Sawyer
 from robosuite.models.tasks import ManipulationTask
+from robosuite.robots import register_robot_class
 from robosuite.utils import transform_utils as T
 
 from modattn_data.contract import CONTROL_FREQ, RENDER_SAMPLES
 from modattn_data.contract import DEFAULT_CAMERA as WORKSPACE_CAMERA
 from modattn_data.sim.objects import OBJECT_NAMES, make_objects
-from modattn_data.sim.robots import robot_info
+from modattn_data.sim.robots import supported_robot
 
 logger = logging.getLogger(__name__)
 
@@ -96,6 +98,85 @@ def _drop_floor_reflection(arena: TableArena) -> None:
             material.set("reflectance", str(FLOOR_REFLECTANCE))
 
 
+def _shell_inertia_for_visual_meshes(model) -> int:
+    """Give the meshes that only visual geoms use (no contacts) MuJoCo's shell inertia.
+
+    MuJoCo 3.8 refuses to compile a mesh whose enclosed volume is too small to carry inertia
+    ("mesh volume is too small: robot0_head_1. Try setting inertia to shell"); robosuite 1.5.1's
+    Sawyer has such meshes among its visual geoms. Their bodies have explicit inertials, so the
+    setting changes no dynamics. Returns the number of meshes changed."""
+    visual, colliding = set(), set()
+    for geom in model.worldbody.iter("geom"):
+        mesh = geom.get("mesh")
+        if mesh is None:
+            continue
+        if geom.get("contype") == "0" and geom.get("conaffinity") == "0":
+            visual.add(mesh)
+        else:
+            colliding.add(mesh)
+    n = 0
+    for mesh in model.asset.iter("mesh"):
+        if mesh.get("name") in visual - colliding:
+            mesh.set("inertia", "shell")
+            n += 1
+    return n
+
+
+@register_robot_class("FixedBaseRobot")
+class SawyerShellInertia(Sawyer):
+    """robosuite's Sawyer model, with the visual meshes' inertia set to shells so that MuJoCo 3.8
+    compiles it (see `_shell_inertia_for_visual_meshes`). Registered with robosuite's own
+    robot-registration API under this class name; `make_env("sawyer")` builds it."""
+
+    def __init__(self, idn=0):
+        super().__init__(idn=idn)
+        _shell_inertia_for_visual_meshes(self)
+
+
+def _exclude_static_link_contacts(robot_model, task: ManipulationTask) -> int:
+    """Exclude contacts between the robot's jointless (static) links and their moving children.
+
+    MuJoCo filters parent-child contacts, except where the parent is fused into the world body:
+    the robot's fixed base links are, so robosuite 1.5.1's Sawyer collides its first link
+    (`link0_collision`) with its own base cylinder (`base_col`) and joint 1 cannot turn. On the
+    other arms the excluded pair never touches. Returns the number of pairs excluded."""
+    n = 0
+    for body in robot_model.worldbody.iter("body"):
+        if body.find("joint") is not None or body.find("freejoint") is not None:
+            continue
+        if not any(g.get("contype") != "0" or g.get("conaffinity") != "0" for g in body.findall("geom")):
+            continue
+        for child in body.findall("body"):
+            if child.find("joint") is not None:
+                exclude = ET.SubElement(task.contact, "exclude")
+                exclude.set("body1", body.get("name"))
+                exclude.set("body2", child.get("name"))
+                n += 1
+    return n
+
+
+def _controller_frame_on_base(robot_model) -> None:
+    """Put the arm controller's reference site (`<prefix>right_center`) on the robot's base body.
+
+    robosuite's OSC reads "base frame" goals in the frame of that site. In robosuite 1.5.1's IIWA
+    model it sits on `link_1`, 15 cm above the base and turning with joint 1, so base-frame goals
+    (the recorded actions, the labels' FK frame) land 15 cm off and rotated by the first joint.
+    On every other arm here the site already coincides with the base body; this is a no-op there.
+    """
+    name = f"{robot_model.naming_prefix}right_center"
+    root = robot_model.root_body
+    for body in robot_model.worldbody.iter("body"):
+        for site in body.findall("site"):
+            if site.get("name") == name and body.get("name") != root:
+                body.remove(site)
+                site.set("pos", "0 0 0")
+                site.attrib.pop("quat", None)
+                base = next(b for b in robot_model.worldbody.iter("body") if b.get("name") == root)
+                base.append(site)
+                logger.debug("moved %s from %s to the base body %s", name, body.get("name"), root)
+                return
+
+
 class ModAttnTableEnv(ManipulationEnv):
     """Table-top scene with six objects; the layout is drawn from `self.layout_rng`."""
 
@@ -127,6 +208,7 @@ class ModAttnTableEnv(ManipulationEnv):
     def _load_model(self):
         super()._load_model()
         robot_model = self.robots[0].robot_model
+        _controller_frame_on_base(robot_model)
         robot_model.set_base_xpos(robot_model.base_xpos_offset["table"](TABLE_SIZE[0]))
         arena = TableArena(
             table_full_size=TABLE_SIZE, table_friction=(0.5, 5e-3, 1e-4), table_offset=(0, 0, TABLE_TOP_Z)
@@ -145,6 +227,7 @@ class ModAttnTableEnv(ManipulationEnv):
             mujoco_objects=list(self.objects.values()),
         )
         _set_render_samples(self.model, self.render_samples)
+        _exclude_static_link_contacts(robot_model, self.model)
 
     def _setup_references(self):
         super()._setup_references()
@@ -328,13 +411,13 @@ def make_env(
     **kwargs,
 ) -> ModAttnTableEnv:
     """Build the scene for a robot given by its short name (see `modattn_data.sim.robots.ROBOTS`)."""
-    info = robot_info(robot)
+    info = supported_robot(robot)
     if camera_size < 16 or camera_size > 2048:
         raise ValueError(f"camera size must be between 16 and 2048 pixels, got {camera_size}")
     kwargs.setdefault("controller_configs", osc_absolute_controller_config(info.robosuite_name))
     kwargs.setdefault("gripper_types", info.gripper)
     env = ModAttnTableEnv(
-        robots=info.robosuite_name,
+        robots=info.scene_robot or info.robosuite_name,
         camera_names=tuple(cameras),
         camera_size=camera_size,
         render_samples=render_samples,

@@ -1,0 +1,191 @@
+"""The reactive experts: recovery from perturbations, goals that depend on state (not time), states
+with no sound action, and the robots robosuite names (built without cameras, panda unless said)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from modattn_data.errors import ConfigError
+from modattn_data.sim.episode import SETTLE_STEPS, reset_episode
+from modattn_data.sim.experts import make_expert
+from modattn_data.sim.robots import ROBOTS, robot_info
+from modattn_data.sim.scene import make_env
+from modattn_data.sim.tasks import TaskMonitor
+
+STEP_CAP = 400
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make_env("panda", cameras=())
+    yield e
+    e.close()
+
+
+def _start(env, task: str, target: str, seed: int):
+    """The recorder's episode start: seeded layout, settle, then the expert and the task monitor."""
+    reset_episode(env, seed)
+    hold = make_expert(task, env, target).hold_action()
+    for _ in range(SETTLE_STEPS):
+        env.step(hold)
+    expert = make_expert(task, env, target, np.random.default_rng(seed))
+    return expert, TaskMonitor(task, target).start(env)
+
+
+def _run(env, expert, monitor, until=None) -> None:
+    """Step the expert until done (or until `until(expert)` holds)."""
+    for _ in range(STEP_CAP):
+        if expert.done() or (until is not None and until(expert)):
+            return
+        env.step(expert.to_controller(expert.goal()))
+        monitor.update(env)
+
+
+def _ee(env) -> np.ndarray:
+    env.sim.forward()
+    return env.world_to_base(env.grip_site_pos_world())
+
+
+def _free_direction(expert, point_xy: np.ndarray, distance: float) -> np.ndarray:
+    """The horizontal unit direction (of 16) whose point at `distance` has the most clearance."""
+    best, best_c = None, -np.inf
+    for a in np.linspace(-np.pi, np.pi, 16, endpoint=False):
+        d = np.array([np.cos(a), np.sin(a)])
+        p = point_xy + d * distance
+        c = expert.clearance(p[None]) - 0.3 * max(0.0, np.linalg.norm(p) - 0.65)  # stay within reach
+        if c > best_c:
+            best, best_c = d, c
+    return best
+
+
+def test_recovers_when_the_arm_is_pushed_off_its_path(env):
+    """Mid-approach, a displaced goal drives the arm 5 cm sideways for 8 steps; the expert then
+    brings it back over the target and still picks it."""
+    expert, monitor = _start(env, "pick", "coke", seed=11)
+    _run(env, expert, monitor, until=lambda e: e.phase in ("lower", "descend"))
+    assert expert.phase in ("lower", "descend")
+    before = _ee(env)
+    d = _free_direction(expert, before[:2], 0.05)
+    push = np.concatenate([before + np.array([d[0], d[1], 0.0]) * 0.05, expert.goal()[3:6], [-1.0]])
+    for _ in range(8):
+        env.step(expert.to_controller(push))
+        monitor.update(env)
+    assert np.linalg.norm(_ee(env)[:2] - before[:2]) > 0.035
+    n_phases = len(expert.plan.info["phases"])
+    _run(env, expert, monitor)
+    assert not expert.failed
+    assert monitor.success, monitor.last
+    # It went back to aligning over the target before going down again.
+    later = [p for _, p in expert.plan.info["phases"][n_phases:]]
+    assert {"align", "lower", "above"} & set(later) and "lift" in later
+
+
+def test_push_recovers_when_the_arm_is_lifted_off_the_push_line(env):
+    """While pushing, the arm is driven 5 cm up and back off the line for 8 steps; the expert comes
+    back behind the target at push height and completes the push."""
+    expert, monitor = _start(env, "push", "coke", seed=6)
+    _run(env, expert, monitor, until=lambda e: e.phase == "push" and monitor.last["moved"] > 0.01)
+    assert expert.phase == "push"
+    before = _ee(env)
+    d = np.array([*expert.direction, 0.0])
+    off = before - 0.03 * d + np.array([0.0, 0.0, 0.04])
+    push = np.concatenate([off, expert.goal()[3:6], [1.0]])
+    for _ in range(8):
+        env.step(expert.to_controller(push))
+        monitor.update(env)
+    assert np.linalg.norm(_ee(env) - before) > 0.035
+    _run(env, expert, monitor)
+    assert not expert.failed, (expert.failure, monitor.last, expert.plan.info)
+    assert monitor.success, monitor.last
+    assert [p for _, p in expert.plan.info["phases"]].count("push") >= 2
+
+
+@pytest.mark.parametrize("task,target,seed", [("pick", "cube", 3), ("putdown", "pepsi", 5)])
+def test_recovers_when_the_target_moves_after_the_approach(env, task, target, seed):
+    """When the gripper is over the target, the target is moved 5 cm (its free joint set in the
+    simulator): the expert re-targets it where it now is, and the task still succeeds."""
+    expert, monitor = _start(env, task, target, seed)
+    _run(env, expert, monitor, until=lambda e: e.phase == "descend")
+    assert expert.phase == "descend"
+    obj = env.objects[target]
+    qpos = np.array(env.sim.data.get_joint_qpos(obj.joints[0]))
+    d = _free_direction(expert, expert.object_pos(target)[:2], 0.05)
+    d_world = env.base_pose[:3, :3] @ np.array([d[0], d[1], 0.0])
+    qpos[:3] += 0.05 * d_world
+    env.sim.data.set_joint_qpos(obj.joints[0], qpos)
+    env.sim.data.set_joint_qvel(obj.joints[0], np.zeros(6))
+    env.sim.forward()
+    moved_to = expert.object_pos(target)[:2].copy()
+    _run(env, expert, monitor, until=lambda e: e.phase == "lift")
+    # Grasped where it was moved to (it did not slide back under the old grasp point).
+    assert expert.phase == "lift"
+    assert np.linalg.norm(expert.object_pos(target)[:2] - moved_to) < 0.015
+    _run(env, expert, monitor)
+    assert not expert.failed
+    assert monitor.success, monitor.last
+
+
+def test_goal_depends_on_state_not_time(env):
+    """The same simulator state gives the same goal: asked twice, asked again after the episode
+    went on and the state was restored, and asked of a fresh expert."""
+    expert, _ = _start(env, "pick", "milk", seed=2)
+    for _ in range(12):
+        env.step(expert.to_controller(expert.goal()))
+    saved = env.sim.get_state().flatten()
+    g1 = expert.goal()
+    g2 = expert.goal()
+    np.testing.assert_array_equal(g1, g2)
+    for _ in range(25):
+        env.step(expert.to_controller(expert.goal()))
+    g_later = expert.goal()
+    assert np.linalg.norm(g_later[:3] - g1[:3]) > 0.01  # the state (and so the goal) did change
+    env.sim.set_state_from_flattened(saved)
+    env.sim.forward()
+    np.testing.assert_allclose(expert.goal(), g1, atol=1e-6)
+    fresh = make_expert("pick", env, "milk")
+    np.testing.assert_allclose(fresh.goal(), g1, atol=1e-6)
+    # Goals move at bounded speed: never more than the lead from the grip site.
+    assert np.linalg.norm(g1[:3] - _ee(env)) < 0.06
+
+
+def test_a_state_with_no_sound_action_is_reported(env):
+    """The target knocked off the table: the expert says so, is done, and holds the arm."""
+    expert, _ = _start(env, "pick", "bread", seed=4)
+    for _ in range(5):
+        env.step(expert.to_controller(expert.goal()))
+    assert not expert.failed and not expert.done()
+    obj = env.objects["bread"]
+    qpos = np.array(env.sim.data.get_joint_qpos(obj.joints[0]))
+    qpos[:3] = [0.0, 0.9, 0.3]  # beside the table, below its top
+    env.sim.data.set_joint_qpos(obj.joints[0], qpos)
+    env.sim.forward()
+    goal = expert.goal()
+    assert expert.failed and "off the table" in expert.failure
+    assert expert.done()
+    assert expert.plan.info["failure"] == expert.failure
+    np.testing.assert_allclose(goal[:3], _ee(env), atol=1e-6)
+    assert goal[6] == -1.0
+
+
+@pytest.mark.parametrize("robot", ["iiwa", "jaco", "sawyer"])
+def test_robosuite_arms_by_name_build_and_pick(robot):
+    """robosuite's other arms build by name (sawyer included) and their expert picks a cube."""
+    info = robot_info(robot)
+    if info.unsupported:
+        with pytest.raises(ConfigError, match="panda"):
+            make_env(robot, cameras=())
+        return
+    e = make_env(robot, cameras=())
+    try:
+        expert, monitor = _start(e, "pick", "cube", seed=3)
+        _run(e, expert, monitor)
+        assert monitor.success, (robot, monitor.last, expert.plan.info)
+    finally:
+        e.close()
+
+
+def test_unknown_robot_is_a_config_error():
+    with pytest.raises(ConfigError, match="valid robots"):
+        robot_info("r2d2")
+    assert set(ROBOTS) >= {"panda", "ur5e", "kinova3", "iiwa", "jaco", "sawyer"}
