@@ -8,7 +8,7 @@ For each (samples, threads) pair a fresh process (the thread count must be set b
 context exists) times `--frames` renders of the workspace camera and `--episodes` Panda pick
 episodes (`env.step` + rendering, no recording). If one process is much faster with 2 threads than
 with 1, one recording worker already uses both cores, which bounds the speed-up of
-`record --workers 2` (docs/record.md).
+`record --workers 2`.
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ from modattn_data.config import parse_config
 from modattn_data.contract import INSTRUCTION_SPLITS
 from modattn_data.errors import ConfigError
 from modattn_data.eval.rollout import EvalEpisode, Rollout, draw_eval_episode
-from modattn_data.sim.robots import robot_info
+from modattn_data.sim.robots import supported_robot
 from modattn_data.sim.scene import RENDER_SAMPLES
 from modattn_data.sim.tasks import TASK_NAMES
 
@@ -66,7 +66,7 @@ class EvalConfig:
         if not (p / "config.json").exists():
             raise ConfigError(f"{p} is not a saved LeRobot policy (no config.json); pass the pretrained_model folder")
         try:
-            self.robot = robot_info(self.robot).name
+            self.robot = supported_robot(self.robot).name
         except ValueError as e:
             raise ConfigError(str(e)) from None
         if self.task not in (*TASK_NAMES, "all"):

@@ -82,7 +82,7 @@ from modattn_data.record.video_codecs import (
     rgb_encoder,
 )
 from modattn_data.sim.instructions import generate
-from modattn_data.sim.robots import robot_info
+from modattn_data.sim.robots import robot_info, supported_robot
 from modattn_data.sim.scene import FLOOR_REFLECTANCE, RENDER_SAMPLES
 
 logger = logging.getLogger(__name__)
@@ -100,7 +100,7 @@ class ExpertError(ModAttnError, RuntimeError):
 class RecordConfig:
     """Record scripted demonstrations as a LeRobot v3.0 dataset."""
 
-    # Robot short name (panda, ur5e, kinova3; also iiwa, jaco, untested).
+    # Robot short name: panda, ur5e, kinova3 (tested); iiwa, sawyer also work; jaco is refused (its gripper drops the cans).
     robot: str = "panda"
     # Task type: pick, push, putdown, or all (episodes cycle through the three).
     task: str = "all"
@@ -141,7 +141,7 @@ class RecordConfig:
 
     def validate(self) -> None:
         try:
-            self.robot = robot_info(self.robot).name
+            self.robot = supported_robot(self.robot).name
         except ValueError as e:
             raise ConfigError(str(e)) from None
         if self.task not in (*TASK_NAMES, "all"):

@@ -49,7 +49,7 @@ WORKSPACE_CAMERA_FOVY = 50.0
 # Multisample anti-aliasing of camera images. MuJoCo's default is 4; without a GPU, Mesa's llvmpipe
 # then spends most of a frame on the 4 samples per pixel and spreads it over every core, so one
 # recording process fills the machine. 0 renders a 224 px frame ~1.8x faster on one core
-# (`benchmarks/render_threads.py`, docs/record.md) at a mean image change of about 1/255.
+# (`benchmarks/render_threads.py`) at a mean image change of about 1/255.
 DEFAULT_RENDER_SAMPLES = 0
 FLOOR_REFLECTANCE = 0.0  # robosuite's arena floor has 0.01; see _drop_floor_reflection
 
@@ -91,7 +91,7 @@ def _drop_floor_reflection(arena: TableArena) -> None:
     MuJoCo draws a reflective plane by rendering the whole scene a second time, mirrored. For the
     floor's 0.01 reflectance that costs a second pass of software rendering on every frame (with
     4 samples on one llvmpipe thread, `benchmarks/render_threads.py` gave 57.8 ms per 224 px frame
-    with the reflection and 35.6 ms without; docs/record.md) for a barely visible effect.
+    with the reflection and 35.6 ms without) for a barely visible effect.
     """
     for material in arena.asset.iter("material"):
         if material.get("name") == "floorplane":
