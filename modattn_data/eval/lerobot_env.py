@@ -20,7 +20,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from modattn_data.contract import INSTRUCTION_SPLITS, RENDER_SAMPLES, TASK_NAMES
+from modattn_data.contract import CAMERA_SIZE_BOUNDS, INSTRUCTION_SPLITS, RENDER_SAMPLES, TASK_NAMES
 from modattn_data.errors import ConfigError
 from modattn_data.sim.robots import ROBOTS, robot_info
 
@@ -66,8 +66,9 @@ class ModAttnEnvConfig(EnvConfig):
             raise ConfigError(f"--env.instructions must be one of {', '.join(INSTRUCTION_SPLITS)}, got {self.instructions!r}")
         if self.render_samples not in RENDER_SAMPLES:
             raise ConfigError(f"--env.render_samples must be one of {RENDER_SAMPLES}, got {self.render_samples}")
-        if not 16 <= self.camera_size <= 2048:
-            raise ConfigError(f"--env.camera_size must be between 16 and 2048 pixels, got {self.camera_size}")
+        lo, hi = CAMERA_SIZE_BOUNDS
+        if not lo <= self.camera_size <= hi:
+            raise ConfigError(f"--env.camera_size must be between {lo} and {hi} pixels, got {self.camera_size}")
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(7,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(info.arm_dof + 1,)),
