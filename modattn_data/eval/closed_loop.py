@@ -25,11 +25,9 @@ from tqdm import tqdm
 
 from modattn_data.cli import echo
 from modattn_data.config import parse_config
-from modattn_data.contract import INSTRUCTION_SPLITS
 from modattn_data.errors import ConfigError
 from modattn_data.eval.rollout import EvalEpisode, Rollout, draw_eval_episode
-from modattn_data.sim.robots import supported_robot
-from modattn_data.sim.scene import RENDER_SAMPLES
+from modattn_data.sim.options import check_scene_options
 from modattn_data.sim.tasks import TASK_NAMES
 
 logger = logging.getLogger(__name__)
@@ -65,18 +63,7 @@ class EvalConfig:
         p = Path(self.policy)
         if not (p / "config.json").exists():
             raise ConfigError(f"{p} is not a saved LeRobot policy (no config.json); pass the pretrained_model folder")
-        try:
-            self.robot = supported_robot(self.robot).name
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
-        if self.task not in (*TASK_NAMES, "all"):
-            raise ConfigError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
-        if self.episodes < 1:
-            raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.instructions not in INSTRUCTION_SPLITS:
-            raise ConfigError(f"--instructions must be one of {', '.join(INSTRUCTION_SPLITS)}")
-        if self.render_samples not in RENDER_SAMPLES:
-            raise ConfigError(f"--render-samples must be one of {', '.join(map(str, RENDER_SAMPLES))}, got {self.render_samples}")
+        self.robot = check_scene_options(self.robot, self.task, self.episodes, self.instructions, self.render_samples)
 
     @property
     def tasks(self) -> tuple[str, ...]:

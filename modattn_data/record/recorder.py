@@ -60,7 +60,6 @@ from modattn_data.contract import (
     ACTION_NAMES,
     CAMERA_SIZE_BOUNDS,
     GRIPPER_STATE_NAME,
-    INSTRUCTION_SPLITS,
     OBJECT_NAMES,
     SIM_EE_POS,
     SIM_LAYOUT_SEED,
@@ -82,8 +81,9 @@ from modattn_data.record.video_codecs import (
     rgb_encoder,
 )
 from modattn_data.sim.instructions import generate
-from modattn_data.sim.robots import robot_info, supported_robot
-from modattn_data.sim.scene import FLOOR_REFLECTANCE, RENDER_SAMPLES
+from modattn_data.sim.options import check_scene_options
+from modattn_data.sim.robots import robot_info
+from modattn_data.sim.scene import FLOOR_REFLECTANCE
 
 logger = logging.getLogger(__name__)
 
@@ -140,14 +140,7 @@ class RecordConfig:
     quiet: bool = False
 
     def validate(self) -> None:
-        try:
-            self.robot = supported_robot(self.robot).name
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
-        if self.task not in (*TASK_NAMES, "all"):
-            raise ConfigError(f"unknown task {self.task!r}; valid tasks: {', '.join(TASK_NAMES)}, all")
-        if self.episodes < 1:
-            raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
+        self.robot = check_scene_options(self.robot, self.task, self.episodes, self.instructions, self.render_samples)
         if not self.root:
             raise ConfigError("--root is required: the directory the dataset is written to")
         lo, hi = CAMERA_SIZE_BOUNDS
@@ -157,12 +150,8 @@ class RecordConfig:
             raise ConfigError(f"--camera-size must be even (video encoding needs it), got {self.camera_size}")
         if self.workers < 1:
             raise ConfigError(f"--workers must be >= 1, got {self.workers}")
-        if self.render_samples not in RENDER_SAMPLES:
-            raise ConfigError(f"--render-samples must be one of {', '.join(map(str, RENDER_SAMPLES))}, got {self.render_samples}")
         if self.video_codec not in VIDEO_CODECS:
             raise ConfigError(f"--video-codec must be one of {', '.join(VIDEO_CODECS)}, got {self.video_codec!r}")
-        if self.instructions not in INSTRUCTION_SPLITS:
-            raise ConfigError(f"--instructions must be one of {', '.join(INSTRUCTION_SPLITS)}, got {self.instructions!r}")
         if not self.cameras:
             raise ConfigError("at least one camera is needed (--cameras workspace)")
         if self.executor not in ("local", "slurm"):
