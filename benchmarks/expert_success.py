@@ -2,6 +2,10 @@
 
     python benchmarks/expert_success.py --robots panda ur5e kinova3 --tasks pick push putdown --episodes 50 \
         --json docs/expert_success.json
+    python benchmarks/expert_success.py --robots panda --episodes 50 --noise dart --json docs/expert_success_dart.json
+
+`--noise` runs the experts under `record --noise`'s perturbations (DART): how often they still
+succeed is how many attempts a noisy recording discards.
 
 The experts are reactive (`modattn_data.sim.experts`): every goal is decided from the simulator
 state of that step by a phase machine, not replayed from a plan made at the start. The table gives,
@@ -23,6 +27,7 @@ import time
 import numpy as np
 
 from modattn_data.sim.episode import run_expert_episode
+from modattn_data.sim.noise import NoiseSpec
 from modattn_data.sim.objects import OBJECT_NAMES
 from modattn_data.sim.scene import make_env
 from modattn_data.sim.tasks import TASK_NAMES
@@ -34,9 +39,11 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", nargs="+", default=list(TASK_NAMES))
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", default="none", help="noise injection as `record --noise` takes it (none, dart, key=value,...)")
     p.add_argument("--json", help="also write the table as JSON here")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    noise = NoiseSpec.parse(args.noise)
     table: dict = {}
     t_start = time.time()
     for robot in args.robots:
@@ -48,7 +55,7 @@ def main(argv=None) -> int:
                 seed = args.seed * 100_000 + ep
                 rng = np.random.default_rng(seed)
                 target = OBJECT_NAMES[int(rng.integers(len(OBJECT_NAMES)))]
-                result = run_expert_episode(env, task, target, seed)
+                result = run_expert_episode(env, task, target, seed, noise=noise)
                 ok += result.success
                 frames += result.num_frames
                 reason = result.plan_info.get("failure")
@@ -76,6 +83,7 @@ def main(argv=None) -> int:
         commit = ""
     table["_meta"] = {
         "command": "python benchmarks/expert_success.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "noise": noise.to_dict() if noise else None,
         "experts": "reactive: each goal decided from the current simulator state (phase machine, modattn_data.sim.experts)",
         "commit": commit, "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "seconds": round(time.time() - t_start),

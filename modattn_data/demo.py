@@ -11,9 +11,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shlex
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -23,7 +20,8 @@ import numpy as np
 
 from modattn_data.cli import echo, run_command
 from modattn_data.config import parse_config
-from modattn_data.errors import ConfigError, ModAttnError
+from modattn_data.errors import ConfigError
+from modattn_data.runner import Step, bin_path
 
 logger = logging.getLogger("modattn.demo")
 
@@ -51,38 +49,6 @@ class DemoConfig:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if not 16 <= self.camera_size <= 2048:
             raise ConfigError(f"--camera-size must be between 16 and 2048 pixels, got {self.camera_size}")
-
-
-class StepFailed(ModAttnError):
-    """A demo step's command failed; the message holds the end of its log."""
-
-
-class Step:
-    def __init__(self, out: Path):
-        self.logs = out / "logs"
-        self.logs.mkdir(parents=True, exist_ok=True)
-        self.times: dict[str, float] = {}
-
-    def run(self, name: str, cmd: list[str], done: Path | None = None) -> None:
-        if done is not None and done.exists():
-            logger.info("[%s] already done (%s), skipping", name, done)
-            self.times[name] = 0.0
-            return
-        log = self.logs / f"{name}.log"
-        logger.info("[%s] %s", name, " ".join(shlex.quote(c) for c in cmd))
-        t0 = time.time()
-        with open(log, "w") as fh:
-            proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=os.environ.copy())
-        self.times[name] = time.time() - t0
-        if proc.returncode != 0:
-            tail = "".join(open(log).readlines()[-25:])
-            raise StepFailed(f"demo step '{name}' failed (exit {proc.returncode}); last lines of {log}:\n{tail}")
-        logger.info("[%s] done in %.0fs (log: %s)", name, self.times[name], log)
-
-
-def bin_path(name: str) -> str:
-    here = Path(sys.executable).parent
-    return str(here / name) if (here / name).exists() else name
 
 
 def label_check(labeled: Path) -> dict:

@@ -298,6 +298,7 @@ def test_resume_refuses_other_settings_and_says_which(reference):
         (dict(seed=7), "seed: dataset has 0, this run asks for 7"),
         (dict(render_samples=4), "render: dataset has {'samples': 0"),
         (dict(video_codec="libsvtav1"), "video_codec: dataset has 'h264', this run asks for 'libsvtav1'"),
+        (dict(noise="dart"), "noise: dataset has None, this run asks for {'pos_std': 0.01"),
     ]:
         with pytest.raises(ConfigError, match="cannot resume") as e:
             record(_cfg(reference, episodes=4, resume=True, **change))
@@ -361,6 +362,9 @@ def test_expert_that_keeps_failing_gives_a_clear_error(tmp_path, monkeypatch):
         (["--robot", "panda", "--video-codec", "vp9", "--root", "X"], "--video-codec must be one of h264, libsvtav1"),
         (["--robot", "panda", "--executor", "k8s", "--root", "X"], "--executor must be local or slurm"),
         (["--robot", "panda", "--executor", "slurm", "--root", "X"], "--executor slurm needs --slurm-partition"),
+        (["--robot", "panda", "--noise", "dart,push=3", "--root", "X"], "--noise: cannot read 'push=3'; use none, dart"),
+        (["--robot", "panda", "--noise", "pos_std=big", "--root", "X"], "--noise: pos_std='big' is not a number"),
+        (["--robot", "panda", "--noise", "push_prob=2", "--root", "X"], "push_prob must be in [0, 1]"),
     ],
 )
 def test_bad_inputs_give_clear_errors(args, message, tmp_path, capsys):

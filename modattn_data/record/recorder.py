@@ -81,6 +81,7 @@ from modattn_data.record.video_codecs import (
     rgb_encoder,
 )
 from modattn_data.sim.instructions import generate
+from modattn_data.sim.noise import NoiseSpec
 from modattn_data.sim.options import check_scene_options
 from modattn_data.sim.robots import robot_info
 from modattn_data.sim.scene import FLOOR_REFLECTANCE
@@ -136,11 +137,16 @@ class RecordConfig:
     resume: bool = False
     # Which instruction phrasings to draw from: train, eval (held-out phrasings) or all.
     instructions: str = "train"
+    # Noise injection (DART): none, dart, or key=value pairs over dart's values, e.g.
+    # dart,push_prob=0.05 (keys pos_std, push_prob, push_size LO:HI, push_steps, max_down, calm_radius, calm_scale; see
+    # modattn_data/sim/noise.py). The arm executes the perturbed goal; `action` is the expert's clean one.
+    noise: str = "none"
     # Disable the progress bar.
     quiet: bool = False
 
     def validate(self) -> None:
         self.robot = check_scene_options(self.robot, self.task, self.episodes, self.instructions, self.render_samples)
+        NoiseSpec.parse(self.noise)  # refuses a bad --noise before anything runs
         if not self.root:
             raise ConfigError("--root is required: the directory the dataset is written to")
         lo, hi = CAMERA_SIZE_BOUNDS
@@ -177,6 +183,15 @@ class RecordConfig:
     @property
     def tasks(self) -> tuple[str, ...]:
         return TASK_NAMES if self.task == "all" else (self.task,)
+
+    @property
+    def noise_spec(self) -> NoiseSpec | None:
+        return NoiseSpec.parse(self.noise)
+
+    @property
+    def noise_meta(self) -> dict | None:
+        spec = self.noise_spec
+        return spec.to_dict() if spec else None
 
     @property
     def render_meta(self) -> dict:
@@ -280,6 +295,7 @@ class EpisodeRecorder:
             "objects": list(OBJECT_NAMES),
             "instructions": cfg.instructions,
             "seed": cfg.seed,
+            "noise": cfg.noise_meta,
             "action": "absolute grip-site goal [x, y, z, roll, pitch, yaw (extrinsic xyz, rad), gripper (-1 open, +1 closed)] in the robot base frame",
             "frame": "robot base (robot0_base body), metres",
         }
@@ -331,6 +347,7 @@ class EpisodeRecorder:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.parent.mkdir(parents=True, exist_ok=True)
         dataset = LeRobotDataset.create(root=tmp, **self.create_kwargs())
+        noise = cfg.noise_spec
         seed = 0
 
         def on_step(obs: dict, goal: np.ndarray) -> None:
@@ -352,7 +369,7 @@ class EpisodeRecorder:
         try:
             for attempt in range(MAX_ATTEMPTS):
                 seed = spec.layout_seed(cfg, attempt)
-                result = run_expert_episode(env, spec.task, spec.target, seed, on_step=on_step)
+                result = run_expert_episode(env, spec.task, spec.target, seed, on_step=on_step, noise=noise)
                 if result.success:
                     break
                 logger.debug("episode %d attempt %d failed (%s)", index, attempt, result.final_state)
@@ -519,6 +536,7 @@ def _check_compatible(cfg: RecordConfig, root: Path, recording: dict | None) -> 
         ("instructions", cfg.instructions),
         ("render", cfg.render_meta),
         ("video_codec", cfg.video_codec),
+        ("noise", cfg.noise_meta),
     ):
         if recording.get(key) != new:
             problems.append(f"{key}: dataset has {recording.get(key)!r}, this run asks for {new!r}")

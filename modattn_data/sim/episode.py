@@ -3,6 +3,9 @@
 The recorder and the benchmarks share this loop. `on_step` receives each control step's data
 *before* the action is applied (observation → action), with simulator ground truth read after
 `sim.forward()` so that body positions match the joint positions (see design.md).
+
+With `noise` (`modattn_data.sim.noise`, DART) the arm executes the expert's goal plus a seeded
+perturbation, while `on_step` still receives the expert's clean goal for the observed state.
 """
 
 from __future__ import annotations
@@ -13,10 +16,13 @@ from typing import Callable
 import numpy as np
 
 from modattn_data.sim.experts import make_expert
+from modattn_data.sim.noise import GoalPerturbation, NoiseSpec
+from modattn_data.sim.objects import OBJECT_NAMES
 from modattn_data.sim.scene import ModAttnTableEnv
 from modattn_data.sim.tasks import TaskMonitor
 
 SETTLE_STEPS = 5
+NOISE_STREAM = 7  # the perturbations' generator: SeedSequence([layout seed, NOISE_STREAM])
 
 
 @dataclass
@@ -45,6 +51,7 @@ def run_expert_episode(
     seed: int,
     on_step: Callable[[dict, np.ndarray], None] | None = None,
     max_extra_steps: int = 0,
+    noise: NoiseSpec | None = None,
 ) -> EpisodeResult:
     obs = reset_episode(env, seed)
     # Let the objects settle on the table while the arm holds its pose (not recorded).
@@ -53,13 +60,19 @@ def run_expert_episode(
         obs, _, _, _ = env.step(hold)
     expert = make_expert(task, env, target, np.random.default_rng(seed))
     monitor = TaskMonitor(task, target).start(env)
+    target_index = OBJECT_NAMES.index(target)
+    perturb = GoalPerturbation(noise, np.random.default_rng([seed, NOISE_STREAM])) if noise else None
     n = 0
     while not expert.done():
         goal = expert.goal()
         if on_step is not None:
             env.sim.forward()
             on_step(obs, goal)
-        obs, _, _, _ = env.step(expert.to_controller(goal))
+        executed = goal
+        if perturb is not None:
+            near = np.linalg.norm(env.grip_site_pos_world() - env.object_pos_world()[target_index]) < noise.calm_radius
+            executed = perturb.apply(goal, calm=near)
+        obs, _, _, _ = env.step(expert.to_controller(executed))
         monitor.update(env)
         n += 1
     return EpisodeResult(

@@ -42,10 +42,13 @@ TABLE_TOP_Z = 0.8
 PLACEMENT_X = (-0.17, 0.10)
 PLACEMENT_Y = (-0.24, 0.24)
 MIN_GAP = 0.035  # free space between two objects' footprints, metres
-# Camera in front of the table, looking back at the robot and down on the workspace.
-WORKSPACE_CAMERA_POS = np.array([0.75, 0.0, 1.55])
-WORKSPACE_CAMERA_LOOKAT = np.array([-0.12, 0.0, 0.82])
-WORKSPACE_CAMERA_FOVY = 50.0
+# Camera in front of the table, looking back at the robot and steeply down on the workspace. It frames
+# the work: at 128 px the placement region spans about 77% of the image width (rows 45-95), every
+# expert's grip-site path stays inside the image, and the red cube is 8-14 px wide
+# (`benchmarks/camera_framing.py`).
+WORKSPACE_CAMERA_POS = np.array([0.30, 0.0, 1.75])
+WORKSPACE_CAMERA_LOOKAT = np.array([-0.04, 0.0, 0.86])
+WORKSPACE_CAMERA_FOVY = 36.0
 # Multisample anti-aliasing of camera images. MuJoCo's default is 4; without a GPU, Mesa's llvmpipe
 # then spends most of a frame on the 4 samples per pixel and spreads it over every core, so one
 # recording process fills the machine. 0 renders a 224 px frame ~1.8x faster on one core

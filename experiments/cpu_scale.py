@@ -1,0 +1,279 @@
+"""The closed-loop experiment at CPU scale: record -> label -> train -> (DAgger rounds) -> evaluate,
+Panda, all three tasks, fixed seeds, on 2 CPU cores.
+
+    python experiments/cpu_scale.py --out runs/cpu_scale                 # every step, in order
+    python experiments/cpu_scale.py --out runs/cpu_scale --step record   # one step (record, label,
+                                # train, heldout, dagger, eval, report, ship)
+
+Every step is the real command a user would type (`modattn-data record / label / eval`,
+`lerobot-train`, `python -m modattn_data.eval.module_errors`); its output goes to
+`<out>/logs/<step>.log` and its command line to `<out>/steps.json`. A step whose result exists is
+skipped, and an interrupted step continues: `record --resume` keeps every finished episode,
+`lerobot-train --resume` goes on from the last checkpoint (saved every `--save-freq` steps). So a
+run longer than one sitting is a sequence of calls of this script, each well under 2.5 hours on 2
+cores (record 400 episodes ~30 min, train 6000 steps ~25 min, eval 90 episodes ~15 min).
+
+Steps:
+* record  — `--episodes` demonstrations (train phrasings) with `--noise` (DART) at `--camera-size`;
+* label   — the labels the policy trains on (the recording carries its camera calibration);
+* train   — ModAttn, small preset, `--steps` steps of batch `--batch-size`, cosine schedule;
+* heldout — `--heldout-episodes` new demonstrations (another seed, held-out phrasings, no noise),
+            labelled, and the module errors of the checkpoint on them: the offline figure that the
+            closed-loop TAR3D is compared with;
+* dagger  — `--dagger-rounds` rounds: the latest checkpoint drives (`record --policy --beta`), the
+            reactive expert labels every frame, the episodes are labelled and added to the training
+            data, and training continues from the checkpoint for `--dagger-steps` steps;
+* eval    — `modattn-data eval`, `--eval-episodes-per-task` per task, new layouts, held-out phrasings;
+* report  — `docs/results/cpu_scale.md` and `.json`: commands, commit, machine, step times and
+            every figure;
+* ship    — copies the final `pretrained_model` to `--ship-to` (default `checkpoints/panda_small`)
+            with a README naming the command and data that trained it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from modattn_data.cli import echo, run_command
+from modattn_data.config import parse_config
+from modattn_data.errors import ConfigError
+from modattn_data.lerobot_compat import tracking_off
+from modattn_data.runner import Step, bin_path
+
+logger = logging.getLogger("modattn.experiments.cpu_scale")
+
+STEPS = ("record", "label", "train", "heldout", "dagger", "eval", "report", "ship")
+REPO_ID = "modattn/panda_all"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class CpuScaleConfig:
+    """Record, label, train, (DAgger), evaluate the Panda at CPU scale; see the module docstring."""
+
+    out: str = "runs/cpu_scale"
+    # all, or one of record, label, train, heldout, dagger, eval, report, ship.
+    step: str = "all"
+    robot: str = "panda"
+    episodes: int = 400
+    camera_size: int = 128
+    noise: str = "dart"
+    seed: int = 0
+    workers: int = 2
+    steps: int = 6000
+    batch_size: int = 32
+    lr: float = 1e-3
+    save_freq: int = 1000
+    heldout_episodes: int = 30
+    heldout_seed: int = 1
+    dagger_rounds: int = 0
+    dagger_episodes: int = 90
+    dagger_beta: float = 0.5
+    dagger_steps: int = 2000
+    eval_episodes_per_task: int = 30
+    eval_seed: int = 0
+    # Where `ship` puts the final checkpoint (the repository's checkpoints/panda_small by default).
+    ship_to: str = str(ROOT / "checkpoints" / "panda_small")
+    # Where `report` writes cpu_scale.md / cpu_scale.json.
+    results: str = str(ROOT / "docs" / "results")
+
+    def validate(self) -> None:
+        if self.step not in ("all", *STEPS):
+            raise ConfigError(f"--step must be all or one of {', '.join(STEPS)}, got {self.step!r}")
+        for name in ("episodes", "steps", "batch_size", "save_freq", "eval_episodes_per_task", "workers"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.dagger_rounds < 0:
+            raise ConfigError(f"--dagger-rounds must be >= 0, got {self.dagger_rounds}")
+        if not 0.0 <= self.dagger_beta <= 1.0:
+            raise ConfigError(f"--dagger-beta must be in [0, 1], got {self.dagger_beta}")
+
+
+class Experiment:
+    def __init__(self, cfg: CpuScaleConfig):
+        self.cfg = cfg
+        self.out = Path(cfg.out).resolve()
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.runner = Step(self.out)
+        self.mdata = bin_path("modattn-data")
+        self.data = self.out / "data" / f"{cfg.robot}_all"
+        self.labeled = self.out / "data" / f"{cfg.robot}_all_labeled"
+        self.heldout = self.out / "data" / f"{cfg.robot}_heldout"
+        self.heldout_labeled = self.out / "data" / f"{cfg.robot}_heldout_labeled"
+        self.state_file = self.out / "steps.json"
+        self.state = json.loads(self.state_file.read_text()) if self.state_file.exists() else {}
+
+    # -- bookkeeping ----------------------------------------------------------------------------
+    def run(self, name: str, cmd: list[str], done: Path | None = None) -> None:
+        self.runner.run(name, cmd, done)
+        entry = self.state.setdefault(name, {})
+        entry["command"] = " ".join(self.runner.commands[name])
+        if self.runner.times[name] > 0:  # ran now (a skipped step keeps the time it took when it ran)
+            entry["seconds"] = round(self.runner.times[name], 1)
+            entry["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
+        self.state_file.write_text(json.dumps(self.state, indent=2) + "\n")
+
+    def train_dir(self, stage: str = "base") -> Path:
+        return self.out / "train" / stage
+
+    def final_checkpoint(self) -> Path:
+        rounds = self.cfg.dagger_rounds
+        stage = f"dagger_{rounds}" if rounds else "base"
+        return self.train_dir(stage) / "checkpoints" / "last" / "pretrained_model"
+
+    def train_cmd(self, root: Path, out_dir: Path, steps: int, init: Path | None = None) -> list[str]:
+        """lerobot-train, or its --resume when `out_dir` holds a checkpoint."""
+        last = out_dir / "checkpoints" / "last" / "pretrained_model"
+        if (last / "train_config.json").exists():
+            return [bin_path("lerobot-train"), f"--config_path={last / 'train_config.json'}", "--resume=true"]
+        cmd = [bin_path("lerobot-train")]
+        cmd += [f"--policy.path={init}"] if init is not None else ["--policy.type=modattn", "--policy.preset=small",
+                                                                   f"--policy.image_size={self.cfg.camera_size}"]
+        cmd += [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={root}", "--dataset.video_backend=pyav",
+                "--policy.device=cpu", "--policy.push_to_hub=false", tracking_off(),
+                "--policy.scheduler=cosine", f"--policy.optimizer_lr={self.cfg.lr}",
+                f"--steps={steps}", f"--batch_size={self.cfg.batch_size}", "--num_workers=1",
+                f"--save_freq={min(self.cfg.save_freq, steps)}", f"--log_freq={max(1, min(200, steps // 20))}",
+                f"--seed={self.cfg.seed}", f"--output_dir={out_dir}", f"--job_name=cpu_scale_{out_dir.name}"]
+        if init is None:
+            cmd.append("--policy.curriculum_max_steps=300")
+        return cmd
+
+    @staticmethod
+    def _done_training(out_dir: Path, steps: int) -> Path:
+        return out_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "config.json"
+
+    # -- the steps ---------------------------------------------------------------------------------
+    def record(self) -> None:
+        c = self.cfg
+        cmd = [self.mdata, "record", "--robot", c.robot, "--task", "all", "--episodes", str(c.episodes),
+               "--root", str(self.data), "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
+               "--workers", str(c.workers), "--seed", str(c.seed), "--noise", c.noise, "--quiet"]
+        if self.data.exists() or Path(str(self.data) + ".shards").exists():
+            cmd.append("--resume")
+        done = self.data / "meta" / "info.json"
+        if done.exists() and json.loads(done.read_text())["total_episodes"] < c.episodes:
+            done = None  # extend it
+        self.run("record", cmd, done)
+
+    def label(self) -> None:
+        self.run("label", [self.mdata, "label", "--root", str(self.data), "--out", str(self.labeled), "--preview", "4"],
+                 done=self.labeled / "meta" / "info.json")
+
+    def train(self) -> None:
+        out_dir = self.train_dir("base")
+        self.run("train", self.train_cmd(self.labeled, out_dir, self.cfg.steps),
+                 done=self._done_training(out_dir, self.cfg.steps))
+
+    def heldout_step(self) -> None:
+        c = self.cfg
+        self.run("heldout_record", [self.mdata, "record", "--robot", c.robot, "--task", "all",
+                                    "--episodes", str(c.heldout_episodes), "--root", str(self.heldout),
+                                    "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
+                                    "--workers", str(c.workers), "--seed", str(c.heldout_seed),
+                                    "--instructions", "eval", "--quiet"],
+                 done=self.heldout / "meta" / "info.json")
+        self.run("heldout_label", [self.mdata, "label", "--root", str(self.heldout), "--out", str(self.heldout_labeled)],
+                 done=self.heldout_labeled / "meta" / "info.json")
+        result = self.out / "heldout_module_errors.json"
+        self.run("heldout_module_errors", [sys.executable, "-m", "modattn_data.eval.module_errors",
+                                           "--policy", str(self.final_checkpoint()), "--root", str(self.heldout_labeled),
+                                           "--repo-id", REPO_ID, "--json", str(result)], done=result)
+
+    def dagger(self) -> None:
+        c = self.cfg
+        init = self.train_dir("base") / "checkpoints" / "last" / "pretrained_model"
+        root = self.labeled
+        for k in range(1, c.dagger_rounds + 1):
+            raw = self.out / "data" / f"dagger_{k}"
+            lab = self.out / "data" / f"dagger_{k}_labeled"
+            merged = self.out / "data" / f"train_round_{k}"
+            self.run(f"dagger_{k}_record", [self.mdata, "record", "--robot", c.robot, "--task", "all",
+                                            "--episodes", str(c.dagger_episodes), "--root", str(raw),
+                                            "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
+                                            "--seed", str(100 + k), "--policy", str(init),
+                                            "--beta", str(c.dagger_beta), "--quiet"],
+                     done=raw / "meta" / "info.json")
+            self.run(f"dagger_{k}_label", [self.mdata, "label", "--root", str(raw), "--out", str(lab)],
+                     done=lab / "meta" / "info.json")
+            self.run(f"dagger_{k}_merge", [bin_path("lerobot-edit-dataset"), f"--repo_id={REPO_ID}",
+                                           f"--new_repo_id={REPO_ID}", f"--root={merged}",
+                                           "--operation.type=merge",
+                                           f"--operation.repo_ids=['{REPO_ID}', '{REPO_ID}']",
+                                           f"--operation.roots=['{root}', '{lab}']"],
+                     done=merged / "meta" / "info.json")
+            out_dir = self.train_dir(f"dagger_{k}")
+            self.run(f"dagger_{k}_train", self.train_cmd(merged, out_dir, c.dagger_steps, init=init),
+                     done=self._done_training(out_dir, c.dagger_steps))
+            init, root = out_dir / "checkpoints" / "last" / "pretrained_model", merged
+
+    def eval(self) -> None:
+        c = self.cfg
+        out = self.out / "eval" / ("final" if c.dagger_rounds == 0 else f"dagger_{c.dagger_rounds}")
+        self.run("eval", [self.mdata, "eval", "--policy", str(self.final_checkpoint()), "--robot", c.robot,
+                          "--episodes-per-task", str(c.eval_episodes_per_task), "--seed", str(c.eval_seed),
+                          "--instructions", "eval", "--out", str(out), "--quiet"],
+                 done=out / "results.json")
+        self.state["eval"]["results"] = str(out / "results.json")
+        self.state_file.write_text(json.dumps(self.state, indent=2) + "\n")
+
+    def report(self) -> None:
+        from experiments.report import write_cpu_scale_report  # noqa: PLC0415
+
+        md, js = write_cpu_scale_report(self, Path(self.cfg.results))
+        echo(f"wrote {md} and {js}")
+
+    def ship(self) -> None:
+        src = self.final_checkpoint()
+        if not (src / "config.json").exists():
+            raise ConfigError(f"no final checkpoint at {src}; run the train (and dagger) steps first")
+        dst = Path(self.cfg.ship_to)
+        if dst.exists():
+            shutil.rmtree(dst)
+        shutil.copytree(src, dst, ignore=shutil.ignore_patterns("eval"))
+        from experiments.report import write_checkpoint_readme  # noqa: PLC0415
+
+        write_checkpoint_readme(self, dst)
+        echo(f"copied {src} to {dst}")
+
+
+def machine() -> str:
+    return f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
+
+
+def git_commit() -> str | None:
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return commit + ("+uncommitted changes" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = parse_config(CpuScaleConfig, argv, prog="python experiments/cpu_scale.py")
+    cfg.validate()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    exp = Experiment(cfg)
+    steps = STEPS if cfg.step == "all" else (cfg.step,)
+    for name in steps:
+        if name == "dagger" and cfg.dagger_rounds == 0:
+            continue
+        getattr(exp, "heldout_step" if name == "heldout" else name)()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    sys.exit(run_command("python experiments/cpu_scale.py", main))
