@@ -153,6 +153,7 @@ def test_one_rollout_loop_for_eval_and_the_gym_env():
         while not rollout.done:
             rollout.step(expert.goal())
         assert rollout.success and rollout.held == SUCCESS_HOLD and rollout.steps < MAX_STEPS["pick"]
+        assert rollout.failure is None and len(rollout.trace) == rollout.steps + 1
 
         obs, info = gym_env.reset(seed=0)
         assert gym_env.instruction == episode.instruction and info["target"] == episode.target
@@ -170,5 +171,158 @@ def test_one_rollout_loop_for_eval_and_the_gym_env():
         while not putdown.done:
             putdown.step(np.concatenate([env.world_to_base(env.grip_site_pos_world()), [np.pi, 0, 0, -1]]))
         assert putdown.steps == 4 and putdown.truncated and not putdown.success
+        assert putdown.failure == "never_reached"
     finally:
         gym_env.close()
+
+
+# -- the failure taxonomy -------------------------------------------------------------------------
+
+def _trace(task, steps):
+    """A synthetic trace over two objects (target 0), one row per (ee, target pos, other pos,
+    target bottom, grasped target, grasped other, predicate)."""
+    from modattn_data.eval.failures import EpisodeTrace
+
+    tr = EpisodeTrace(task=task, target=0, objects=("a", "b"), radius=np.array([0.03, 0.03]),
+                      size_z=np.array([0.05, 0.05]), table_z=0.8)
+    for ee, p0, p1, h0, g0, g1, pred in steps:
+        tr.record(ee, np.array([p0, p1]), np.array([h0, 0.0]), np.array([g0, g1]), np.array([g0, g1]), pred)
+    return tr
+
+
+def test_failure_taxonomy_precedence():
+    from modattn_data.eval.failures import FAILURE_CATEGORIES, classify_failure
+
+    far, a, b = np.array([0.0, 0.0, 1.2]), np.array([0.3, 0.0, 0.8]), np.array([0.0, 0.3, 0.8])
+    at_a = a + [0, 0, 0.03]
+    up = lambda p, dz: p + [0, 0, dz]  # noqa: E731
+    assert len(set(FAILURE_CATEGORIES)) == 7
+    start = (far, a, b, 0.0, False, False, False)
+    # A success gets no category, whatever the trace says.
+    assert classify_failure(_trace("pick", [start]), True) is None
+    assert classify_failure(_trace("pick", [start] * 3), False) == "never_reached"
+    # Another object held (and the target never lifted) comes first, even far from the target.
+    grab_b = (b, a, b, 0.0, False, True, False)
+    assert classify_failure(_trace("pick", [start] + [grab_b] * 3), False) == "wrong_object"
+    assert classify_failure(_trace("pick", [start] + [grab_b] * 2), False) == "never_reached"  # < GRASP_MIN_STEPS
+    # Reached the target, never held it: grasp failed; held on the table at the end: out of time.
+    assert classify_failure(_trace("pick", [start, (at_a, a, b, 0.0, False, False, False)]), False) == "grasp_failed"
+    assert classify_failure(_trace("pick", [start, (at_a, a, b, 0.0, True, False, False)]), False) == "timeout"
+    lifted = (up(at_a, 0.05), up(a, 0.05), b, 0.05, True, False, False)
+    assert classify_failure(_trace("pick", [start, lifted]), False) == "timeout"
+    fallen = (up(at_a, 0.05), a, b, 0.0, False, False, False)
+    assert classify_failure(_trace("pick", [start, lifted, fallen]), False) == "dropped"
+    # Lifted the target and also grasped another one: the target was worked on, not a wrong object.
+    assert classify_failure(_trace("pick", [start, lifted] + [grab_b] * 3), False) == "dropped"
+    # Put-down: released in the air is a drop; set down (bottom within the rest tolerance) is not.
+    in_air = (up(at_a, 0.05), up(a, 0.05), b, 0.05, False, False, False)
+    assert classify_failure(_trace("putdown", [start, lifted, in_air, fallen]), False) == "dropped"
+    set_down = (at_a, a, b, 0.005, False, False, False)
+    assert classify_failure(_trace("putdown", [start, lifted, set_down]), False) == "not_placed"
+    assert classify_failure(_trace("putdown", [start, lifted]), False) == "not_placed"  # still held at the end
+    # Push: the other object moved more than the target -> wrong object; the target moved but
+    # the predicate fails -> off course; it holds but ran out of steps -> timeout.
+    pushed_b = (b, a, b + [0.03, 0, 0], 0.0, False, False, False)
+    assert classify_failure(_trace("push", [start, pushed_b]), False) == "wrong_object"
+    nudged = (at_a, a + [0.02, 0, 0], b, 0.0, False, False, False)
+    assert classify_failure(_trace("push", [start, nudged]), False) == "pushed_off_course"
+    pushed = (at_a, a + [0.06, 0, 0], b, 0.0, False, False, True)
+    assert classify_failure(_trace("push", [start, pushed]), False) == "timeout"
+    assert classify_failure(_trace("push", [start, (at_a, a, b, 0.0, False, False, False)]), False) == "timeout"
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """The scene without cameras: the taxonomy reads the simulator, not images."""
+    from modattn_data.sim.scene import make_env
+
+    env = make_env("panda", camera_size=32, cameras=(), use_camera_obs=False, has_offscreen_renderer=False)
+    yield env
+    env.close()
+
+
+def _play(env, episode, policy, max_steps):
+    """Roll `policy(rollout, memory) -> goal` out through `Rollout` (no trained policy involved)."""
+    from modattn_data.eval.rollout import Rollout
+
+    rollout = Rollout(env, (), max_steps=max_steps)
+    rollout.reset(episode)
+    memory: dict = {}
+    while not rollout.done:
+        rollout.step(policy(rollout, memory))
+        k = rollout.trace.target  # the one-pass contact scan agrees with robosuite's grasp check
+        assert rollout.trace.grasped[-1][k] == env.is_grasping(episode.target)
+    assert len(rollout.trace) == rollout.steps + 1
+    return rollout
+
+
+def _expert_of(env, task, target, open_gripper=lambda rollout, memory: False):
+    from modattn_data.sim.experts import make_expert
+
+    def policy(rollout, memory):
+        expert = memory.setdefault("expert", make_expert(task, env, target))
+        goal = expert.goal()
+        if open_gripper(rollout, memory):
+            goal[6] = -1.0
+        return goal
+
+    return policy
+
+
+def test_failure_taxonomy_of_scripted_pick_rollouts(scene):
+    from modattn_data.eval.failures import LIFTED_HEIGHT
+    from modattn_data.eval.rollout import draw_eval_episode
+    from modattn_data.sim.objects import OBJECT_NAMES
+
+    env = scene
+    episode = draw_eval_episode(0, 0, ("pick",), "eval")
+
+    def hold(rollout, memory):
+        return np.concatenate([env.world_to_base(env.grip_site_pos_world()), [np.pi, 0, 0, -1]])
+
+    r = _play(env, episode, hold, 5)
+    assert not r.success and r.failure == "never_reached"
+
+    other = next(n for n in OBJECT_NAMES if n != episode.target)
+    r = _play(env, episode, _expert_of(env, "pick", other), 90)
+    assert not r.success and r.failure == "wrong_object"
+
+    r = _play(env, episode, _expert_of(env, "pick", episode.target, lambda r, m: True), 80)
+    assert not r.success and r.failure == "grasp_failed"
+
+    def after_lift(rollout, memory):
+        k = rollout.trace.target
+        if rollout.trace.grasped[-1][k] and rollout.trace.bottom[-1][k] >= 2 * LIFTED_HEIGHT:
+            memory["let_go"] = True
+        return memory.get("let_go", False)
+
+    r = _play(env, episode, _expert_of(env, "pick", episode.target, after_lift), 90)
+    assert not r.success and r.failure == "dropped"
+
+    r = _play(env, episode, _expert_of(env, "pick", episode.target), None)
+    assert r.success and r.failure is None
+
+
+def test_failure_taxonomy_of_scripted_push_rollouts(scene):
+    from modattn_data.eval.rollout import draw_eval_episode
+
+    env = scene
+    episode = draw_eval_episode(0, 3, ("pick", "push"), "eval")
+    assert episode.task == "push"
+    expert = _expert_of(env, "push", episode.target)
+
+    def nudge(rollout, memory):
+        """The push expert until the target moved 1.5 cm, then straight up, away from it."""
+        pos = np.asarray(rollout.trace.pos)[:, rollout.trace.target, :2]
+        if "stop" not in memory and np.linalg.norm(pos[-1] - pos[0]) >= 0.015:
+            memory["stop"] = memory["last"].copy()
+            memory["stop"][:3] = env.world_to_base(env.grip_site_pos_world()) + [0, 0, 0.1]
+        if "stop" in memory:
+            return memory["stop"]
+        memory["last"] = expert(rollout, memory)
+        return memory["last"]
+
+    r = _play(env, episode, nudge, 80)
+    assert not r.success and r.failure == "pushed_off_course"
+    r = _play(env, episode, _expert_of(env, "push", episode.target), None)
+    assert r.success and r.failure is None

@@ -13,6 +13,9 @@ instruction and layout seed, disjoint from every recorded episode). `Rollout` pl
 * ``success`` / ``truncated`` / ``done`` — pick and push succeed once the task predicate has held for
   `SUCCESS_HOLD` consecutive steps (the episode ends there); put-down is judged when its time is up.
   Each task has its own step cap (`MAX_STEPS`) unless ``max_steps`` overrides it.
+* ``trace`` / ``failure`` — the simulator state after the settling and after every step
+  (`modattn_data.eval.failures.EpisodeTrace`: grip site, objects, grasp and contact flags, the
+  predicate), and, once a failed episode is done, its failure category (`classify_failure`).
 """
 
 from __future__ import annotations
@@ -55,6 +58,37 @@ def draw_eval_episode(seed: int, index: int, tasks: tuple[str, ...], split: str)
     return EvalEpisode(task, target, instruction, layout_seed)
 
 
+class _ContactFlags:
+    """Every object's ``env.is_grasping`` and ``env.gripper_touches`` in one pass over the contacts
+    (the same geom groups robosuite checks: a grasp is a contact of a geom of each finger-pad group
+    with the object, a touch one of any gripper contact geom)."""
+
+    def __init__(self, env):
+        m = env.sim.model
+        gripper = env.robots[0].gripper["right"] if isinstance(env.robots[0].gripper, dict) else env.robots[0].gripper
+        ids = lambda names: {m.geom_name2id(g) for g in names}  # noqa: E731
+        self.env = env
+        self.left = ids(gripper.important_geoms["left_fingerpad"])
+        self.right = ids(gripper.important_geoms["right_fingerpad"])
+        self.gripper = ids(gripper.contact_geoms)
+        self.owner = {g: i for i, n in enumerate(OBJECT_NAMES) for g in ids(env.objects[n].contact_geoms)}
+
+    def flags(self) -> tuple[np.ndarray, np.ndarray]:
+        """(grasped, touched), each (n_objects,) bool, OBJECT_NAMES order."""
+        n = len(OBJECT_NAMES)
+        left, right, touched = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
+        d = self.env.sim.data
+        for c in d.contact[: d.ncon]:
+            for g, o in ((int(c.geom1), int(c.geom2)), (int(c.geom2), int(c.geom1))):
+                i = self.owner.get(o)
+                if i is None:
+                    continue
+                touched[i] |= g in self.gripper
+                left[i] |= g in self.left
+                right[i] |= g in self.right
+        return left & right, touched
+
+
 class Rollout:
     """Plays evaluation episodes in a `ModAttnTableEnv` (see the module doc)."""
 
@@ -67,6 +101,8 @@ class Rollout:
         self.steps = 0
         self.held = 0  # consecutive steps the task predicate has held
         self._monitor = None
+        self.trace = None
+        self._contacts = None
 
     def reset(self, episode: EvalEpisode) -> None:
         from modattn_data.sim.episode import SETTLE_STEPS, reset_episode
@@ -81,6 +117,38 @@ class Rollout:
         self._monitor = TaskMonitor(episode.task, episode.target).start(self.env)
         self.obs = obs
         self.steps = self.held = 0
+        self._start_trace()
+
+    def _start_trace(self) -> None:
+        from modattn_data.eval.failures import EpisodeTrace
+        from modattn_data.sim.scene import TABLE_TOP_Z
+
+        env = self.env
+        self.trace = EpisodeTrace(
+            task=self.episode.task,
+            target=OBJECT_NAMES.index(self.episode.target),
+            objects=tuple(OBJECT_NAMES),
+            radius=np.array([env.footprint_radius(n) for n in OBJECT_NAMES]),
+            size_z=np.array([env.object_height(n) for n in OBJECT_NAMES]),
+            table_z=float(TABLE_TOP_Z),
+        )
+        self._table_z = float(TABLE_TOP_Z)
+        if self._contacts is None:
+            self._contacts = _ContactFlags(env)
+        self._bottom_offset = np.array([env.object_bottom_offset(n) for n in OBJECT_NAMES])
+        self._record()
+
+    def _record(self) -> None:
+        """Append the current simulator state to `trace` (what `classify_failure` reads)."""
+        env = self.env
+        pos = env.object_pos_world()
+        self.trace.record(
+            ee=env.grip_site_pos_world(),
+            pos=pos,
+            bottom=pos[:, 2] - self._bottom_offset - self._table_z,  # as env.object_bottom_z
+            **dict(zip(("grasped", "touched"), self._contacts.flags(), strict=True)),
+            predicate=self._monitor.success,
+        )
 
     # -- observation ---------------------------------------------------------------------------
     def images(self) -> dict[str, np.ndarray]:
@@ -117,6 +185,7 @@ class Rollout:
         self._monitor.update(self.env)
         self.steps += 1
         self.held = self.held + 1 if self._monitor.success else 0
+        self._record()
 
     @property
     def truncated(self) -> bool:
@@ -131,3 +200,13 @@ class Rollout:
     @property
     def done(self) -> bool:
         return self.success or self.truncated
+
+    @property
+    def failure(self) -> str | None:
+        """The failure category of a finished, failed episode (`modattn_data.eval.failures`);
+        None while it runs and for a success."""
+        from modattn_data.eval.failures import classify_failure
+
+        if self.episode is None or not self.done:
+            return None
+        return classify_failure(self.trace, self.success)
