@@ -39,18 +39,73 @@ def checkpoint(tmp_path_factory) -> Path:
 
 def test_eval_rolls_out_and_reports(checkpoint, tmp_path, capsys):
     out = tmp_path / "ev"
-    assert modattn_data(["eval", "--policy", str(checkpoint), "--robot", "panda", "--episodes", "2",
-                         "--max-steps", "12", "--out", str(out), "--quiet"]) == 0
+    argv = ["eval", "--policy", str(checkpoint), "--robot", "panda", "--episodes", "2",
+            "--max-steps", "12", "--out", str(out), "--quiet"]
+    assert modattn_data(argv) == 0
     printed = capsys.readouterr().out
-    assert "success rate:" in printed and "module errors: TAR3D" in printed
+    assert "success rate:" in printed and "95% CI" in printed and "module errors: TAR3D" in printed
+    assert "failures:" in printed
     res = json.loads((out / "results.json").read_text())
     assert len(res["episodes"]) == 2
     assert [e["task"] for e in res["episodes"]] == ["pick", "push"]
-    for e in res["episodes"]:
-        assert e["steps"] == 12 and isinstance(e["success"], bool)
+    for i, e in enumerate(res["episodes"]):
+        assert e["index"] == i and e["steps"] == 12 and isinstance(e["success"], bool)
+        assert (e["failure"] is None) == e["success"]
         # Module errors are real distances to the simulator's truth, in cm: positive and finite.
         assert 0 < e["TAR3D_cm"] < 500 and 0 < e["EE3D_cm"] < 500 and 0 < e["DISP_cm"] < 500
-    assert 0.0 <= res["summary"]["success_rate"] <= 1.0
+        assert e["LANG_acc"] is None or 0.0 <= e["LANG_acc"] <= 1.0
+    s = res["summary"]
+    assert 0.0 <= s["success_rate"] <= 1.0 and s["episodes"] == 2
+    lo, hi = s["success_ci95"]
+    assert 0.0 <= lo <= s["success_rate"] <= hi <= 1.0
+    assert sum(s["failures"].values()) == 2 - s["successes"]
+    assert set(s["tasks"]) == {"pick", "push"} and s["tasks"]["pick"]["episodes"] == 1
+    assert s["seed"] == 0 and s["instructions"] == "eval" and s["episodes_per_task"] is None
+    assert s["run"]["argv"] == ["modattn-data", *argv] and s["run"]["machine"]["cpu_count"] >= 1
+    assert s["run"]["git_commit"] is None or len(s["run"]["git_commit"]) == 40
+    md = (out / "results.md").read_text()
+    assert "| pick | 1 |" in md and "| push | 1 |" in md and "| all | 2 |" in md and "never_reached" in md
+
+
+def test_eval_video_draws_the_module_overlay(checkpoint, tmp_path):
+    import av
+
+    out = tmp_path / "ev"
+    assert modattn_data(["eval", "--policy", str(checkpoint), "--robot", "panda", "--task", "pick", "--episodes", "1",
+                         "--max-steps", "6", "--video", "--video-size", "128", "--out", str(out), "--quiet"]) == 0
+    with av.open(str(out / "episode_000.mp4")) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert len(frames) == 6 and frames[0].shape == (128, 128, 3)
+
+
+def test_eval_episode_counts():
+    from modattn_data.eval.closed_loop import EvalConfig
+
+    assert EvalConfig().n_episodes == 90
+    assert EvalConfig(task="push").n_episodes == 30
+    assert EvalConfig(episodes_per_task=4).n_episodes == 12
+    assert EvalConfig(episodes=7, episodes_per_task=4).n_episodes == 7
+
+
+def test_eval_summary_tables():
+    from modattn_data.eval.closed_loop import format_summary, results_markdown, summarise
+
+    def ep(task, success, failure=None, tar=None):
+        return {"task": task, "success": success, "failure": failure, "TAR3D_cm": tar, "EE3D_cm": None,
+                "DISP_cm": None, "LANG_acc": None}
+
+    results = [ep("pick", True, tar=2.0)] * 3 + [ep("pick", False, "dropped", 4.0)] * 9 + [ep("push", False, "timeout")]
+    s = summarise(results)
+    pick = s["tasks"]["pick"]
+    assert (pick["episodes"], pick["successes"]) == (12, 3)
+    assert pick["success_ci95"][0] == pytest.approx(0.0889, abs=5e-4) and pick["success_ci95"][1] == pytest.approx(0.5323, abs=5e-4)
+    assert pick["failures"]["dropped"] == 9 and pick["failures"]["timeout"] == 0 and pick["TAR3D_cm"] == pytest.approx(3.5)
+    assert s["failures"] == {**pick["failures"], "timeout": 1} and s["episodes"] == 13 and "putdown" not in s["tasks"]
+    s.update(robot="panda", seed=0, instructions="eval", policy="ckpt", run={"argv": ["modattn-data", "eval"], "git_commit": None})
+    text = format_summary(s)
+    assert "pick     3/12 25.0% [8.9-53.2%]  failures: dropped 9" in text and "push     0/1" in text
+    md = results_markdown(s)
+    assert "| pick | 12 | 3 | 25.0 [8.9, 53.2] | 0 | 0 | 0 | 9 | 0 | 0 | 0 | 3.50 | n/a | n/a |" in md
 
 
 def test_eval_refuses_a_policy_of_another_robot(checkpoint, capsys):
@@ -326,3 +381,4 @@ def test_failure_taxonomy_of_scripted_push_rollouts(scene):
     assert not r.success and r.failure == "pushed_off_course"
     r = _play(env, episode, _expert_of(env, "push", episode.target), None)
     assert r.success and r.failure is None
+

@@ -5,17 +5,49 @@ the checkpoint is loaded with LeRobot's own `from_pretrained` and processor pipe
 scene's camera image, joint state and a fresh instruction, and its absolute end-effector goals are
 sent to the same OSC controller the experts use. Episodes are drawn like the recorder's (seeded
 layouts, targets, instructions, by default from the held-out `eval` phrasings) but with seeds that
-recording never uses.
+recording never uses: episode ``i`` is `draw_eval_episode(seed, i, tasks, instructions)` (the tasks
+cycle with ``i``), so every result is reproducible from (seed, index). By default
+``--episodes-per-task 30`` (90 episodes for ``--task all``); ``--episodes N`` sets the total instead.
 
-Reported: success rate per task and overall; for policies that expose their modules (ModAttn's
+Reported: success per task and overall with its 95% Wilson score interval
+(`modattn_data.eval.stats`); for every failed episode one failure category computed from the
+simulator state (`modattn_data.eval.failures`); for policies that expose their modules (ModAttn's
 `select_action_with_modules`), the paper's module errors in cm — TAR3D, EE3D and DISP against the
-simulator's truth — averaged over all steps.
+simulator's truth — averaged over all steps, and LANG's accuracy (the fraction of steps it names
+the target). ``--video`` writes an mp4 per episode with the `modattn-data render` overlay drawn live
+(TAR2D's attention, LANG's object, TAR3D / EE3D projected with the scene camera's calibration,
+|DISP|); a policy without modules gets the plain frames.
+
+Output folder (``--out``, default ``<policy>/eval/<robot>``):
+
+* ``results.json`` — ``{"summary": ..., "episodes": [...]}``. Each episode: ``index``, ``task``,
+  ``target``, ``instruction``, ``seed`` (layout seed), ``success``, ``failure`` (a category of
+  `FAILURE_CATEGORIES`, None on success), ``steps``, ``TAR3D_cm`` / ``EE3D_cm`` / ``DISP_cm`` /
+  ``LANG_acc`` (None for a policy without that module). The summary::
+
+      episodes, successes, success_rate, success_ci95: [lo, hi]      all episodes
+      failures: {category: count}                                    every category, zeros included
+      TAR3D_cm, EE3D_cm, DISP_cm, LANG_acc                           mean over episodes (or None)
+      tasks: {task: {episodes, successes, success_rate, success_ci95, failures,
+                     TAR3D_cm, EE3D_cm, DISP_cm, LANG_acc}}          each task evaluated
+      policy, robot, seed, instructions, episodes_per_task (None with --episodes), max_steps,
+      render_samples, device, seconds
+      run: {argv, git_commit, git_dirty, machine: {platform, python, cpu_count}}
+
+  ``run.argv`` is the command as given; ``git_commit`` / ``git_dirty`` describe the checkout the
+  package was run from (None outside a git checkout).
+* ``results.md`` — the same per task as a markdown table.
+* ``episode_NNN.mp4`` — with ``--video``.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
+import platform
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,11 +58,17 @@ from tqdm import tqdm
 from modattn_data.cli import echo
 from modattn_data.config import parse_config
 from modattn_data.errors import ConfigError
+from modattn_data.eval.failures import FAILURE_CATEGORIES
 from modattn_data.eval.rollout import EvalEpisode, Rollout, draw_eval_episode
+from modattn_data.eval.stats import wilson_interval
 from modattn_data.sim.options import check_scene_options
 from modattn_data.sim.tasks import TASK_NAMES
 
 logger = logging.getLogger(__name__)
+
+MODULE_METRICS = ("TAR3D_cm", "EE3D_cm", "DISP_cm", "LANG_acc")
+ATTENTION_MODULE = "TAR2D"  # whose image attention the --video overlay draws
+
 
 @dataclass
 class EvalConfig:
@@ -41,14 +79,19 @@ class EvalConfig:
     robot: str = "panda"
     # pick, push, putdown or all.
     task: str = "all"
-    episodes: int = 10
+    # Episodes of each task (episode i plays task i mod the number of tasks).
+    episodes_per_task: int = 30
+    # Total number of episodes instead (overrides --episodes-per-task).
+    episodes: int | None = None
     seed: int = 0
     # Instruction phrasings: eval (held out from training), train or all.
     instructions: str = "eval"
-    # Where to write results.json (and videos when --video).
+    # Where to write results.json, results.md (and videos when --video); default <policy>/eval/<robot>.
     out: str = ""
-    # Save an mp4 per episode.
+    # Save an mp4 per episode, with the module overlay for policies that expose their modules.
     video: bool = False
+    # --video: frame size in pixels (even).
+    video_size: int = 448
     device: str = "cpu"
     # Cap on control steps per episode (default: per task, 200-320 steps = 10-16 s).
     max_steps: int | None = None
@@ -63,11 +106,20 @@ class EvalConfig:
         p = Path(self.policy)
         if not (p / "config.json").exists():
             raise ConfigError(f"{p} is not a saved LeRobot policy (no config.json); pass the pretrained_model folder")
-        self.robot = check_scene_options(self.robot, self.task, self.episodes, self.instructions, self.render_samples)
+        if self.episodes is None and self.episodes_per_task < 1:
+            raise ConfigError(f"--episodes-per-task must be >= 1, got {self.episodes_per_task}")
+        self.robot = check_scene_options(self.robot, self.task, self.n_episodes, self.instructions, self.render_samples)
+        if self.video and (self.video_size < 64 or self.video_size % 2):
+            raise ConfigError(f"--video-size must be an even number of pixels >= 64, got {self.video_size}")
 
     @property
     def tasks(self) -> tuple[str, ...]:
         return TASK_NAMES if self.task == "all" else (self.task,)
+
+    @property
+    def n_episodes(self) -> int:
+        """--episodes when given, else --episodes-per-task for each task."""
+        return self.episodes if self.episodes is not None else self.episodes_per_task * len(self.tasks)
 
 
 def load_policy(path: str, device: str):
@@ -109,14 +161,17 @@ def _policy_batch(rollout: Rollout, cams: list[str], instruction: str) -> dict:
     return batch
 
 
-def run_episode(rollout: Rollout, episode: EvalEpisode, policy, pre, post, cams: list[str], frames: list | None = None) -> dict:
+def run_episode(rollout: Rollout, episode: EvalEpisode, policy, pre, post, cams: list[str], frames: list | None = None,
+                draw=None) -> dict:
     """Roll `policy` out for one evaluation episode; module errors (cm) against the simulator's truth
-    for policies that expose their modules (`select_action_with_modules`)."""
+    for policies that expose their modules (`select_action_with_modules`). With `frames`, each
+    step's camera image is appended — through `draw(image, modules)` when given."""
     import torch
 
     rollout.reset(episode)
     policy.reset()
     errs = {"TAR3D": [], "EE3D": [], "DISP": []}
+    lang: list[bool] = []
     with_modules = hasattr(policy, "select_action_with_modules")
     while not rollout.done:
         batch = pre(_policy_batch(rollout, cams, episode.instruction))
@@ -134,8 +189,12 @@ def run_episode(rollout: Rollout, episode: EvalEpisode, policy, pre, post, cams:
             if value is not None:
                 pred = np.asarray(value.detach().cpu() if hasattr(value, "detach") else value, dtype=np.float64)
                 errs[name].append(float(np.linalg.norm(pred.reshape(-1)[:3] - truth)))
+        names = modules.get("LANG", {}).get("names") if isinstance(modules.get("LANG"), dict) else None
+        if names:
+            lang.append(names[0] == episode.target)
         if frames is not None:
-            frames.append(rollout.images()[cams[0]].copy())
+            image = rollout.images()[cams[0]]
+            frames.append(draw(image, modules) if draw is not None else image.copy())
         rollout.step(goal)
     return {
         "task": episode.task,
@@ -143,12 +202,35 @@ def run_episode(rollout: Rollout, episode: EvalEpisode, policy, pre, post, cams:
         "instruction": episode.instruction,
         "seed": episode.layout_seed,
         "success": rollout.success,
+        "failure": rollout.failure,
         "steps": rollout.steps,
         **{f"{k}_cm": (100 * float(np.mean(v)) if v else None) for k, v in errs.items()},
+        "LANG_acc": float(np.mean(lang)) if lang else None,
     }
 
 
-def evaluate(cfg: EvalConfig) -> dict:
+def _frame_drawer(size: int, project):
+    """draw(image, modules) -> the `modattn-data render` overlay as an RGB (size, size, 3) frame."""
+    from modattn_data.eval.overlay import draw_frame
+
+    def draw(image: np.ndarray, modules: dict) -> np.ndarray:
+        return np.ascontiguousarray(draw_frame(image, modules, 0, size, ATTENTION_MODULE, project)[..., ::-1])
+
+    return draw
+
+
+def _scene_projector(env, camera: str, size: int, robot: str):
+    """The overlay's projection with the scene camera's exact calibration (`calibrate --sim`)."""
+    from modattn_data.eval.overlay import calibration_projector
+    from modattn_data.label.calibrate import calibration_from_sim
+
+    env.sim.forward()
+    return calibration_projector(calibration_from_sim(env.sim, camera, size, size, robot))
+
+
+def evaluate(cfg: EvalConfig, argv: list[str] | None = None) -> dict:
+    """Run the evaluation `cfg`; writes results.json and results.md (see the module doc) and returns
+    the summary (plus ``results_file``). `argv`: the command line, recorded in the summary."""
     from modattn_data.sim.scene import make_env
 
     cfg.validate()
@@ -157,6 +239,7 @@ def evaluate(cfg: EvalConfig) -> dict:
     env = make_env(cfg.robot, camera_size=size, cameras=tuple(cams), render_samples=cfg.render_samples)
     n_state = policy.config.input_features["observation.state"].shape[0]
     if n_state != len(env.arm_joint_names()) + 1:
+        env.close()
         raise ConfigError(
             f"the policy expects a {n_state}-long observation.state, but {cfg.robot} gives "
             f"{len(env.arm_joint_names()) + 1} (joints + gripper): it was trained on another robot; "
@@ -164,33 +247,122 @@ def evaluate(cfg: EvalConfig) -> dict:
         )
     out = Path(cfg.out) if cfg.out else Path(cfg.policy) / "eval" / cfg.robot
     out.mkdir(parents=True, exist_ok=True)
+    draw = None
+    if cfg.video:
+        with_modules = hasattr(policy, "select_action_with_modules")
+        project = _scene_projector(env, cams[0], size, cfg.robot) if with_modules else None
+        draw = _frame_drawer(cfg.video_size, project)
     results = []
     t0 = time.time()
     rollout = Rollout(env, cams, cfg.max_steps)
-    for i in tqdm(range(cfg.episodes), desc=f"eval {cfg.robot}", unit="ep", disable=cfg.quiet):
-        episode = draw_eval_episode(cfg.seed, i, cfg.tasks, cfg.instructions)
-        frames = [] if cfg.video else None
-        results.append(run_episode(rollout, episode, policy, pre, post, cams, frames))
-        if frames:
-            _write_video(out / f"episode_{i:03d}.mp4", frames, int(env.control_freq))
-    env.close()
+    try:
+        for i in tqdm(range(cfg.n_episodes), desc=f"eval {cfg.robot}", unit="ep", disable=cfg.quiet):
+            episode = draw_eval_episode(cfg.seed, i, cfg.tasks, cfg.instructions)
+            frames = [] if cfg.video else None
+            results.append({"index": i, **run_episode(rollout, episode, policy, pre, post, cams, frames, draw)})
+            if frames:
+                _write_video(out / f"episode_{i:03d}.mp4", frames, int(env.control_freq))
+    finally:
+        env.close()
     summary = summarise(results)
-    summary.update(policy=cfg.policy, robot=cfg.robot, episodes=cfg.episodes, seconds=round(time.time() - t0, 1))
+    summary.update(
+        policy=cfg.policy, robot=cfg.robot, seed=cfg.seed, instructions=cfg.instructions,
+        episodes_per_task=None if cfg.episodes is not None else cfg.episodes_per_task,
+        max_steps=cfg.max_steps, render_samples=cfg.render_samples, device=cfg.device,
+        seconds=round(time.time() - t0, 1), run=run_info(argv),
+    )
     (out / "results.json").write_text(json.dumps({"summary": summary, "episodes": results}, indent=2) + "\n")
+    (out / "results.md").write_text(results_markdown(summary))
     summary["results_file"] = str(out / "results.json")
     return summary
 
 
+def run_info(argv: list[str] | None) -> dict:
+    """What reproduces a run: the command line, the package's git commit, the machine."""
+    return {
+        "argv": list(sys.argv if argv is None else argv),
+        **_git_state(Path(__file__).resolve().parent),
+        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count()},
+    }
+
+
+def _git_state(folder: Path) -> dict:
+    def git(*args: str) -> str | None:
+        try:
+            proc = subprocess.run(["git", "-C", str(folder), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return proc.stdout.strip() if proc.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no") if commit else None
+    return {"git_commit": commit, "git_dirty": None if status is None else bool(status)}
+
+
+def _mean(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
+
+
+def _group(results: list[dict]) -> dict:
+    """episodes, successes, success_rate, success_ci95, failures and module metrics of `results`."""
+    n, k = len(results), sum(bool(r["success"]) for r in results)
+    lo, hi = wilson_interval(k, n)
+    failures = dict.fromkeys(FAILURE_CATEGORIES, 0)
+    for r in results:
+        if not r["success"]:
+            failures[r["failure"]] += 1
+    return {
+        "episodes": n,
+        "successes": k,
+        "success_rate": k / n,
+        "success_ci95": [lo, hi],
+        "failures": failures,
+        **{m: _mean([r.get(m) for r in results]) for m in MODULE_METRICS},
+    }
+
+
 def summarise(results: list[dict]) -> dict:
-    s = {"success_rate": float(np.mean([r["success"] for r in results]))}
-    for task in TASK_NAMES:
-        rs = [r["success"] for r in results if r["task"] == task]
-        if rs:
-            s[f"success_{task}"] = float(np.mean(rs))
-    for k in ("TAR3D_cm", "EE3D_cm", "DISP_cm"):
-        vals = [r[k] for r in results if r[k] is not None]
-        s[k] = float(np.mean(vals)) if vals else None
+    """The summary of per-episode results (schema: the module doc), without the run's settings."""
+    if not results:
+        raise ConfigError("no episodes to summarise")
+    s = _group(results)
+    s["tasks"] = {t: _group([r for r in results if r["task"] == t]) for t in TASK_NAMES if any(r["task"] == t for r in results)}
     return s
+
+
+def _pct(rate: float) -> str:
+    return f"{100 * rate:.1f}"
+
+
+def results_markdown(s: dict) -> str:
+    """results.md: a table with a row per task and one for all episodes."""
+    cols = ["task", "episodes", "successes", "success % [95% CI]", *FAILURE_CATEGORIES, "TAR3D cm", "EE3D cm", "DISP cm"]
+    fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
+
+    def row(name: str, g: dict) -> str:
+        lo, hi = g["success_ci95"]
+        cells = [name, str(g["episodes"]), str(g["successes"]), f"{_pct(g['success_rate'])} [{_pct(lo)}, {_pct(hi)}]",
+                 *(str(g["failures"][c]) for c in FAILURE_CATEGORIES), *(fmt(g[m]) for m in MODULE_METRICS[:3])]
+        return "| " + " | ".join(cells) + " |"
+
+    run = s.get("run", {})
+    lines = [
+        f"# modattn-data eval: {s.get('policy', '')}",
+        "",
+        f"Robot {s.get('robot')}, seed {s.get('seed')}, {s.get('instructions')} instructions, {s['episodes']} episodes"
+        + (f", commit {run['git_commit']}{' (modified)' if run.get('git_dirty') else ''}" if run.get("git_commit") else "")
+        + ".",
+        "",
+    ]
+    if run.get("argv"):
+        lines += ["    " + " ".join(run["argv"]), ""]
+    lines += ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    lines += [row(t, g) for t, g in s["tasks"].items()]
+    if len(s["tasks"]) > 1:
+        lines.append(row("all", s))
+    lines += ["", "Failure categories: modattn_data/eval/failures.py; intervals: Wilson score, 95%.", ""]
+    return "\n".join(lines)
 
 
 def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
@@ -207,28 +379,35 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
             container.mux(packet)
 
 
+def _failure_text(failures: dict) -> str:
+    return ", ".join(f"{c} {n}" for c, n in failures.items() if n) or "none"
+
+
 def format_summary(s: dict) -> str:
-    lines = [f"success rate: {100 * s['success_rate']:.1f}% over {s['episodes']} episodes ({s['robot']})"]
-    for task in TASK_NAMES:
-        if f"success_{task}" in s:
-            lines.append(f"  {task:8s} {100 * s[f'success_{task}']:.1f}%")
-    errs = [f"{k[:-3]} {s[k]:.2f} cm" for k in ("TAR3D_cm", "EE3D_cm", "DISP_cm") if s.get(k) is not None]
+    lo, hi = s["success_ci95"]
+    lines = [f"success rate: {_pct(s['success_rate'])}% [95% CI {_pct(lo)}-{_pct(hi)}%] over {s['episodes']} episodes ({s['robot']})"]
+    for task, g in s["tasks"].items():
+        lo, hi = g["success_ci95"]
+        lines.append(f"  {task:8s} {g['successes']}/{g['episodes']} {_pct(g['success_rate'])}% [{_pct(lo)}-{_pct(hi)}%]"
+                     f"  failures: {_failure_text(g['failures'])}")
+    errs = [f"{k[:-3]} {s[k]:.2f} cm" for k in MODULE_METRICS[:3] if s.get(k) is not None]
+    if s.get("LANG_acc") is not None:
+        errs.append(f"LANG {_pct(s['LANG_acc'])}% correct")
     if errs:
         lines.append("module errors: " + ", ".join(errs))
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     cfg = parse_config(EvalConfig, argv, prog="modattn-data eval")
-    summary = evaluate(cfg)
+    summary = evaluate(cfg, ["modattn-data", "eval", *argv])
     echo(format_summary(summary))
     echo(f"results: {summary['results_file']}")
     return 0
 
 
 if __name__ == "__main__":
-    import sys
-
     from modattn_data.cli import run_command
 
     sys.exit(run_command("modattn-data eval", main))

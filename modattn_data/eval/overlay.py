@@ -4,6 +4,9 @@ runtime figure): TAR2D's attention over the image (yellow), the object LANG pick
 with (when it has none, TAR2D's / EE2D's image-space outputs are drawn instead), and |DISP| in cm.
 
     modattn-data render --policy CKPT --root DATASET --episode 0 --out episode0.mp4 [--jsonl FILE]
+
+`modattn-data eval --video` draws the same overlay (`draw_frame`) live on its rollouts, projecting
+with the simulated camera's exact calibration (`calibration_projector`).
 """
 
 from __future__ import annotations
@@ -71,6 +74,18 @@ class RenderConfig:
             self.jsonl = Path(self.jsonl)
 
 
+def calibration_projector(calib):
+    """project(points (N, 3) in the robot base frame) -> [(u, v) in [0, 1] or None behind the
+    camera] for a `CameraCalibration` (what `draw_frame` takes as `project`)."""
+
+    def project(points: np.ndarray) -> list[tuple[float, float] | None]:
+        uv_px, in_front = calib.project(np.asarray(points).reshape(-1, 3))
+        uv = calib.normalize_uv(uv_px)
+        return [tuple(p) if ok else None for p, ok in zip(uv, in_front, strict=True)]
+
+    return project
+
+
 def _projector(root: Path):
     from modattn_data.contract import feature_meta
     from modattn_data.label.calibration import CameraCalibration
@@ -79,18 +94,13 @@ def _projector(root: Path):
     data = (feature_meta(features, "labeling") or {}).get("calibration")  # the labels' calibration
     if data is None:
         return None
-    calib = CameraCalibration.from_dict(data)
-
-    def project(points: np.ndarray) -> list[tuple[float, float] | None]:
-        uv_px, in_front = calib.project(points.reshape(-1, 3))
-        uv = calib.normalize_uv(uv_px)
-        return [tuple(p) if ok else None for p, ok in zip(uv, in_front, strict=True)]
-
-    return project
+    return calibration_projector(CameraCalibration.from_dict(data))
 
 
 def draw_frame(img: np.ndarray, mods: dict, i: int, size: int, attention_module: str, project) -> np.ndarray:
-    """img: (H, W, 3) uint8 RGB; mods: module outputs of a batch; i: row in that batch."""
+    """The overlay on one frame, as a (size, size, 3) uint8 BGR image. img: (H, W, 3) uint8 RGB;
+    mods: module outputs of a batch (`ModAttnPolicy.module_outputs`; {} draws the plain frame);
+    i: row in that batch; project: `calibration_projector(...)` or None (image-space outputs)."""
     import cv2
 
     frame = cv2.resize(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), (size, size), interpolation=cv2.INTER_NEAREST)
