@@ -382,3 +382,12 @@ def test_failure_taxonomy_of_scripted_push_rollouts(scene):
     r = _play(env, episode, _expert_of(env, "push", episode.target), None)
     assert r.success and r.failure is None
 
+
+def test_lang_accuracy_skips_frames_without_a_target():
+    import torch
+
+    from modattn_data.eval.module_errors import class_target_mask
+
+    valid = torch.tensor([True, True, False, True])
+    target = torch.tensor([[2], [-1], [3], [0]])
+    assert class_target_mask(valid, target).tolist() == [True, False, False, True]

@@ -4,9 +4,11 @@
         [--last-fraction 0.1] [--batch-size 32] [--repo-id ID] [--json OUT]
 
 Per frame (frames with ``label.valid``; 2-D metrics only where the point is visible):
-TAR3D / EE3D / DISP error (Euclidean, metres), LANG accuracy, TAR2D / EE2D attention peak on the
-labelled patch (argmax of the head-averaged image attention == the label's patch), and the
-controller's error of the first goal position of the chunk (metres). The target modules' figures are
+TAR3D / EE3D / DISP error (Euclidean, metres), LANG accuracy (only frames whose
+``label.target_index`` names an object: -1, no known target, is left out as the LANG loss leaves
+it out), TAR2D / EE2D attention peak on the labelled patch (argmax of the head-averaged image
+attention == the label's patch), and the controller's error of the first goal position of the
+chunk (metres). The target modules' figures are
 also given per target object (``per_target``).
 """
 
@@ -111,6 +113,12 @@ def episode_frames(root: Path, episodes: list[int], fps: int | None = None, chun
                           delta_timestamps={"action": [i / fps for i in range(chunk)]})
 
 
+def class_target_mask(valid: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The frames a classifier module (LANG) is scored on: valid, and a known class (``>= 0``;
+    ``label.target_index`` is -1 where the target is unknown)."""
+    return valid & (target.reshape(valid.shape) >= 0)
+
+
 @torch.no_grad()
 def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
     policy.eval()
@@ -153,7 +161,7 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
         for m in policy.spec.modules:
             if m.target in cfg.class_targets:
                 tgt = labels[m.target].reshape(b)
-                add(f"{m.name}_acc", (mods[m.name]["index"] == tgt).float(), valid)
+                add(f"{m.name}_acc", (mods[m.name]["index"] == tgt).float(), class_target_mask(valid, tgt))
             elif m.target and m.target != "action":
                 err = (mods[m.name]["value"] - labels[m.target].reshape(b, -1)).norm(dim=-1)
                 pt = m.target[len("label."):-len("_uv")] if m.target.endswith("_uv") else None
