@@ -118,6 +118,13 @@ def test_eval_bad_inputs(tmp_path, capsys):
     assert "--policy is required" in capsys.readouterr().err
     assert modattn_data(["eval", "--policy", str(tmp_path), "--robot", "panda"]) == 2
     assert "not a saved LeRobot policy" in capsys.readouterr().err
+    (tmp_path / "config.json").write_text("{}")
+    assert modattn_data(["eval", "--policy", str(tmp_path), "--episodes-per-task", "0"]) == 2
+    assert "--episodes-per-task must be >= 1" in capsys.readouterr().err
+    assert modattn_data(["eval", "--policy", str(tmp_path), "--episodes", "0"]) == 2
+    assert "--episodes must be >= 1" in capsys.readouterr().err
+    assert modattn_data(["eval", "--policy", str(tmp_path), "--video", "--video-size", "65"]) == 2
+    assert "--video-size must be an even number" in capsys.readouterr().err
 
 
 def test_lerobot_eval_runs_the_scene(checkpoint, tmp_path):
