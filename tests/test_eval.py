@@ -39,18 +39,73 @@ def checkpoint(tmp_path_factory) -> Path:
 
 def test_eval_rolls_out_and_reports(checkpoint, tmp_path, capsys):
     out = tmp_path / "ev"
-    assert modattn_data(["eval", "--policy", str(checkpoint), "--robot", "panda", "--episodes", "2",
-                         "--max-steps", "12", "--out", str(out), "--quiet"]) == 0
+    argv = ["eval", "--policy", str(checkpoint), "--robot", "panda", "--episodes", "2",
+            "--max-steps", "12", "--out", str(out), "--quiet"]
+    assert modattn_data(argv) == 0
     printed = capsys.readouterr().out
-    assert "success rate:" in printed and "module errors: TAR3D" in printed
+    assert "success rate:" in printed and "95% CI" in printed and "module errors: TAR3D" in printed
+    assert "failures:" in printed
     res = json.loads((out / "results.json").read_text())
     assert len(res["episodes"]) == 2
     assert [e["task"] for e in res["episodes"]] == ["pick", "push"]
-    for e in res["episodes"]:
-        assert e["steps"] == 12 and isinstance(e["success"], bool)
+    for i, e in enumerate(res["episodes"]):
+        assert e["index"] == i and e["steps"] == 12 and isinstance(e["success"], bool)
+        assert (e["failure"] is None) == e["success"]
         # Module errors are real distances to the simulator's truth, in cm: positive and finite.
         assert 0 < e["TAR3D_cm"] < 500 and 0 < e["EE3D_cm"] < 500 and 0 < e["DISP_cm"] < 500
-    assert 0.0 <= res["summary"]["success_rate"] <= 1.0
+        assert e["LANG_acc"] is None or 0.0 <= e["LANG_acc"] <= 1.0
+    s = res["summary"]
+    assert 0.0 <= s["success_rate"] <= 1.0 and s["episodes"] == 2
+    lo, hi = s["success_ci95"]
+    assert 0.0 <= lo <= s["success_rate"] <= hi <= 1.0
+    assert sum(s["failures"].values()) == 2 - s["successes"]
+    assert set(s["tasks"]) == {"pick", "push"} and s["tasks"]["pick"]["episodes"] == 1
+    assert s["seed"] == 0 and s["instructions"] == "eval" and s["episodes_per_task"] is None
+    assert s["run"]["argv"] == ["modattn-data", *argv] and s["run"]["machine"]["cpu_count"] >= 1
+    assert s["run"]["git_commit"] is None or len(s["run"]["git_commit"]) == 40
+    md = (out / "results.md").read_text()
+    assert "| pick | 1 |" in md and "| push | 1 |" in md and "| all | 2 |" in md and "never_reached" in md
+
+
+def test_eval_video_draws_the_module_overlay(checkpoint, tmp_path):
+    import av
+
+    out = tmp_path / "ev"
+    assert modattn_data(["eval", "--policy", str(checkpoint), "--robot", "panda", "--task", "pick", "--episodes", "1",
+                         "--max-steps", "6", "--video", "--video-size", "128", "--out", str(out), "--quiet"]) == 0
+    with av.open(str(out / "episode_000.mp4")) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert len(frames) == 6 and frames[0].shape == (128, 128, 3)
+
+
+def test_eval_episode_counts():
+    from modattn_data.eval.closed_loop import EvalConfig
+
+    assert EvalConfig().n_episodes == 90
+    assert EvalConfig(task="push").n_episodes == 30
+    assert EvalConfig(episodes_per_task=4).n_episodes == 12
+    assert EvalConfig(episodes=7, episodes_per_task=4).n_episodes == 7
+
+
+def test_eval_summary_tables():
+    from modattn_data.eval.closed_loop import format_summary, results_markdown, summarise
+
+    def ep(task, success, failure=None, tar=None):
+        return {"task": task, "success": success, "failure": failure, "TAR3D_cm": tar, "EE3D_cm": None,
+                "DISP_cm": None, "LANG_acc": None}
+
+    results = [ep("pick", True, tar=2.0)] * 3 + [ep("pick", False, "dropped", 4.0)] * 9 + [ep("push", False, "timeout")]
+    s = summarise(results)
+    pick = s["tasks"]["pick"]
+    assert (pick["episodes"], pick["successes"]) == (12, 3)
+    assert pick["success_ci95"][0] == pytest.approx(0.0889, abs=5e-4) and pick["success_ci95"][1] == pytest.approx(0.5323, abs=5e-4)
+    assert pick["failures"]["dropped"] == 9 and pick["failures"]["timeout"] == 0 and pick["TAR3D_cm"] == pytest.approx(3.5)
+    assert s["failures"] == {**pick["failures"], "timeout": 1} and s["episodes"] == 13 and "putdown" not in s["tasks"]
+    s.update(robot="panda", seed=0, instructions="eval", policy="ckpt", run={"argv": ["modattn-data", "eval"], "git_commit": None})
+    text = format_summary(s)
+    assert "pick     3/12 25.0% [8.9-53.2%]  failures: dropped 9" in text and "push     0/1" in text
+    md = results_markdown(s)
+    assert "| pick | 12 | 3 | 25.0 [8.9, 53.2] | 0 | 0 | 0 | 9 | 0 | 0 | 0 | 3.50 | n/a | n/a |" in md
 
 
 def test_eval_refuses_a_policy_of_another_robot(checkpoint, capsys):
@@ -63,6 +118,13 @@ def test_eval_bad_inputs(tmp_path, capsys):
     assert "--policy is required" in capsys.readouterr().err
     assert modattn_data(["eval", "--policy", str(tmp_path), "--robot", "panda"]) == 2
     assert "not a saved LeRobot policy" in capsys.readouterr().err
+    (tmp_path / "config.json").write_text("{}")
+    assert modattn_data(["eval", "--policy", str(tmp_path), "--episodes-per-task", "0"]) == 2
+    assert "--episodes-per-task must be >= 1" in capsys.readouterr().err
+    assert modattn_data(["eval", "--policy", str(tmp_path), "--episodes", "0"]) == 2
+    assert "--episodes must be >= 1" in capsys.readouterr().err
+    assert modattn_data(["eval", "--policy", str(tmp_path), "--video", "--video-size", "65"]) == 2
+    assert "--video-size must be an even number" in capsys.readouterr().err
 
 
 def test_lerobot_eval_runs_the_scene(checkpoint, tmp_path):
@@ -153,6 +215,7 @@ def test_one_rollout_loop_for_eval_and_the_gym_env():
         while not rollout.done:
             rollout.step(expert.goal())
         assert rollout.success and rollout.held == SUCCESS_HOLD and rollout.steps < MAX_STEPS["pick"]
+        assert rollout.failure is None and len(rollout.trace) == rollout.steps + 1
 
         obs, info = gym_env.reset(seed=0)
         assert gym_env.instruction == episode.instruction and info["target"] == episode.target
@@ -170,5 +233,168 @@ def test_one_rollout_loop_for_eval_and_the_gym_env():
         while not putdown.done:
             putdown.step(np.concatenate([env.world_to_base(env.grip_site_pos_world()), [np.pi, 0, 0, -1]]))
         assert putdown.steps == 4 and putdown.truncated and not putdown.success
+        assert putdown.failure == "never_reached"
     finally:
         gym_env.close()
+
+
+# -- the failure taxonomy -------------------------------------------------------------------------
+
+def _trace(task, steps):
+    """A synthetic trace over two objects (target 0), one row per (ee, target pos, other pos,
+    target bottom, grasped target, grasped other, predicate)."""
+    from modattn_data.eval.failures import EpisodeTrace
+
+    tr = EpisodeTrace(task=task, target=0, objects=("a", "b"), radius=np.array([0.03, 0.03]),
+                      size_z=np.array([0.05, 0.05]), table_z=0.8)
+    for ee, p0, p1, h0, g0, g1, pred in steps:
+        tr.record(ee, np.array([p0, p1]), np.array([h0, 0.0]), np.array([g0, g1]), np.array([g0, g1]), pred)
+    return tr
+
+
+def test_failure_taxonomy_precedence():
+    from modattn_data.eval.failures import FAILURE_CATEGORIES, classify_failure
+
+    far, a, b = np.array([0.0, 0.0, 1.2]), np.array([0.3, 0.0, 0.8]), np.array([0.0, 0.3, 0.8])
+    at_a = a + [0, 0, 0.03]
+    up = lambda p, dz: p + [0, 0, dz]  # noqa: E731
+    assert len(set(FAILURE_CATEGORIES)) == 7
+    start = (far, a, b, 0.0, False, False, False)
+    # A success gets no category, whatever the trace says.
+    assert classify_failure(_trace("pick", [start]), True) is None
+    assert classify_failure(_trace("pick", [start] * 3), False) == "never_reached"
+    # Another object held (and the target never lifted) comes first, even far from the target.
+    grab_b = (b, a, b, 0.0, False, True, False)
+    assert classify_failure(_trace("pick", [start] + [grab_b] * 3), False) == "wrong_object"
+    assert classify_failure(_trace("pick", [start] + [grab_b] * 2), False) == "never_reached"  # < GRASP_MIN_STEPS
+    # Reached the target, never held it: grasp failed; held on the table at the end: out of time.
+    assert classify_failure(_trace("pick", [start, (at_a, a, b, 0.0, False, False, False)]), False) == "grasp_failed"
+    assert classify_failure(_trace("pick", [start, (at_a, a, b, 0.0, True, False, False)]), False) == "timeout"
+    lifted = (up(at_a, 0.05), up(a, 0.05), b, 0.05, True, False, False)
+    assert classify_failure(_trace("pick", [start, lifted]), False) == "timeout"
+    fallen = (up(at_a, 0.05), a, b, 0.0, False, False, False)
+    assert classify_failure(_trace("pick", [start, lifted, fallen]), False) == "dropped"
+    # Lifted the target and also grasped another one: the target was worked on, not a wrong object.
+    assert classify_failure(_trace("pick", [start, lifted] + [grab_b] * 3), False) == "dropped"
+    # Put-down: released in the air is a drop; set down (bottom within the rest tolerance) is not.
+    in_air = (up(at_a, 0.05), up(a, 0.05), b, 0.05, False, False, False)
+    assert classify_failure(_trace("putdown", [start, lifted, in_air, fallen]), False) == "dropped"
+    set_down = (at_a, a, b, 0.005, False, False, False)
+    assert classify_failure(_trace("putdown", [start, lifted, set_down]), False) == "not_placed"
+    assert classify_failure(_trace("putdown", [start, lifted]), False) == "not_placed"  # still held at the end
+    # Push: the other object moved more than the target -> wrong object; the target moved but
+    # the predicate fails -> off course; it holds but ran out of steps -> timeout.
+    pushed_b = (b, a, b + [0.03, 0, 0], 0.0, False, False, False)
+    assert classify_failure(_trace("push", [start, pushed_b]), False) == "wrong_object"
+    nudged = (at_a, a + [0.02, 0, 0], b, 0.0, False, False, False)
+    assert classify_failure(_trace("push", [start, nudged]), False) == "pushed_off_course"
+    pushed = (at_a, a + [0.06, 0, 0], b, 0.0, False, False, True)
+    assert classify_failure(_trace("push", [start, pushed]), False) == "timeout"
+    assert classify_failure(_trace("push", [start, (at_a, a, b, 0.0, False, False, False)]), False) == "timeout"
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """The scene without cameras: the taxonomy reads the simulator, not images."""
+    from modattn_data.sim.scene import make_env
+
+    env = make_env("panda", camera_size=32, cameras=(), use_camera_obs=False, has_offscreen_renderer=False)
+    yield env
+    env.close()
+
+
+def _play(env, episode, policy, max_steps):
+    """Roll `policy(rollout, memory) -> goal` out through `Rollout` (no trained policy involved)."""
+    from modattn_data.eval.rollout import Rollout
+
+    rollout = Rollout(env, (), max_steps=max_steps)
+    rollout.reset(episode)
+    memory: dict = {}
+    while not rollout.done:
+        rollout.step(policy(rollout, memory))
+        k = rollout.trace.target  # the one-pass contact scan agrees with robosuite's grasp check
+        assert rollout.trace.grasped[-1][k] == env.is_grasping(episode.target)
+    assert len(rollout.trace) == rollout.steps + 1
+    return rollout
+
+
+def _expert_of(env, task, target, open_gripper=lambda rollout, memory: False):
+    from modattn_data.sim.experts import make_expert
+
+    def policy(rollout, memory):
+        expert = memory.setdefault("expert", make_expert(task, env, target))
+        goal = expert.goal()
+        if open_gripper(rollout, memory):
+            goal[6] = -1.0
+        return goal
+
+    return policy
+
+
+def test_failure_taxonomy_of_scripted_pick_rollouts(scene):
+    from modattn_data.eval.failures import LIFTED_HEIGHT
+    from modattn_data.eval.rollout import draw_eval_episode
+    from modattn_data.sim.objects import OBJECT_NAMES
+
+    env = scene
+    episode = draw_eval_episode(0, 0, ("pick",), "eval")
+
+    def hold(rollout, memory):
+        return np.concatenate([env.world_to_base(env.grip_site_pos_world()), [np.pi, 0, 0, -1]])
+
+    r = _play(env, episode, hold, 5)
+    assert not r.success and r.failure == "never_reached"
+
+    other = next(n for n in OBJECT_NAMES if n != episode.target)
+    r = _play(env, episode, _expert_of(env, "pick", other), 90)
+    assert not r.success and r.failure == "wrong_object"
+
+    r = _play(env, episode, _expert_of(env, "pick", episode.target, lambda r, m: True), 80)
+    assert not r.success and r.failure == "grasp_failed"
+
+    def after_lift(rollout, memory):
+        k = rollout.trace.target
+        if rollout.trace.grasped[-1][k] and rollout.trace.bottom[-1][k] >= 2 * LIFTED_HEIGHT:
+            memory["let_go"] = True
+        return memory.get("let_go", False)
+
+    r = _play(env, episode, _expert_of(env, "pick", episode.target, after_lift), 90)
+    assert not r.success and r.failure == "dropped"
+
+    r = _play(env, episode, _expert_of(env, "pick", episode.target), None)
+    assert r.success and r.failure is None
+
+
+def test_failure_taxonomy_of_scripted_push_rollouts(scene):
+    from modattn_data.eval.rollout import draw_eval_episode
+
+    env = scene
+    episode = draw_eval_episode(0, 3, ("pick", "push"), "eval")
+    assert episode.task == "push"
+    expert = _expert_of(env, "push", episode.target)
+
+    def nudge(rollout, memory):
+        """The push expert until the target moved 1.5 cm, then straight up, away from it."""
+        pos = np.asarray(rollout.trace.pos)[:, rollout.trace.target, :2]
+        if "stop" not in memory and np.linalg.norm(pos[-1] - pos[0]) >= 0.015:
+            memory["stop"] = memory["last"].copy()
+            memory["stop"][:3] = env.world_to_base(env.grip_site_pos_world()) + [0, 0, 0.1]
+        if "stop" in memory:
+            return memory["stop"]
+        memory["last"] = expert(rollout, memory)
+        return memory["last"]
+
+    r = _play(env, episode, nudge, 80)
+    assert not r.success and r.failure == "pushed_off_course"
+    r = _play(env, episode, _expert_of(env, "push", episode.target), None)
+    assert r.success and r.failure is None
+
+
+def test_lang_accuracy_skips_frames_without_a_target():
+    import torch
+
+    from modattn_data.eval.module_errors import class_target_mask
+
+    valid = torch.tensor([True, True, False, True])
+    target = torch.tensor([[2], [-1], [3], [0]])
+    assert class_target_mask(valid, target).tolist() == [True, False, False, True]
