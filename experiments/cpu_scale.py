@@ -16,7 +16,9 @@ cores (record 400 episodes ~30 min, train 6000 steps ~25 min, eval 90 episodes ~
 Steps:
 * record  — `--episodes` demonstrations (train phrasings) with `--noise` (DART) at `--camera-size`;
 * label   — the labels the policy trains on (the recording carries its camera calibration);
-* train   — ModAttn, small preset, `--steps` steps of batch `--batch-size`, cosine schedule;
+* train   — ModAttn, small preset, `--steps` steps of batch `--batch-size`, cosine schedule, images
+            shifted at random by up to `--augment-shift` of their side (labels moved with them), and
+            `--n-action-steps` actions of each chunk played per prediction;
 * heldout — `--heldout-episodes` new demonstrations (another seed, held-out phrasings, no noise),
             labelled, and the module errors of the checkpoint on them: the offline figure that the
             closed-loop TAR3D is compared with;
@@ -73,6 +75,10 @@ class CpuScaleConfig:
     batch_size: int = 32
     lr: float = 1e-3
     save_freq: int = 1000
+    # Label-consistent random shift of the training images (fraction of the side; 0 = off).
+    augment_shift: float = 0.04
+    # Actions of each predicted chunk played before predicting again (the chunk is 10).
+    n_action_steps: int = 5
     heldout_episodes: int = 30
     heldout_seed: int = 1
     dagger_rounds: int = 0
@@ -145,7 +151,8 @@ class Experiment:
                 f"--save_freq={min(self.cfg.save_freq, steps)}", f"--log_freq={max(1, min(200, steps // 20))}",
                 f"--seed={self.cfg.seed}", f"--output_dir={out_dir}", f"--job_name=cpu_scale_{out_dir.name}"]
         if init is None:
-            cmd.append("--policy.curriculum_max_steps=300")
+            cmd += ["--policy.curriculum_max_steps=300", f"--policy.augment_shift={self.cfg.augment_shift}",
+                    f"--policy.n_action_steps={self.cfg.n_action_steps}"]
         return cmd
 
     @staticmethod
@@ -227,9 +234,7 @@ class Experiment:
         self.state_file.write_text(json.dumps(self.state, indent=2) + "\n")
 
     def report(self) -> None:
-        from experiments.report import write_cpu_scale_report  # noqa: PLC0415
-
-        md, js = write_cpu_scale_report(self, Path(self.cfg.results))
+        md, js = write_report(self, Path(self.cfg.results))
         echo(f"wrote {md} and {js}")
 
     def ship(self) -> None:
@@ -240,10 +245,122 @@ class Experiment:
         if dst.exists():
             shutil.rmtree(dst)
         shutil.copytree(src, dst, ignore=shutil.ignore_patterns("eval"))
-        from experiments.report import write_checkpoint_readme  # noqa: PLC0415
-
         write_checkpoint_readme(self, dst)
         echo(f"copied {src} to {dst}")
+
+
+# ------------------------------------------------------------------------------------------------
+# Report
+# ------------------------------------------------------------------------------------------------
+def _read_json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def collect(exp: Experiment) -> dict:
+    """Every figure of the run, from the files its steps wrote."""
+    info = _read_json(exp.data / "meta" / "info.json") or {}
+    ev = _read_json(Path(exp.state.get("eval", {}).get("results", exp.out / "eval" / "final" / "results.json")))
+    offline = _read_json(exp.out / "heldout_module_errors.json")
+    summary = ev["summary"] if ev else None
+    closed = {k: summary.get(k) for k in ("TAR3D_cm", "EE3D_cm", "DISP_cm", "LANG_acc")} if summary else {}
+    off_cm = {k: 100 * offline[f"{k}_err_m"] for k in ("TAR3D", "EE3D", "DISP") if offline and f"{k}_err_m" in offline}
+    return {
+        "config": {k: v for k, v in vars(exp.cfg).items() if k not in ("ship_to", "results", "step", "out")},
+        "commit": git_commit(),
+        "machine": machine(),
+        "steps": exp.state,
+        "recording": {"episodes": info.get("total_episodes"), "frames": info.get("total_frames"),
+                      "camera_size": exp.cfg.camera_size, "noise": exp.cfg.noise},
+        "eval": summary,
+        "offline_heldout": offline,
+        "closed_vs_offline_TAR3D": (closed.get("TAR3D_cm") / off_cm["TAR3D"]) if closed.get("TAR3D_cm") and off_cm.get("TAR3D") else None,
+        "offline_cm": off_cm,
+    }
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
+def write_report(exp: Experiment, results_dir: Path) -> tuple[Path, Path]:
+    data = collect(exp)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    js = results_dir / "cpu_scale.json"
+    js.write_text(json.dumps(data, indent=2) + "\n")
+    c, ev = exp.cfg, data["eval"]
+    cm = lambda v: "n/a" if v is None else f"{v:.2f} cm"  # noqa: E731
+    lines = [
+        "# Closed loop at CPU scale: Panda, small preset",
+        "",
+        f"Written by `python experiments/cpu_scale.py --step report` (commit {data['commit']}, {data['machine']}).",
+        f"Recording: {data['recording']['episodes']} episodes, {data['recording']['frames']} frames at "
+        f"{c.camera_size} px, `--noise {c.noise}`, seed {c.seed}. Training: ModAttn small preset, {c.steps} steps of "
+        f"batch {c.batch_size}, cosine schedule from lr {c.lr}. DAgger rounds: {c.dagger_rounds}.",
+        "",
+        "## Steps",
+        "",
+        "| step | wall time | command |",
+        "| --- | --- | --- |",
+    ]
+    for name, st in data["steps"].items():
+        secs = st.get("seconds")
+        lines.append(f"| {name} | {'n/a' if secs is None else f'{secs / 60:.1f} min'} | `{st.get('command', '')}` |")
+    if ev:
+        lo, hi = ev["success_ci95"]
+        lines += ["", f"## Closed loop ({ev['episodes']} episodes: new layouts, held-out phrasings, eval seed {c.eval_seed})", "",
+                  "| task | success | 95% interval | failures | TAR3D | EE3D | DISP |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for task, g in ev["tasks"].items():
+            fails = ", ".join(f"{k} {v}" for k, v in g["failures"].items() if v) or "none"
+            lines.append(f"| {task} | {g['successes']}/{g['episodes']} ({_pct(g['success_rate'])}) | "
+                         f"{_pct(g['success_ci95'][0])}–{_pct(g['success_ci95'][1])} | {fails} | "
+                         f"{cm(g.get('TAR3D_cm'))} | {cm(g.get('EE3D_cm'))} | {cm(g.get('DISP_cm'))} |")
+        fails = ", ".join(f"{k} {v}" for k, v in ev["failures"].items() if v) or "none"
+        lines.append(f"| **all** | **{ev['successes']}/{ev['episodes']} ({_pct(ev['success_rate'])})** | {_pct(lo)}–{_pct(hi)} | "
+                     f"{fails} | {cm(ev.get('TAR3D_cm'))} | {cm(ev.get('EE3D_cm'))} | {cm(ev.get('DISP_cm'))} |")
+        lines += ["", "Targets: overall ≥ 60%, each task ≥ 40% (the paper: 82.4% with 1600 demonstrations on a GPU)."]
+    off = data["offline_cm"]
+    if off:
+        lines += ["", f"## Module errors: closed loop against held-out recorded frames ({c.heldout_episodes} new episodes)", "",
+                  "| module | held-out recorded frames | closed loop |", "| --- | --- | --- |"]
+        for k in ("TAR3D", "EE3D", "DISP"):
+            lines.append(f"| {k} | {cm(off.get(k))} | {cm(ev.get(f'{k}_cm') if ev else None)} |")
+        if data["closed_vs_offline_TAR3D"]:
+            lines.append(f"\nClosed-loop TAR3D is {data['closed_vs_offline_TAR3D']:.1f}× the held-out figure (target: within 2×).")
+    md = results_dir / "cpu_scale.md"
+    md.write_text("\n".join(lines) + "\n")
+    return md, js
+
+
+def write_checkpoint_readme(exp: Experiment, dst: Path) -> None:
+    data = collect(exp)
+    c, ev = exp.cfg, data["eval"]
+    train_cmds = [st["command"] for name, st in exp.state.items() if name.endswith("train") and "command" in st]
+    lines = [
+        "# panda_small: ModAttn, small preset, trained on the CPU",
+        "",
+        f"Trained by `python experiments/cpu_scale.py` (commit {data['commit']}) on {data['recording']['episodes']} "
+        f"Panda demonstrations of all three tasks ({data['recording']['frames']} frames, {c.camera_size} px, "
+        f"`--noise {c.noise}`, recording seed {c.seed}), recorded and labelled by:",
+        "",
+        "    " + exp.state.get("record", {}).get("command", "n/a"),
+        "    " + exp.state.get("label", {}).get("command", "n/a"),
+        "",
+        "and trained with:",
+        "",
+        *("    " + cmd for cmd in train_cmds),
+        "",
+        "Evaluate it on layouts of your own (any `--seed`):",
+        "",
+        "    modattn-data eval --policy checkpoints/panda_small --robot panda --seed 7",
+        "",
+    ]
+    if ev:
+        lo, hi = ev["success_ci95"]
+        lines += [f"On {ev['episodes']} evaluation episodes (eval seed {c.eval_seed}, held-out phrasings) it succeeded in "
+                  f"{ev['successes']} ({_pct(ev['success_rate'])}, 95% interval {_pct(lo)}–{_pct(hi)}); per task: "
+                  + ", ".join(f"{t} {g['successes']}/{g['episodes']}" for t, g in ev["tasks"].items())
+                  + ". docs/results/cpu_scale.md has the full table.", ""]
+    (dst / "README.md").write_text("\n".join(lines))
 
 
 def machine() -> str:

@@ -27,6 +27,9 @@ logger = logging.getLogger("modattn.demo")
 
 ROBOT = "panda"
 REPO_ID = "modattn/demo_panda"
+# The policy the repository ships (experiments/cpu_scale.py trained it); the demo evaluates it on the
+# same episodes as its own tiny policy.
+SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "checkpoints" / "panda_small"
 
 
 @dataclass
@@ -104,6 +107,14 @@ def main(argv: list[str] | None = None) -> int:
                        "--policy.push_to_hub=false", f"--job_name=demo_{ROBOT}"], done=ckpt / "config.json")
     step.run("eval", [mdata, "eval", "--policy", str(ckpt), "--robot", ROBOT, "--episodes", str(args.eval_episodes),
                       "--out", str(out / "eval"), "--quiet"], done=out / "eval" / "results.json")
+    shipped = None
+    if (SHIPPED_POLICY / "config.json").exists():
+        step.run("eval_shipped", [mdata, "eval", "--policy", str(SHIPPED_POLICY), "--robot", ROBOT,
+                                  "--episodes", str(args.eval_episodes), "--out", str(out / "eval_shipped"), "--quiet"],
+                 done=out / "eval_shipped" / "results.json")
+        shipped = json.loads((out / "eval_shipped" / "results.json").read_text())["summary"]
+    else:
+        logger.warning("no shipped policy at %s: only the demo's own policy is evaluated", SHIPPED_POLICY)
 
     info = json.loads((data / "meta" / "info.json").read_text())
     checks = label_check(labeled)
@@ -121,11 +132,22 @@ def main(argv: list[str] | None = None) -> int:
         f"- trained: ModAttn small preset, {args.steps} steps of batch {args.batch_size} on the CPU; "
         f"loss {fmt(curve['first_loss'])} -> {fmt(curve['last_loss'])}; checkpoint {ckpt}",
         f"- evaluated on {ev['episodes']} new layouts with held-out instruction phrasings: success "
-        f"{100 * ev['success_rate']:.0f}%; module errors TAR3D {fmt(ev.get('TAR3D_cm'), ' cm')}, "
+        f"{100 * ev['success_rate']:.0f}% (95% interval {100 * ev['success_ci95'][0]:.0f}-{100 * ev['success_ci95'][1]:.0f}%); module errors TAR3D {fmt(ev.get('TAR3D_cm'), ' cm')}, "
         f"EE3D {fmt(ev.get('EE3D_cm'), ' cm')}, DISP {fmt(ev.get('DISP_cm'), ' cm')}",
+    ]
+    if shipped is not None:
+        lo, hi = shipped["success_ci95"]
+        lines.append(
+            f"- shipped policy ({SHIPPED_POLICY.relative_to(SHIPPED_POLICY.parents[1])}, trained by experiments/cpu_scale.py) on the same "
+            f"{shipped['episodes']} episodes: success {100 * shipped['success_rate']:.0f}% (95% interval "
+            f"{100 * lo:.0f}-{100 * hi:.0f}%); module errors TAR3D {fmt(shipped.get('TAR3D_cm'), ' cm')}, "
+            f"EE3D {fmt(shipped.get('EE3D_cm'), ' cm')}, DISP {fmt(shipped.get('DISP_cm'), ' cm')}"
+        )
+    lines += [
         "",
         "A demo this small (a few dozen demonstrations, minutes of CPU training) shows the path working end to",
-        "end; it is not expected to succeed at the tasks. docs/ has the figures for full-size runs.",
+        "end; it is not expected to succeed at the tasks. The shipped policy shows what the full recipe gives",
+        "(docs/results/cpu_scale.md; a few episodes give a wide interval).",
         "",
         "step times: " + ", ".join(f"{k} {v:.0f}s" for k, v in step.times.items()) + f"; total {time.time() - t_start:.0f}s",
     ]

@@ -108,6 +108,22 @@ def test_eval_summary_tables():
     assert "| pick | 12 | 3 | 25.0 [8.9, 53.2] | 0 | 0 | 0 | 9 | 0 | 0 | 0 | 3.50 | n/a | n/a |" in md
 
 
+def test_eval_overrides_the_checkpoints_action_execution(checkpoint, tmp_path, capsys):
+    out = tmp_path / "ens"
+    argv = ["eval", "--policy", str(checkpoint), "--robot", "panda", "--episodes", "1", "--max-steps", "4",
+            "--n-action-steps", "1", "--temporal-ensemble-coeff", "0.01", "--out", str(out), "--quiet"]
+    assert modattn_data(argv) == 0
+    s = json.loads((out / "results.json").read_text())["summary"]
+    assert s["action_execution"] == {"n_action_steps": 1, "temporal_ensemble_coeff": 0.01}
+    saved = json.loads((checkpoint / "config.json").read_text())
+    assert saved.get("temporal_ensemble_coeff") is None  # the checkpoint itself is left as it was
+    capsys.readouterr()
+    assert modattn_data(["eval", "--policy", str(checkpoint), "--episodes", "1", "--n-action-steps", "3",
+                         "--temporal-ensemble-coeff", "0.01"]) == 2
+    err = capsys.readouterr().err
+    assert "needs n_action_steps=1" in err and "add --n-action-steps 1" in err
+
+
 def test_eval_refuses_a_policy_of_another_robot(checkpoint, capsys):
     assert modattn_data(["eval", "--policy", str(checkpoint), "--robot", "ur5e", "--episodes", "1"]) == 2
     assert "trained on another robot" in capsys.readouterr().err

@@ -31,7 +31,7 @@ Output folder (``--out``, default ``<policy>/eval/<robot>``):
       tasks: {task: {episodes, successes, success_rate, success_ci95, failures,
                      TAR3D_cm, EE3D_cm, DISP_cm, LANG_acc}}          each task evaluated
       policy, robot, seed, instructions, episodes_per_task (None with --episodes), max_steps,
-      render_samples, device, seconds
+      render_samples, device, action_execution: {n_action_steps, temporal_ensemble_coeff}, seconds
       run: {argv, git_commit, git_dirty, machine: {platform, python, cpu_count}}
 
   ``run.argv`` is the command as given; ``git_commit`` / ``git_dirty`` describe the checkout the
@@ -98,6 +98,11 @@ class EvalConfig:
     # Anti-aliasing samples per pixel (0, 2, 4, 8); use what the training data was recorded with
     # (`render.samples` in the dataset's meta/modattn_recording.json).
     render_samples: int = 0
+    # Action execution, overriding the checkpoint's (for policies with these options, e.g. ModAttn, ACT):
+    # actions of each predicted chunk played before predicting again, and ACT's temporal ensembling
+    # coefficient (needs --n-action-steps 1).
+    n_action_steps: int | None = None
+    temporal_ensemble_coeff: float | None = None
     quiet: bool = False
 
     def validate(self) -> None:
@@ -117,13 +122,20 @@ class EvalConfig:
         return TASK_NAMES if self.task == "all" else (self.task,)
 
     @property
+    def action_overrides(self) -> dict:
+        """The checkpoint config fields this evaluation sets (--n-action-steps, --temporal-ensemble-coeff)."""
+        keys = ("n_action_steps", "temporal_ensemble_coeff")
+        return {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
+
+    @property
     def n_episodes(self) -> int:
         """--episodes when given, else --episodes-per-task for each task."""
         return self.episodes if self.episodes is not None else self.episodes_per_task * len(self.tasks)
 
 
-def load_policy(path: str, device: str):
-    """A LeRobot policy and its pre/post-processors from a checkpoint folder."""
+def load_policy(path: str, device: str, overrides: dict | None = None):
+    """A LeRobot policy and its pre/post-processors from a checkpoint folder; `overrides` sets config
+    fields (e.g. n_action_steps) before the policy is built, and must name fields the config has."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
@@ -131,6 +143,15 @@ def load_policy(path: str, device: str):
 
     cfg = PreTrainedConfig.from_pretrained(path)
     cfg.device = device
+    for key, value in (overrides or {}).items():
+        if not hasattr(cfg, key):
+            raise ConfigError(f"the {cfg.type} policy at {path} has no option {key!r}; leave --{key.replace('_', '-')} out")
+        setattr(cfg, key, value)
+    if overrides and hasattr(cfg, "validate_action_execution"):
+        try:
+            cfg.validate_action_execution()
+        except ValueError as e:
+            raise ConfigError(str(e).replace("--policy.n_action_steps=1", "--n-action-steps 1")) from None
     policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
     policy.to(device).eval()
     pre, post = make_pre_post_processors(
@@ -234,7 +255,7 @@ def evaluate(cfg: EvalConfig, argv: list[str] | None = None) -> dict:
     from modattn_data.sim.scene import make_env
 
     cfg.validate()
-    policy, pre, post = load_policy(cfg.policy, cfg.device)
+    policy, pre, post = load_policy(cfg.policy, cfg.device, cfg.action_overrides)
     cams, size = _camera_setup(policy)
     env = make_env(cfg.robot, camera_size=size, cameras=tuple(cams), render_samples=cfg.render_samples)
     n_state = policy.config.input_features["observation.state"].shape[0]
@@ -269,6 +290,7 @@ def evaluate(cfg: EvalConfig, argv: list[str] | None = None) -> dict:
         policy=cfg.policy, robot=cfg.robot, seed=cfg.seed, instructions=cfg.instructions,
         episodes_per_task=None if cfg.episodes is not None else cfg.episodes_per_task,
         max_steps=cfg.max_steps, render_samples=cfg.render_samples, device=cfg.device,
+        action_execution={k: getattr(policy.config, k, None) for k in ("n_action_steps", "temporal_ensemble_coeff")},
         seconds=round(time.time() - t0, 1), run=run_info(argv),
     )
     (out / "results.json").write_text(json.dumps({"summary": summary, "episodes": results}, indent=2) + "\n")

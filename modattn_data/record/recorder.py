@@ -8,7 +8,8 @@ as a job that depends on them. The final dataset is LeRobot's `aggregate_dataset
 rank order.
 
 Episode `i` depends only on `(seed, i)` (`EpisodeSpec`): its task, target, instruction and layout
-seeds, so K shards give the same episodes as one. A failed expert attempt is discarded with
+seeds (and, with `--noise`, its perturbations: `modattn_data.sim.noise`), so K shards give the same
+episodes as one. A failed expert attempt is discarded with
 `clear_episode_buffer` and retried on the next layout seed of the episode.
 
 While recording, `<root>.shards/` holds:
