@@ -38,6 +38,9 @@ SIM_TARGET_POS = "sim.target_pos"
 SIM_TARGET_INDEX = "sim.target_index"
 SIM_TASK_INDEX = "sim.task_index"
 SIM_LAYOUT_SEED = "sim.layout_seed"  # the seed the episode's layout was drawn from (int64, same every frame)
+SIM_DRIVER = "sim.driver"  # int64: whose action the arm executed this step (DRIVER_EXPERT / DRIVER_POLICY)
+SIM_EPISODE_SUCCESS = "sim.episode_success"  # int64: 1 on every frame of an episode whose task was done, else 0
+DRIVER_EXPERT, DRIVER_POLICY = 0, 1  # values of sim.driver
 
 
 def image_key(camera: str) -> str:
@@ -85,9 +88,14 @@ def visible_key(point: str) -> str:
 # keys. So the project keeps its metadata in the `info` dict of a feature it owns, under the key
 # "modattn": what the recording was (robot, cameras, their calibration, render settings, codec) on
 # `observation.state`; how the labels were made and the hierarchy spec on `label.valid`.
+# merge_datasets also refuses datasets whose feature info differs, so the feature info holds only
+# settings every dataset that can be combined shares; the parameters of each recording run (seed,
+# tasks, instruction split, noise, policy) are in RUNS_FILE, which only `record --resume` reads
+# (LeRobot's tools drop it).
 META_KEY = "modattn"
+RUNS_FILE = "meta/modattn_runs.json"  # {"format_version": 1, "runs": [...]}, see docs/data_contract.md
 META_FEATURE = {
-    "recording": STATE,  # dict: robot, robosuite_robot, gripper, cameras, camera_size, render, video_codec, ...
+    "recording": STATE,  # dict: robot, robosuite_robot, gripper, cameras, camera_size, render, video_codec, fps, ...
     "camera_calibration": STATE,  # dict: camera -> calibration (the calibration file's JSON)
     "labeling": LABEL_VALID,  # dict: robot model, EE frame, target rule, neighbours, calibration used
     "hierarchy": LABEL_VALID,  # dict: the hierarchy spec (modattn_data.hierarchy.HierarchySpec.to_dict)

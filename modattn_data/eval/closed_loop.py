@@ -103,9 +103,7 @@ class EvalConfig:
     def validate(self) -> None:
         if not self.policy:
             raise ConfigError("--policy is required: a checkpoint folder (e.g. outputs/train/…/checkpoints/last/pretrained_model)")
-        p = Path(self.policy)
-        if not (p / "config.json").exists():
-            raise ConfigError(f"{p} is not a saved LeRobot policy (no config.json); pass the pretrained_model folder")
+        check_policy_folder(self.policy)
         if self.episodes is None and self.episodes_per_task < 1:
             raise ConfigError(f"--episodes-per-task must be >= 1, got {self.episodes_per_task}")
         self.robot = check_scene_options(self.robot, self.task, self.n_episodes, self.instructions, self.render_samples)
@@ -122,14 +120,27 @@ class EvalConfig:
         return self.episodes if self.episodes is not None else self.episodes_per_task * len(self.tasks)
 
 
-def load_policy(path: str, device: str):
-    """A LeRobot policy and its pre/post-processors from a checkpoint folder."""
+def check_policy_folder(path: str, option: str = "--policy") -> None:
+    """Refuse a folder that is not a saved LeRobot policy (no config.json)."""
+    p = Path(path)
+    if not (p / "config.json").exists():
+        raise ConfigError(f"{option} {p} is not a saved LeRobot policy (no config.json); pass the pretrained_model folder")
+
+
+def load_policy_config(path: str):
+    """The policy's `PreTrainedConfig` (config.json only, no weights)."""
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     import modattn_train  # noqa: F401  (registers the `modattn` policy type)
 
-    cfg = PreTrainedConfig.from_pretrained(path)
+    return PreTrainedConfig.from_pretrained(path)
+
+
+def load_policy(path: str, device: str):
+    """A LeRobot policy and its pre/post-processors from a checkpoint folder."""
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    cfg = load_policy_config(path)
     cfg.device = device
     policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
     policy.to(device).eval()
@@ -139,14 +150,29 @@ def load_policy(path: str, device: str):
     return policy, pre, post
 
 
-def _camera_setup(policy) -> tuple[list[str], int]:
+def policy_inputs(config) -> tuple[list[str], int, int | None]:
+    """(cameras, camera image size, observation.state length or None) a policy config takes."""
     cams, size = [], None
-    for key, ft in policy.config.input_features.items():
+    for key, ft in config.input_features.items():
         if key.startswith("observation.images."):
             cams.append(key.split(".", 2)[2])
             size = int(ft.shape[-1])
     if not cams:
         raise ConfigError("the policy takes no camera image; nothing in the scene can drive it")
+    state = config.input_features.get("observation.state")
+    return cams, size, (int(state.shape[0]) if state is not None else None)
+
+
+def state_size_error(n_state: int, robot: str, robot_state: int) -> ConfigError:
+    return ConfigError(
+        f"the policy expects a {n_state}-long observation.state, but {robot} gives "
+        f"{robot_state} (joints + gripper): it was trained on another robot; "
+        "fine-tune it on this robot's data first"
+    )
+
+
+def _camera_setup(policy) -> tuple[list[str], int]:
+    cams, size, _ = policy_inputs(policy.config)
     return cams, size
 
 
@@ -161,26 +187,33 @@ def _policy_batch(rollout: Rollout, cams: list[str], instruction: str) -> dict:
     return batch
 
 
+def policy_goal(rollout: Rollout, policy, pre, post, cams: list[str], instruction: str,
+                with_modules: bool = False) -> tuple[np.ndarray, dict]:
+    """One query of `policy` on the rollout's current observation: (its absolute goal, float64 (7,);
+    its modules, {} unless `with_modules` and the policy exposes them)."""
+    import torch
+
+    batch = pre(_policy_batch(rollout, cams, instruction))
+    with torch.inference_mode():
+        if with_modules:
+            action, modules = policy.select_action_with_modules(batch)
+        else:
+            action, modules = policy.select_action(batch), {}
+    return post(action)[0].detach().cpu().numpy().astype(np.float64), modules
+
+
 def run_episode(rollout: Rollout, episode: EvalEpisode, policy, pre, post, cams: list[str], frames: list | None = None,
                 draw=None) -> dict:
     """Roll `policy` out for one evaluation episode; module errors (cm) against the simulator's truth
     for policies that expose their modules (`select_action_with_modules`). With `frames`, each
     step's camera image is appended — through `draw(image, modules)` when given."""
-    import torch
-
     rollout.reset(episode)
     policy.reset()
     errs = {"TAR3D": [], "EE3D": [], "DISP": []}
     lang: list[bool] = []
     with_modules = hasattr(policy, "select_action_with_modules")
     while not rollout.done:
-        batch = pre(_policy_batch(rollout, cams, episode.instruction))
-        with torch.inference_mode():
-            if with_modules:
-                action, modules = policy.select_action_with_modules(batch)
-            else:
-                action, modules = policy.select_action(batch), {}
-        goal = post(action)[0].detach().cpu().numpy().astype(np.float64)
+        goal, modules = policy_goal(rollout, policy, pre, post, cams, episode.instruction, with_modules)
         ee, tgt = rollout.ground_truth()
         for name, truth in (("TAR3D", tgt), ("EE3D", ee), ("DISP", tgt - ee)):
             value = modules.get(name)
@@ -240,11 +273,7 @@ def evaluate(cfg: EvalConfig, argv: list[str] | None = None) -> dict:
     n_state = policy.config.input_features["observation.state"].shape[0]
     if n_state != len(env.arm_joint_names()) + 1:
         env.close()
-        raise ConfigError(
-            f"the policy expects a {n_state}-long observation.state, but {cfg.robot} gives "
-            f"{len(env.arm_joint_names()) + 1} (joints + gripper): it was trained on another robot; "
-            "fine-tune it on this robot's data first"
-        )
+        raise state_size_error(n_state, cfg.robot, len(env.arm_joint_names()) + 1)
     out = Path(cfg.out) if cfg.out else Path(cfg.policy) / "eval" / cfg.robot
     out.mkdir(parents=True, exist_ok=True)
     draw = None

@@ -27,11 +27,18 @@ killed never writes its parquet footers -- LeRobot's `finalize` docstring: "othe
 will be invalid" -- so one growing dataset per shard would lose the whole shard.) `--resume` on a
 finished dataset with more `--episodes` records the new ones and aggregates them after the old.
 
-The recording's metadata (robot, cameras, render settings, codec, ...) and the simulated camera's
+The recording's settings (robot, cameras, render settings, codec, ...) and the simulated camera's
 exact calibration go into the dataset as `info` of the `observation.state` feature
-(`contract.with_feature_meta`), which LeRobot's tools keep; per-episode facts are per-frame
-features (`sim.task_index`, `sim.target_index`, `sim.layout_seed`) and the frame's `task` is the
-instruction.
+(`contract.with_feature_meta`), which LeRobot's tools keep; they are the same for every recording
+that can be merged with this one. The parameters of each run (seed, tasks, instruction split,
+noise, policy and beta) and what it produced (its episode range, the episodes' endings) go into
+`meta/modattn_runs.json` (`contract.RUNS_FILE`), which `--resume` reads and LeRobot's tools drop.
+Per-episode facts are per-frame features (`sim.task_index`, `sim.target_index`, `sim.layout_seed`,
+`sim.episode_success`) and the frame's `task` is the instruction.
+
+Policy in the loop (`--policy CKPT --beta B`, `modattn_data.record.dagger`): each step the expert's
+goal is recorded as `action` and either it (probability B) or the policy's action is executed
+(`sim.driver`); episodes are kept whether or not the task was done.
 """
 
 from __future__ import annotations
@@ -59,9 +66,14 @@ from modattn_data.config import parse_config
 from modattn_data.contract import (
     ACTION_NAMES,
     CAMERA_SIZE_BOUNDS,
+    CONTROL_FREQ,
+    DRIVER_EXPERT,
+    RUNS_FILE,
     GRIPPER_STATE_NAME,
     OBJECT_NAMES,
+    SIM_DRIVER,
     SIM_EE_POS,
+    SIM_EPISODE_SUCCESS,
     SIM_LAYOUT_SEED,
     SIM_OBJECT_POS,
     SIM_TARGET_INDEX,
@@ -91,6 +103,11 @@ logger = logging.getLogger(__name__)
 MAX_ATTEMPTS = 20  # expert attempts (layouts) per episode before the recording gives up
 PROGRESS_POLL_S = 0.5
 ENCODER_QUEUE_FRAMES = 10_000  # frames an episode may queue for the video encoder (8 min at 20 Hz)
+ENDINGS = ("done", "step_cap", "no_sound_action")  # how an episode ended (see `dagger.run_dagger_episode`)
+EPISODE_COUNTS_FILE = "meta/modattn_episode.json"  # an episode dataset's counts, while it waits in its shard
+ACTION_DEFINITION = ("absolute grip-site goal [x, y, z, roll, pitch, yaw (extrinsic xyz, rad), gripper "
+                     "(-1 open, +1 closed)] in the robot base frame")
+FRAME_DEFINITION = "robot base (robot0_base body), metres"
 
 
 class ExpertError(ModAttnError, RuntimeError):
@@ -141,12 +158,44 @@ class RecordConfig:
     # dart,push_prob=0.05 (keys pos_std, push_prob, push_size LO:HI, push_steps, max_down, calm_radius, calm_scale; see
     # modattn_data/sim/noise.py). The arm executes the perturbed goal; `action` is the expert's clean one.
     noise: str = "none"
+    # Policy in the loop (DAgger): a LeRobot policy checkpoint folder (what `modattn-data eval`
+    # loads). Each step the expert's goal is recorded as `action`; the policy's action is executed
+    # unless the expert is chosen to drive (--beta); every episode is kept, done or not.
+    policy: str | None = None
+    # With --policy: the probability, per step, that the expert's goal is executed instead of the
+    # policy's (0: the policy always drives, 1: the expert always does).
+    beta: float = 0.0
+    # With --policy: cap on control steps per episode (default: per task, as `modattn-data eval`).
+    max_steps: int | None = None
+    # With --policy: the device the policy runs on.
+    device: str = "cpu"
     # Disable the progress bar.
     quiet: bool = False
 
     def validate(self) -> None:
         self.robot = check_scene_options(self.robot, self.task, self.episodes, self.instructions, self.render_samples)
         NoiseSpec.parse(self.noise)  # refuses a bad --noise before anything runs
+        if not 0.0 <= self.beta <= 1.0:
+            raise ConfigError(f"--beta must be in [0, 1] (the probability that the expert drives a step), got {self.beta}")
+        if self.policy:
+            from modattn_data.eval.closed_loop import check_policy_folder
+
+            check_policy_folder(self.policy)
+            self.policy = str(Path(self.policy).expanduser().resolve())
+            if self.noise_spec is not None:
+                raise ConfigError(
+                    "--noise cannot be combined with --policy: with a policy in the loop the states off the "
+                    "expert's path come from the policy itself, and the executed action is the policy's or the "
+                    "expert's (sim.driver), never a perturbed one; use --beta to mix the two"
+                )
+            if self.max_steps is not None and self.max_steps < 1:
+                raise ConfigError(f"--max-steps must be >= 1, got {self.max_steps}")
+        else:
+            self.policy = None
+            if self.beta != 0.0:
+                raise ConfigError("--beta needs --policy (the policy that drives the steps the expert does not)")
+            if self.max_steps is not None:
+                raise ConfigError("--max-steps needs --policy (expert episodes end when the expert is done)")
         if not self.root:
             raise ConfigError("--root is required: the directory the dataset is written to")
         lo, hi = CAMERA_SIZE_BOUNDS
@@ -197,6 +246,19 @@ class RecordConfig:
     def render_meta(self) -> dict:
         return {"samples": self.render_samples, "floor_reflectance": FLOOR_REFLECTANCE}
 
+    @property
+    def run_params(self) -> dict:
+        """This run's parameters (the run record's `params`; `--resume` compares them)."""
+        return {
+            "seed": self.seed,
+            "tasks": list(self.tasks),
+            "instructions": self.instructions,
+            "noise": self.noise_meta,
+            "policy": self.policy,
+            "beta": self.beta if self.policy else None,
+            "max_steps": self.max_steps if self.policy else None,
+        }
+
 
 @dataclass
 class EpisodeSpec:
@@ -234,6 +296,8 @@ def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str
         SIM_TARGET_INDEX: {"dtype": "int64", "shape": (1,), "names": ["target_index"]},
         SIM_TASK_INDEX: {"dtype": "int64", "shape": (1,), "names": ["task_index"]},
         SIM_LAYOUT_SEED: {"dtype": "int64", "shape": (1,), "names": ["layout_seed"]},
+        SIM_DRIVER: {"dtype": "int64", "shape": (1,), "names": ["driver"]},
+        SIM_EPISODE_SUCCESS: {"dtype": "int64", "shape": (1,), "names": ["episode_success"]},
     })
     return feats
 
@@ -276,9 +340,20 @@ class EpisodeRecorder:
             dataset_features(cfg.camera_size, cfg.cameras, self.joint_names),
             recording=self.recording_meta(), camera_calibration=self.camera_calibration(),
         )
+        self.driver = None
+        if cfg.policy:
+            from modattn_data.record.dagger import PolicyDriver
+
+            try:
+                self.driver = PolicyDriver.load(cfg, self.env, threads)
+            except BaseException:
+                self.env.close()
+                raise
 
     def recording_meta(self) -> dict:
-        """How the recording was made (contract kind "recording"); `_check_compatible` compares it."""
+        """The recording's settings (contract kind "recording"): the same for every recording that
+        can be merged with this one (no run parameters: those are in RUNS_FILE);
+        `_check_compatible` compares them."""
         env, cfg = self.env, self.cfg
         robot = env.robots[0]
         return {
@@ -291,13 +366,9 @@ class EpisodeRecorder:
             "render": cfg.render_meta,
             "video_codec": cfg.video_codec,
             "fps": int(env.control_freq),
-            "tasks": list(cfg.tasks),
             "objects": list(OBJECT_NAMES),
-            "instructions": cfg.instructions,
-            "seed": cfg.seed,
-            "noise": cfg.noise_meta,
-            "action": "absolute grip-site goal [x, y, z, roll, pitch, yaw (extrinsic xyz, rad), gripper (-1 open, +1 closed)] in the robot base frame",
-            "frame": "robot base (robot0_base body), metres",
+            "action": ACTION_DEFINITION,
+            "frame": FRAME_DEFINITION,
         }
 
     def camera_calibration(self) -> dict:
@@ -335,14 +406,36 @@ class EpisodeRecorder:
             rgb_encoder=rgb_encoder(self.cfg.video_codec),
         )
 
+    def frame(self, obs: dict, goal: np.ndarray, spec: EpisodeSpec, seed: int, driver: int) -> dict:
+        """The frame of the current step: observation `obs`, recorded action `goal` (the expert's),
+        simulator truth (read after `sim.forward()`), `driver` (whose action the arm executes)."""
+        env, cfg = self.env, self.cfg
+        target_index = OBJECT_NAMES.index(spec.target)
+        objects = env.world_to_base(env.object_pos_world())
+        frame = {image_key(cam): obs[f"{cam}_image"] for cam in cfg.cameras}
+        frame.update({
+            STATE: np.concatenate([env.arm_qpos(), [env.gripper_opening()]]).astype(np.float32),
+            "action": np.asarray(goal, dtype=np.float32),
+            SIM_EE_POS: env.world_to_base(env.grip_site_pos_world()).astype(np.float32),
+            SIM_OBJECT_POS: objects.reshape(-1).astype(np.float32),
+            SIM_TARGET_POS: objects[target_index].astype(np.float32),
+            SIM_TARGET_INDEX: np.array([target_index], dtype=np.int64),
+            SIM_TASK_INDEX: np.array([TASK_NAMES.index(spec.task)], dtype=np.int64),
+            SIM_LAYOUT_SEED: np.array([seed], dtype=np.int64),
+            SIM_DRIVER: np.array([driver], dtype=np.int64),
+            SIM_EPISODE_SUCCESS: np.array([0], dtype=np.int64),  # set for the whole episode at its end
+            "task": spec.instruction,
+        })
+        return frame
+
     def record(self, index: int, out: Path) -> dict:
         """Record episode `index` as a finalised dataset at `out` (written beside it, then renamed).
-        Returns its counts: frames and failed attempts."""
+        Returns its counts: frames, failed attempts, how it ended (`ENDINGS`); they are also
+        written into it (EPISODE_COUNTS_FILE), for its shard to sum."""
         from modattn_data.sim.episode import run_expert_episode
 
         cfg, env = self.cfg, self.env
         spec = EpisodeSpec.make(cfg, index)
-        target_index, task_index = OBJECT_NAMES.index(spec.target), TASK_NAMES.index(spec.task)
         tmp = out.with_name(out.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.parent.mkdir(parents=True, exist_ok=True)
@@ -350,37 +443,37 @@ class EpisodeRecorder:
         noise = cfg.noise_spec
         seed = 0
 
-        def on_step(obs: dict, goal: np.ndarray) -> None:
-            objects = env.world_to_base(env.object_pos_world())
-            frame = {image_key(cam): obs[f"{cam}_image"] for cam in cfg.cameras}
-            frame.update({
-                STATE: np.concatenate([env.arm_qpos(), [env.gripper_opening()]]).astype(np.float32),
-                "action": goal.astype(np.float32),
-                SIM_EE_POS: env.world_to_base(env.grip_site_pos_world()).astype(np.float32),
-                SIM_OBJECT_POS: objects.reshape(-1).astype(np.float32),
-                SIM_TARGET_POS: objects[target_index].astype(np.float32),
-                SIM_TARGET_INDEX: np.array([target_index], dtype=np.int64),
-                SIM_TASK_INDEX: np.array([task_index], dtype=np.int64),
-                SIM_LAYOUT_SEED: np.array([seed], dtype=np.int64),
-                "task": spec.instruction,
-            })
-            dataset.add_frame(frame)
+        def on_step(obs: dict, goal: np.ndarray, driver: int = DRIVER_EXPERT) -> None:
+            dataset.add_frame(self.frame(obs, goal, spec, seed, driver))
 
         try:
             for attempt in range(MAX_ATTEMPTS):
                 seed = spec.layout_seed(cfg, attempt)
-                result = run_expert_episode(env, spec.task, spec.target, seed, on_step=on_step, noise=noise)
-                if result.success:
-                    break
-                logger.debug("episode %d attempt %d failed (%s)", index, attempt, result.final_state)
+                if self.driver is not None:  # policy in the loop: kept whether or not the task is done
+                    result = self.driver.run_episode(spec, seed, on_step)
+                    if result.frames:
+                        break
+                    # the expert had no sound action in the first state (nothing to record)
+                    logger.debug("episode %d attempt %d: %s", index, attempt, result.ending)
+                else:
+                    result = run_expert_episode(env, spec.task, spec.target, seed, on_step=on_step, noise=noise)
+                    if result.success:
+                        break
+                    logger.debug("episode %d attempt %d failed (%s)", index, attempt, result.final_state)
                 dataset.clear_episode_buffer()
             else:
+                who = "expert had no sound action at the start" if self.driver is not None else "expert failed"
                 raise ExpertError(
-                    f"the {spec.task} expert failed {MAX_ATTEMPTS} times in a row on episode {index} "
+                    f"the {spec.task} {who} {MAX_ATTEMPTS} times in a row on episode {index} "
                     f"({cfg.robot}, target {spec.target}); this robot may not suit the scene"
                 )
+            success = bool(result.success)
+            _set_episode_value(dataset, SIM_EPISODE_SUCCESS, np.array([int(success)], dtype=np.int64))
             dataset.save_episode()
             dataset.finalize()
+            counts = {"frames": int(dataset.meta.total_frames), "failed": attempt,
+                      "ending": result.ending if self.driver is not None else "done", "success": success}
+            (tmp / EPISODE_COUNTS_FILE).write_text(json.dumps(counts))
         except BaseException:
             try:
                 dataset.finalize()
@@ -388,10 +481,18 @@ class EpisodeRecorder:
                 shutil.rmtree(tmp, ignore_errors=True)
             raise
         os.replace(tmp, out)
-        return {"frames": result.num_frames, "failed": attempt}
+        return counts
 
     def close(self) -> None:
         self.env.close()
+
+
+def _set_episode_value(dataset: LeRobotDataset, key: str, value: np.ndarray) -> None:
+    """Give every frame of the episode being written the value `value` of feature `key`: a
+    per-episode fact known only at its end (`sim.episode_success`). The frames' non-video values
+    wait in the writer's episode buffer (one list per feature) until `save_episode`."""
+    buffer = dataset.writer.episode_buffer
+    buffer[key] = [value.copy() for _ in range(buffer["size"])]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -421,6 +522,62 @@ def _is_dataset(root: Path) -> bool:
 
 def _episodes_in(root: Path) -> int:
     return json.loads((root / "meta" / "info.json").read_text())["total_episodes"] if _is_dataset(root) else 0
+
+
+def _empty_counts() -> dict:
+    return {"episodes": 0, "frames": 0, "failed_attempts": 0, "successes": 0, "endings": dict.fromkeys(ENDINGS, 0)}
+
+
+def _add_counts(total: dict, episode: dict) -> dict:
+    """`total` (as `_empty_counts`) plus one episode's counts (`EpisodeRecorder.record`)."""
+    out = {**total, "endings": dict(total["endings"])}
+    out["episodes"] += 1
+    out["frames"] += int(episode["frames"])
+    out["failed_attempts"] += int(episode["failed"])
+    out["successes"] += int(bool(episode.get("success", True)))
+    ending = episode.get("ending", "done")
+    out["endings"][ending] = out["endings"].get(ending, 0) + 1
+    return out
+
+
+def _sum_counts(counts: list[dict]) -> dict:
+    total = _empty_counts()
+    for c in counts:
+        total = {k: ({e: total[k].get(e, 0) + n for e, n in c[k].items()} if k == "endings" else total[k] + c[k])
+                 for k in total}
+    return total
+
+
+def _counts_file(shards: Path, rank: int) -> Path:
+    return shards / "counts" / f"{rank:05d}.json"
+
+
+def read_runs(root: Path) -> list[dict]:
+    """The run records of the dataset at `root` (RUNS_FILE), oldest first; [] when it has none."""
+    path = root / RUNS_FILE
+    if not path.is_file():
+        return []
+    return list(json.loads(path.read_text()).get("runs", []))
+
+
+def _previous_runs(root: Path, episodes: int) -> list[dict]:
+    """The run records of the dataset being extended (its `episodes` episodes); for a recording
+    made before RUNS_FILE existed, one record from the run parameters in its feature info."""
+    if not episodes or not _is_dataset(root):
+        return []
+    if runs := read_runs(root):
+        return runs
+    recording = feature_meta(json.loads((root / "meta" / "info.json").read_text())["features"], "recording") or {}
+    params = {k: recording.get(k) for k in LEGACY_RUN_KEYS}
+    return [{"params": {**params, "policy": None, "beta": None, "max_steps": None}, "episode_from": 0,
+             "episode_to": episodes, "counts": None}]
+
+
+def _write_runs(root: Path, runs: list[dict]) -> None:
+    path = root / RUNS_FILE
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"format_version": 1, "runs": runs}, indent=2) + "\n")
+    os.replace(tmp, path)
 
 
 def _aggregate(repo_id: str, sources: list[Path], out: Path, concatenate_videos: bool) -> None:
@@ -481,6 +638,16 @@ class RecordShard(PipelineStep):
                     self.stat_update("frames", value=got["frames"])
             finally:
                 recorder.close()
+        # the shard's counts (the run record's), from its episodes, before they are aggregated
+        total = _empty_counts()
+        for i in episodes:
+            path = _episode_dir(shards, rank, i) / EPISODE_COUNTS_FILE
+            total = _add_counts(total, json.loads(path.read_text()))
+        counts_file = _counts_file(shards, rank)
+        counts_file.parent.mkdir(parents=True, exist_ok=True)
+        counts_file.write_text(json.dumps(total))
+        for i in episodes:
+            (_episode_dir(shards, rank, i) / EPISODE_COUNTS_FILE).unlink()
         _aggregate(self.cfg.repo_id, [_episode_dir(shards, rank, i) for i in episodes], _shard_dataset(shards, rank),
                    concatenate_videos=True)
         shutil.rmtree(shards / f"rank_{rank:05d}", ignore_errors=True)
@@ -488,23 +655,31 @@ class RecordShard(PipelineStep):
 
 class AggregateShards(PipelineStep):
     """A datatrove task: the dataset at `root` (if any) and the shards, in rank order, become the
-    dataset at `root`; the shards and the plan are removed (datatrove's logs stay)."""
+    dataset at `root`, with its run records (RUNS_FILE) and this run's appended; the shards and the
+    plan are removed (datatrove's logs stay)."""
 
     name = "aggregate shards"
     type = "modattn"
 
-    def __init__(self, cfg: RecordConfig, world_size: int, last: int):
+    def __init__(self, cfg: RecordConfig, world_size: int, first: int, last: int):
         super().__init__()
-        self.cfg, self.world_size, self.last = cfg, world_size, last
+        self.cfg, self.world_size, self.first, self.last = cfg, world_size, first, last
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):
         root = Path(self.cfg.root)
         shards = shards_dir(root)
         sources = [_shard_dataset(shards, r) for r in range(self.world_size)]
         old = root.with_name(root.name + ".old")
-        if _episodes_in(root) != self.last:  # else aggregated already: a kill came before the clean-up
+        runs_file = shards / "runs.json"  # the dataset's run records with this run's: written before the
+        if _episodes_in(root) != self.last:  # aggregation (which drops them), moved in after it
+            # else aggregated already: a kill came before the clean-up
             if missing := [s.name for s in sources if not _is_dataset(s)]:
                 raise ModAttnError(f"shards {missing} are missing in {shards}; rerun with --resume to record them")
+            if not runs_file.exists():
+                counts = _sum_counts([json.loads(_counts_file(shards, r).read_text()) for r in range(self.world_size)])
+                run = {"params": self.cfg.run_params, "episode_from": self.first, "episode_to": self.last,
+                       "counts": counts}
+                runs_file.write_text(json.dumps(_previous_runs(root, self.first) + [run]))
             if _is_dataset(root):  # extending a finished dataset: its episodes come first
                 os.replace(root, old)
                 sources.insert(0, old)
@@ -512,6 +687,9 @@ class AggregateShards(PipelineStep):
                 root.rmdir()  # an empty directory (validate refused anything else)
             # the shards are packed already: copy their video files instead of re-muxing them into one
             _aggregate(self.cfg.repo_id, sources, root, concatenate_videos=False)
+        if runs_file.exists():
+            _write_runs(root, json.loads(runs_file.read_text()))
+            runs_file.unlink()
         shutil.rmtree(old, ignore_errors=True)
         # the shards go; datatrove's logs stay (the executor writes its completion record there)
         for shard in range(self.world_size):
@@ -522,24 +700,54 @@ class AggregateShards(PipelineStep):
 # ----------------------------------------------------------------------------------------------
 # The whole recording
 # ----------------------------------------------------------------------------------------------
-def _check_compatible(cfg: RecordConfig, root: Path, recording: dict | None) -> None:
-    """Refuse to extend a dataset recorded with other settings; the message lists each difference."""
-    if recording is None:
+def _dataset_settings(cfg: RecordConfig) -> dict:
+    """The recording settings `--resume` compares with the feature info (`recording_meta`)."""
+    return {
+        "robot": cfg.robot,
+        "cameras": list(cfg.cameras),
+        "camera_size": [cfg.camera_size, cfg.camera_size],
+        "render": cfg.render_meta,
+        "video_codec": cfg.video_codec,
+        "fps": CONTROL_FREQ,
+        "objects": list(OBJECT_NAMES),
+        "action": ACTION_DEFINITION,
+    }
+
+
+LEGACY_RUN_KEYS = ("seed", "tasks", "instructions", "noise")  # in the feature info before RUNS_FILE existed
+
+
+def _last_run_params(root: Path, recording: dict, plan: dict | None) -> dict | None:
+    """The run parameters `--resume` compares: the interrupted run's (its plan), else the dataset's
+    last run's (RUNS_FILE), else those a recording made before RUNS_FILE kept in its feature info."""
+    if plan is not None and "params" in plan:
+        return plan["params"]
+    if runs := read_runs(root):
+        return runs[-1]["params"]
+    if all(k in recording for k in LEGACY_RUN_KEYS):
+        return {**{k: recording[k] for k in LEGACY_RUN_KEYS}, "policy": None, "beta": None, "max_steps": None}
+    return None
+
+
+def _check_compatible(cfg: RecordConfig, root: Path, recording: dict | None, plan: dict | None = None) -> None:
+    """Refuse to extend a dataset (or continue an interrupted recording) made with other settings
+    or run parameters; the message lists each difference."""
+    if recording is None and plan is None:
         raise ConfigError(f"{root} is not a modattn recording (no recording metadata in meta/info.json); choose another --root")
     problems = []
-    for key, new in (
-        ("robot", cfg.robot),
-        ("cameras", list(cfg.cameras)),
-        ("camera_size", [cfg.camera_size, cfg.camera_size]),
-        ("tasks", list(cfg.tasks)),
-        ("seed", cfg.seed),
-        ("instructions", cfg.instructions),
-        ("render", cfg.render_meta),
-        ("video_codec", cfg.video_codec),
-        ("noise", cfg.noise_meta),
-    ):
-        if recording.get(key) != new:
-            problems.append(f"{key}: dataset has {recording.get(key)!r}, this run asks for {new!r}")
+    if recording is not None:
+        for key, new in _dataset_settings(cfg).items():
+            if recording.get(key) != new:
+                problems.append(f"{key}: dataset has {recording.get(key)!r}, this run asks for {new!r}")
+    params = _last_run_params(root, recording or {}, plan)
+    if params is None:
+        raise ConfigError(
+            f"cannot resume {root}: it has no run record ({RUNS_FILE}; LeRobot's dataset tools, e.g. a merge, "
+            "drop it), so the episodes to append are unknown; record into another --root and merge the datasets"
+        )
+    for key, new in cfg.run_params.items():
+        if params.get(key) != new:
+            problems.append(f"{key}: dataset has {params.get(key)!r}, this run asks for {new!r}")
     if problems:
         raise ConfigError(
             f"cannot resume {root}: it was recorded with other settings (" + "; ".join(problems)
@@ -562,7 +770,7 @@ def _plan(cfg: RecordConfig, root: Path) -> dict:
         return plan
     if have > cfg.episodes:
         raise ConfigError(f"{root} already holds {have} episodes, more than --episodes {cfg.episodes}")
-    return {"first": have, "last": cfg.episodes, "tasks": min(cfg.workers, cfg.episodes - have)}
+    return {"first": have, "last": cfg.episodes, "tasks": min(cfg.workers, cfg.episodes - have), "params": cfg.run_params}
 
 
 def _executors(cfg: RecordConfig, plan: dict):
@@ -570,7 +778,7 @@ def _executors(cfg: RecordConfig, plan: dict):
     logs = shards_dir(Path(cfg.root)) / "logs"
     record_step = RecordShard(cfg, plan["first"], plan["last"],
                               threads=_threads(cfg, plan["tasks"]))
-    aggregate_step = AggregateShards(cfg, plan["tasks"], plan["last"])
+    aggregate_step = AggregateShards(cfg, plan["tasks"], plan["first"], plan["last"])
     if cfg.executor == "local":
         from datatrove.executor import LocalPipelineExecutor
 
@@ -679,12 +887,19 @@ def record(cfg: RecordConfig) -> Path:
                           "or choose another --root")
     if root.exists() and not _is_dataset(root) and any(root.iterdir()):
         raise ConfigError(f"{root} exists, is not empty and is not a LeRobot dataset; choose another --root")
+    interrupted = json.loads((shards / "plan.json").read_text()) if (shards / "plan.json").exists() else None
     if _is_dataset(root):
         info = json.loads((root / "meta" / "info.json").read_text())
-        _check_compatible(cfg, root, feature_meta(info["features"], "recording"))
-        if info["total_episodes"] == cfg.episodes and not (shards / "plan.json").exists():
+        _check_compatible(cfg, root, feature_meta(info["features"], "recording"), interrupted)
+        if info["total_episodes"] == cfg.episodes and interrupted is None:
             logger.info("%s already holds %d episodes", root, cfg.episodes)
             return root
+    elif interrupted is not None:
+        _check_compatible(cfg, root, None, interrupted)
+    if cfg.policy:
+        from modattn_data.record.dagger import check_policy_fits
+
+        check_policy_fits(cfg)
     if not (shards / "plan.json").exists():
         shutil.rmtree(shards, ignore_errors=True)  # logs of a finished run: their completion records would skip shards
     plan = _plan(cfg, root)
@@ -727,7 +942,19 @@ def main(argv: list[str] | None = None) -> int:
         echo(f"jobs submitted; the dataset will be written to {out}")
     else:
         echo(f"dataset written to {out}")
+        if runs := read_runs(out):
+            echo(format_run(runs[-1]))
     return 0
+
+
+def format_run(run: dict) -> str:
+    """One line on a run record: its episodes and how they ended."""
+    c, p = run["counts"], run["params"]
+    endings = ", ".join(f"{k.replace('_', ' ')} {n}" for k, n in c["endings"].items())
+    who = f"policy {p['policy']} (beta {p['beta']})" if p.get("policy") else "expert"
+    return (f"this run ({who}): episodes {run['episode_from']}..{run['episode_to'] - 1}, {c['frames']} frames, "
+            f"task done in {c['successes']} of {c['episodes']}; endings: {endings}"
+            + (f"; {c['failed_attempts']} failed attempts discarded" if c["failed_attempts"] else ""))
 
 
 if __name__ == "__main__":
