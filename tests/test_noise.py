@@ -11,7 +11,7 @@ import pytest
 
 from modattn_data.contract import STATE, feature_meta
 from modattn_data.errors import ConfigError
-from modattn_data.record.recorder import RecordConfig, record
+from modattn_data.record.recorder import RecordConfig, read_runs, record
 from modattn_data.sim import episode as episode_mod
 from modattn_data.sim.episode import run_expert_episode
 from modattn_data.sim.noise import GoalPerturbation, NoiseSpec
@@ -100,8 +100,9 @@ def test_noise_recording_carries_its_settings(tmp_path):
     import json
 
     info = json.loads((root / "meta" / "info.json").read_text())
-    meta = feature_meta(info["features"], "recording")
-    assert NoiseSpec.from_dict(meta["noise"]) == NoiseSpec(push_prob=0.08)
+    assert "noise" not in feature_meta(info["features"], "recording")  # a run parameter: in the run record
+    (run,) = read_runs(root)
+    assert NoiseSpec.from_dict(run["params"]["noise"]) == NoiseSpec(push_prob=0.08)
     frames = pd.concat(pd.read_parquet(p) for p in (root / "data").rglob("*.parquet"))
     assert len(frames) > 20 and np.isfinite(np.stack(frames[STATE])).all()
     with pytest.raises(ConfigError, match="noise: dataset has .*push_prob': 0.08.*this run asks for None"):

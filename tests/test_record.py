@@ -16,6 +16,9 @@ import pytest
 
 from modattn_data.cli import main as cli_main
 from modattn_data.contract import (
+    RUNS_FILE,
+    SIM_DRIVER,
+    SIM_EPISODE_SUCCESS,
     SIM_LAYOUT_SEED,
     SIM_TARGET_INDEX,
     SIM_TASK_INDEX,
@@ -30,6 +33,7 @@ from modattn_data.record.recorder import (
     EpisodeSpec,
     ExpertError,
     RecordConfig,
+    read_runs,
     record,
     shards_dir,
 )
@@ -223,12 +227,49 @@ def test_recording_loads_with_stock_lerobot_and_carries_its_metadata(reference):
     assert recording["camera_size"] == [SIZE, SIZE] and recording["render"]["samples"] == 0
     calib = CameraCalibration.from_dict(feature_meta(feats, "camera_calibration")["workspace"])
     assert calib.image_size == (SIZE, SIZE)
+    # the run's parameters are in the run record, not in the feature info (merge_datasets compares it)
+    assert not {"seed", "tasks", "instructions", "noise", "policy", "beta"} & set(recording)
+    (run,) = read_runs(reference)
+    assert run["params"] == {"seed": 0, "tasks": list(TASK_NAMES), "instructions": "train", "noise": None,
+                             "policy": None, "beta": None, "max_steps": None}
+    assert (run["episode_from"], run["episode_to"]) == (0, 3)
+    assert run["counts"]["episodes"] == 3 and run["counts"]["frames"] == len(frames)
+    assert run["counts"]["endings"] == {"done": 3, "step_cap": 0, "no_sound_action": 0}
+    # an expert recording: the expert drove every step, and every episode is done
+    assert (frames[SIM_DRIVER] == 0).all() and (frames[SIM_EPISODE_SUCCESS] == 1).all()
     # ground truth is consistent: the target position is the target's entry in the object list
     obj = item["sim.object_pos"].reshape(-1, 3)[int(item[SIM_TARGET_INDEX])]
     np.testing.assert_allclose(obj.numpy(), item["sim.target_pos"].numpy(), atol=1e-6)
     # actions are absolute goals in the base frame near the EE, not deltas
     assert np.linalg.norm(item["action"][:3].numpy() - item["sim.ee_pos"].numpy()) < 0.1
     assert not shards_dir(reference).exists()
+
+
+def test_recordings_with_other_run_parameters_merge_and_label(reference, tmp_path):
+    """Recordings of one robot and camera setting with other seeds, tasks or noise have equal
+    features (run parameters are in the run record), so LeRobot's merge_datasets takes them; the
+    merged dataset loads and labels."""
+    from lerobot.datasets.dataset_tools import merge_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    other = record(_cfg(tmp_path / "other", task="pick", episodes=1, seed=5, noise="dart"))
+    info = lambda root: json.loads((root / "meta" / "info.json").read_text())  # noqa: E731
+    assert info(other)["features"] == info(reference)["features"]
+    assert read_runs(other)[0]["params"]["seed"] == 5 and read_runs(other)[0]["params"]["noise"]["pos_std"] == 0.01
+    merged = merge_datasets([LeRobotDataset("modattn/panda_all", root=reference, video_backend="pyav"),
+                             LeRobotDataset("modattn/panda_pick", root=other, video_backend="pyav")],
+                            output_repo_id="local/merged", output_dir=tmp_path / "merged")
+    assert merged.meta.total_episodes == 4
+    assert feature_meta(merged.meta.features, "recording") == feature_meta(info(reference)["features"], "recording")
+    ds = LeRobotDataset("local/merged", root=tmp_path / "merged", video_backend="pyav")
+    assert tuple(ds[len(ds) - 1][CAMERA].shape) == (3, SIZE, SIZE)
+    assert not (tmp_path / "merged" / RUNS_FILE).exists()
+    # a merged dataset has no run record: --resume refuses it (its episodes are no longer (seed, i))
+    with pytest.raises(ConfigError, match="has no run record"):
+        record(_cfg(tmp_path / "merged", episodes=5, resume=True))
+    assert cli_main(["label", "--root", str(tmp_path / "merged"), "--out", str(tmp_path / "lab")]) == 0
+    labelled = _frames(tmp_path / "lab")
+    assert len(labelled) == ds.num_frames and np.isfinite(np.stack(labelled["label.ee_pos"])).all()
 
 
 def test_workers_give_the_same_episodes(reference, tmp_path):
