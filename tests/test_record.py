@@ -312,6 +312,9 @@ def test_resume_after_a_kill_inside_a_shard(reference, tmp_path):
     # without --resume the interrupted recording is not silently overwritten
     with pytest.raises(ConfigError, match="interrupted recording; pass --resume"):
         record(_cfg(root))
+    # the interrupted run's parameters are in its plan: another seed is refused
+    with pytest.raises(ConfigError, match="seed: dataset has 0, this run asks for 7"):
+        record(_cfg(root, seed=7, resume=True))
     record(_cfg(root, resume=True))
     assert_same_episodes(reference, root)
     assert not shards.exists()

@@ -639,15 +639,17 @@ class RecordShard(PipelineStep):
             finally:
                 recorder.close()
         # the shard's counts (the run record's), from its episodes, before they are aggregated
-        total = _empty_counts()
-        for i in episodes:
-            path = _episode_dir(shards, rank, i) / EPISODE_COUNTS_FILE
-            total = _add_counts(total, json.loads(path.read_text()))
         counts_file = _counts_file(shards, rank)
-        counts_file.parent.mkdir(parents=True, exist_ok=True)
-        counts_file.write_text(json.dumps(total))
+        if not counts_file.exists():  # else written already: a kill came before the aggregation
+            total = _empty_counts()
+            for i in episodes:
+                total = _add_counts(total, json.loads((_episode_dir(shards, rank, i) / EPISODE_COUNTS_FILE).read_text()))
+            counts_file.parent.mkdir(parents=True, exist_ok=True)
+            tmp = counts_file.with_name(counts_file.name + ".tmp")
+            tmp.write_text(json.dumps(total))
+            os.replace(tmp, counts_file)
         for i in episodes:
-            (_episode_dir(shards, rank, i) / EPISODE_COUNTS_FILE).unlink()
+            (_episode_dir(shards, rank, i) / EPISODE_COUNTS_FILE).unlink(missing_ok=True)
         _aggregate(self.cfg.repo_id, [_episode_dir(shards, rank, i) for i in episodes], _shard_dataset(shards, rank),
                    concatenate_videos=True)
         shutil.rmtree(shards / f"rank_{rank:05d}", ignore_errors=True)
@@ -739,7 +741,10 @@ def _check_compatible(cfg: RecordConfig, root: Path, recording: dict | None, pla
         for key, new in _dataset_settings(cfg).items():
             if recording.get(key) != new:
                 problems.append(f"{key}: dataset has {recording.get(key)!r}, this run asks for {new!r}")
-    params = _last_run_params(root, recording or {}, plan)
+    if plan is not None and "params" not in plan:
+        params = cfg.run_params  # an interrupted recording of an earlier version: nothing to compare
+    else:
+        params = _last_run_params(root, recording or {}, plan)
     if params is None:
         raise ConfigError(
             f"cannot resume {root}: it has no run record ({RUNS_FILE}; LeRobot's dataset tools, e.g. a merge, "
