@@ -272,6 +272,28 @@ def test_recordings_with_other_run_parameters_merge_and_label(reference, tmp_pat
     assert len(labelled) == ds.num_frames and np.isfinite(np.stack(labelled["label.ee_pos"])).all()
 
 
+def test_resume_extends_a_recording_with_run_parameters_in_its_feature_info(tmp_path):
+    """A dataset recorded before meta/modattn_runs.json kept seed, tasks, instructions and noise in
+    the feature info: --resume compares them there, and the new episodes carry them too (so that the
+    dataset's features stay equal, as aggregation needs)."""
+    root = record(_cfg(tmp_path / "legacy", task="pick", episodes=1))
+    info_file = root / "meta" / "info.json"
+    info = json.loads(info_file.read_text())
+    legacy = {"seed": 0, "tasks": ["pick"], "instructions": "train", "noise": None}
+    info["features"] = with_feature_meta(info["features"], recording={**feature_meta(info["features"], "recording"), **legacy})
+    info_file.write_text(json.dumps(info, indent=4))
+    (root / RUNS_FILE).unlink()
+    with pytest.raises(ConfigError, match="seed: dataset has 0, this run asks for 2"):
+        record(_cfg(root, task="pick", episodes=2, seed=2, resume=True))
+    record(_cfg(root, task="pick", episodes=2, resume=True))
+    feats = json.loads(info_file.read_text())["features"]
+    assert json.loads(info_file.read_text())["total_episodes"] == 2
+    assert {k: feature_meta(feats, "recording")[k] for k in legacy} == legacy
+    first, second = read_runs(root)
+    assert first["params"] == {**legacy, "policy": None, "beta": None, "max_steps": None} and first["counts"] is None
+    assert (first["episode_to"], second["episode_from"], second["episode_to"]) == (1, 1, 2)
+
+
 def test_workers_give_the_same_episodes(reference, tmp_path):
     root = record(_cfg(tmp_path / "two", workers=2))
     assert_same_episodes(reference, root, images_at=(0, 150, -1))

@@ -322,8 +322,10 @@ def _llvmpipe_threads(n: int):
 class EpisodeRecorder:
     """Owns one scene and writes episodes with LeRobot's writer; one per shard."""
 
-    def __init__(self, cfg: RecordConfig, threads: int = 1):
-        """`threads`: the cores this recorder may use, for rendering and for video encoding."""
+    def __init__(self, cfg: RecordConfig, threads: int = 1, legacy_meta: dict | None = None):
+        """`threads`: the cores this recorder may use, for rendering and for video encoding.
+        `legacy_meta`: run parameters a dataset recorded before RUNS_FILE existed keeps in its
+        feature info; extending it, the new episodes carry them too (aggregation needs equal features)."""
         import datasets
 
         from modattn_data.sim.scene import make_env
@@ -338,7 +340,7 @@ class EpisodeRecorder:
         self.joint_names = self.env.arm_joint_names()
         self.features = with_feature_meta(
             dataset_features(cfg.camera_size, cfg.cameras, self.joint_names),
-            recording=self.recording_meta(), camera_calibration=self.camera_calibration(),
+            recording={**self.recording_meta(), **(legacy_meta or {})}, camera_calibration=self.camera_calibration(),
         )
         self.driver = None
         if cfg.policy:
@@ -611,9 +613,10 @@ class RecordShard(PipelineStep):
     name = "record shard"
     type = "modattn"
 
-    def __init__(self, cfg: RecordConfig, first: int, last: int, threads: int):
+    def __init__(self, cfg: RecordConfig, first: int, last: int, threads: int, legacy_meta: dict | None = None):
         super().__init__()
         self.cfg, self.first, self.last, self.threads = cfg, first, last, threads
+        self.legacy_meta = legacy_meta
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):
         _quiet_datatrove(self.cfg)
@@ -626,7 +629,7 @@ class RecordShard(PipelineStep):
         progress.parent.mkdir(parents=True, exist_ok=True)
         counts = {"episodes": 0, "failed": 0, "frames": 0}
         if todo:
-            recorder = EpisodeRecorder(self.cfg, threads=self.threads)
+            recorder = EpisodeRecorder(self.cfg, threads=self.threads, legacy_meta=self.legacy_meta)
             try:
                 for i in todo:
                     got = recorder.record(i, _episode_dir(shards, rank, i))
@@ -731,6 +734,14 @@ def _last_run_params(root: Path, recording: dict, plan: dict | None) -> dict | N
     return None
 
 
+def _legacy_meta(root: Path) -> dict | None:
+    """The run parameters in the feature info of a dataset recorded before RUNS_FILE existed."""
+    if not _is_dataset(root):
+        return None
+    recording = feature_meta(json.loads((root / "meta" / "info.json").read_text())["features"], "recording") or {}
+    return {k: recording[k] for k in LEGACY_RUN_KEYS if k in recording} or None
+
+
 def _check_compatible(cfg: RecordConfig, root: Path, recording: dict | None, plan: dict | None = None) -> None:
     """Refuse to extend a dataset (or continue an interrupted recording) made with other settings
     or run parameters; the message lists each difference."""
@@ -782,7 +793,7 @@ def _executors(cfg: RecordConfig, plan: dict):
     """The datatrove executors of the shards and of the aggregation (which depends on them)."""
     logs = shards_dir(Path(cfg.root)) / "logs"
     record_step = RecordShard(cfg, plan["first"], plan["last"],
-                              threads=_threads(cfg, plan["tasks"]))
+                              threads=_threads(cfg, plan["tasks"]), legacy_meta=_legacy_meta(Path(cfg.root)))
     aggregate_step = AggregateShards(cfg, plan["tasks"], plan["first"], plan["last"])
     if cfg.executor == "local":
         from datatrove.executor import LocalPipelineExecutor
