@@ -122,7 +122,7 @@ class RecordConfig:
     robot: str = "panda"
     # Task type: pick, push, putdown, or all (episodes cycle through the three).
     task: str = "all"
-    # Number of successful episodes the dataset should hold.
+    # Number of episodes the dataset should hold (expert recordings: successful ones; with --policy: any).
     episodes: int = 10
     # Dataset directory (the LeRobot dataset root).
     root: str = ""
