@@ -23,8 +23,9 @@ Steps:
             labelled, and the module errors of the checkpoint on them: the offline figure that the
             closed-loop TAR3D is compared with;
 * dagger  — `--dagger-rounds` rounds: the latest checkpoint drives (`record --policy --beta`), the
-            reactive expert labels every frame, the episodes are labelled and added to the training
-            data, and training continues from the checkpoint for `--dagger-steps` steps;
+            reactive expert labels every frame, the episodes are merged into the recordings so far
+            (`lerobot-edit-dataset --operation.type=merge`), labelled, and training continues from
+            the checkpoint for `--dagger-steps` steps;
 * eval    — `modattn-data eval`, `--eval-episodes-per-task` per task, new layouts, held-out phrasings;
 * report  — `docs/results/cpu_scale.md` and `.json`: commands, commit, machine, step times and
             every figure;
@@ -199,27 +200,26 @@ class Experiment:
     def dagger(self) -> None:
         c = self.cfg
         init = self.train_dir("base") / "checkpoints" / "last" / "pretrained_model"
-        root = self.labeled
+        root = self.data  # the recordings so far (unlabelled); merged, then labelled, each round
         for k in range(1, c.dagger_rounds + 1):
             raw = self.out / "data" / f"dagger_{k}"
-            lab = self.out / "data" / f"dagger_{k}_labeled"
             merged = self.out / "data" / f"train_round_{k}"
+            lab = self.out / "data" / f"train_round_{k}_labeled"
             self.run(f"dagger_{k}_record", [self.mdata, "record", "--robot", c.robot, "--task", "all",
                                             "--episodes", str(c.dagger_episodes), "--root", str(raw),
                                             "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
                                             "--seed", str(100 + k), "--policy", str(init),
                                             "--beta", str(c.dagger_beta), "--quiet"],
                      done=raw / "meta" / "info.json")
-            self.run(f"dagger_{k}_label", [self.mdata, "label", "--root", str(raw), "--out", str(lab)],
-                     done=lab / "meta" / "info.json")
-            self.run(f"dagger_{k}_merge", [bin_path("lerobot-edit-dataset"), f"--repo_id={REPO_ID}",
-                                           f"--new_repo_id={REPO_ID}", f"--root={merged}",
-                                           "--operation.type=merge",
-                                           f"--operation.repo_ids=['{REPO_ID}', '{REPO_ID}']",
-                                           f"--operation.roots=['{root}', '{lab}']"],
+            self.run(f"dagger_{k}_merge", [bin_path("lerobot-edit-dataset"), f"--new_repo_id={REPO_ID}",
+                                           f"--new_root={merged}", "--operation.type=merge",
+                                           f"--operation.repo_ids=[{REPO_ID}, {REPO_ID}]",
+                                           f"--operation.roots=[{root}, {raw}]"],
                      done=merged / "meta" / "info.json")
+            self.run(f"dagger_{k}_label", [self.mdata, "label", "--root", str(merged), "--out", str(lab)],
+                     done=lab / "meta" / "info.json")
             out_dir = self.train_dir(f"dagger_{k}")
-            self.run(f"dagger_{k}_train", self.train_cmd(merged, out_dir, c.dagger_steps, init=init),
+            self.run(f"dagger_{k}_train", self.train_cmd(lab, out_dir, c.dagger_steps, init=init),
                      done=self._done_training(out_dir, c.dagger_steps))
             init, root = out_dir / "checkpoints" / "last" / "pretrained_model", merged
 

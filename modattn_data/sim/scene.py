@@ -44,7 +44,7 @@ PLACEMENT_Y = (-0.24, 0.24)
 MIN_GAP = 0.035  # free space between two objects' footprints, metres
 # Camera in front of the table, looking back at the robot and steeply down on the workspace. It frames
 # the work: at 128 px the placement region spans about 77% of the image width (rows 45-95), every
-# expert's grip-site path stays inside the image, and the red cube is 8-14 px wide
+# expert's grip-site path stays inside the image, and the red cube is 9-14 px wide
 # (`benchmarks/camera_framing.py`).
 WORKSPACE_CAMERA_POS = np.array([0.30, 0.0, 1.75])
 WORKSPACE_CAMERA_LOOKAT = np.array([-0.04, 0.0, 0.86])
