@@ -11,7 +11,7 @@ Every step is the real command a user would type (`modattn-data record / label /
 skipped, and an interrupted step continues: `record --resume` keeps every finished episode,
 `lerobot-train --resume` goes on from the last checkpoint (saved every `--save-freq` steps). So a
 run longer than one sitting is a sequence of calls of this script, each well under 2.5 hours on 2
-cores (record 400 episodes ~30 min, train 6000 steps ~25 min, eval 90 episodes ~15 min).
+cores (record 400 episodes ~30 min, train 4000 steps ~35 min, eval 90 episodes ~15 min).
 
 Steps:
 * record  — `--episodes` demonstrations (train phrasings) with `--noise` (DART) at `--camera-size`;
@@ -57,6 +57,9 @@ logger = logging.getLogger("modattn.experiments.cpu_scale")
 STEPS = ("record", "label", "train", "heldout", "dagger", "eval", "report", "ship")
 REPO_ID = "modattn/panda_all"
 ROOT = Path(__file__).resolve().parents[1]
+# One thread per process for lerobot-train: the trainer and its data worker share 2 cores, and torch's
+# default of one thread per core for each of them oversubscribes the machine (~3x slower here).
+TRAIN_ENV = {"OMP_NUM_THREADS": "1"}
 
 
 @dataclass
@@ -72,8 +75,11 @@ class CpuScaleConfig:
     noise: str = "dart"
     seed: int = 0
     workers: int = 2
-    steps: int = 6000
+    steps: int = 4000
     batch_size: int = 32
+    # lerobot-train's data workers: decoding and LeRobot's per-sample query are the bottleneck on a
+    # CPU (the small model waits for data), so one worker per core.
+    num_workers: int = 2
     lr: float = 1e-3
     save_freq: int = 1000
     # Label-consistent random shift of the training images (fraction of the side; 0 = off).
@@ -120,8 +126,8 @@ class Experiment:
         self.state = json.loads(self.state_file.read_text()) if self.state_file.exists() else {}
 
     # -- bookkeeping ----------------------------------------------------------------------------
-    def run(self, name: str, cmd: list[str], done: Path | None = None) -> None:
-        self.runner.run(name, cmd, done)
+    def run(self, name: str, cmd: list[str], done: Path | None = None, env: dict | None = None) -> None:
+        self.runner.run(name, cmd, done, env)
         entry = self.state.setdefault(name, {})
         entry["command"] = " ".join(self.runner.commands[name])
         if self.runner.times[name] > 0:  # ran now (a skipped step keeps the time it took when it ran)
@@ -148,7 +154,7 @@ class Experiment:
         cmd += [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={root}", "--dataset.video_backend=pyav",
                 "--policy.device=cpu", "--policy.push_to_hub=false", tracking_off(),
                 "--policy.scheduler=cosine", f"--policy.optimizer_lr={self.cfg.lr}",
-                f"--steps={steps}", f"--batch_size={self.cfg.batch_size}", "--num_workers=1",
+                f"--steps={steps}", f"--batch_size={self.cfg.batch_size}", f"--num_workers={self.cfg.num_workers}",
                 f"--save_freq={min(self.cfg.save_freq, steps)}", f"--log_freq={max(1, min(200, steps // 20))}",
                 f"--seed={self.cfg.seed}", f"--output_dir={out_dir}", f"--job_name=cpu_scale_{out_dir.name}"]
         if init is None:
@@ -180,7 +186,7 @@ class Experiment:
     def train(self) -> None:
         out_dir = self.train_dir("base")
         self.run("train", self.train_cmd(self.labeled, out_dir, self.cfg.steps),
-                 done=self._done_training(out_dir, self.cfg.steps))
+                 done=self._done_training(out_dir, self.cfg.steps), env=TRAIN_ENV)
 
     def heldout_step(self) -> None:
         c = self.cfg
@@ -220,7 +226,7 @@ class Experiment:
                      done=lab / "meta" / "info.json")
             out_dir = self.train_dir(f"dagger_{k}")
             self.run(f"dagger_{k}_train", self.train_cmd(lab, out_dir, c.dagger_steps, init=init),
-                     done=self._done_training(out_dir, c.dagger_steps))
+                     done=self._done_training(out_dir, c.dagger_steps), env=TRAIN_ENV)
             init, root = out_dir / "checkpoints" / "last" / "pretrained_model", merged
 
     def eval(self) -> None:

@@ -29,7 +29,8 @@ class Step:
         self.times: dict[str, float] = {}
         self.commands: dict[str, list[str]] = {}
 
-    def run(self, name: str, cmd: list[str], done: Path | None = None) -> None:
+    def run(self, name: str, cmd: list[str], done: Path | None = None, env: dict | None = None) -> None:
+        """Run `cmd` unless `done` exists; `env` adds to (or overrides) the environment."""
         self.commands[name] = list(cmd)
         if done is not None and done.exists():
             logger.info("[%s] already done (%s), skipping", name, done)
@@ -39,7 +40,7 @@ class Step:
         logger.info("[%s] %s", name, " ".join(shlex.quote(c) for c in cmd))
         t0 = time.time()
         with open(log, "w") as fh:
-            proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=os.environ.copy())
+            proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
         self.times[name] = time.time() - t0
         if proc.returncode != 0:
             tail = "".join(open(log).readlines()[-25:])
