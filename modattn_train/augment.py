@@ -129,6 +129,26 @@ def colour_jitter(img: Tensor, strength: float, scale: Tensor | None = None, off
     return px.sub_(offset.view(1, 3, 1)).div_(scale.view(1, 3, 1)).view(img.shape)
 
 
+def pixel_units(camera_key: str, feature: Any, norm_map: dict, stats: dict, device) -> tuple[Tensor, Tensor]:
+    """Per-channel (3,) ``scale`` and ``offset`` with pixels = input * scale + offset for the
+    normalised camera image `camera_key`: read off LeRobot's own unnormaliser step built with the
+    camera's dataset `stats` ({camera_key: {...}}) and the policy's `norm_map` (every LeRobot
+    normalisation mode is a per-channel affine map). Raises ValueError when it is not affine."""
+    from lerobot.processor import TransitionKey, UnnormalizerProcessorStep, create_transition
+
+    step = UnnormalizerProcessorStep(features={camera_key: feature}, norm_map=norm_map, stats=stats, device=device)
+
+    def unnorm(v: float) -> Tensor:
+        z = torch.full((1, 3, 1, 1), v, dtype=torch.float32, device=device)
+        return step(create_transition(observation={camera_key: z}))[TransitionKey.OBSERVATION][camera_key].reshape(3)
+
+    p0, p1, p2 = unnorm(0.0), unnorm(1.0), unnorm(2.0)
+    if not torch.allclose(p2 - p1, p1 - p0, rtol=1e-4, atol=1e-6):
+        raise ValueError(f"the normalisation of {camera_key} is not affine per channel: colour jitter cannot work "
+                         "in pixel units; set --policy.augment_colour=0")
+    return p1 - p0, p0
+
+
 # -- LeRobot's image transforms ---------------------------------------------------------------------
 def geometric_transforms_of_config(tcfg: Any) -> list[str]:
     """``name (Type)`` of each enabled transform of a LeRobot ``ImageTransformsConfig`` that is not
