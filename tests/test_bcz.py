@@ -1,12 +1,14 @@
 """BC-Z baseline (`--policy.type=bcz`): shapes, action queue, FiLM conditioning, config errors,
 LeRobot's factories, datasets without label.*, and a real `lerobot-train` run whose checkpoint loads
-with `modattn_data.eval.closed_loop.load_policy` and round-trips through save/from_pretrained.
+with `modattn_data.eval.closed_loop.load_policy`, round-trips through save/from_pretrained and
+rolls out in the simulated scene (`modattn-data eval`, `lerobot-eval`).
 
 Tiny throughout: a synthetic 32 px dataset (modattn_train.synthetic), the `small` preset at 32 px.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -175,7 +177,7 @@ ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_
        "TOKENIZERS_PARALLELISM": "false", "OMP_NUM_THREADS": "1"}
 
 
-def test_lerobot_train_then_load_policy_and_round_trip(tmp_path):
+def test_lerobot_train_then_load_round_trip_and_eval(tmp_path):
     from modattn_data.eval.closed_loop import load_policy
 
     data = tmp_path / "data"
@@ -209,3 +211,21 @@ def test_lerobot_train_then_load_policy_and_round_trip(tmp_path):
     assert sd_a.keys() == sd_b.keys() and all(torch.equal(sd_a[k], sd_b[k]) for k in sd_a)
     batch = pre(obs)
     assert torch.equal(policy.predict_action_chunk(batch), again.predict_action_chunk(batch))
+
+    # closed loop in the simulated scene: modattn-data eval and LeRobot's lerobot-eval
+    from modattn_data.cli import main as modattn_data
+
+    ev = tmp_path / "ev"
+    assert modattn_data(["eval", "--policy", str(ckpt), "--robot", "panda", "--episodes", "1", "--max-steps", "4",
+                         "--out", str(ev), "--quiet"]) == 0
+    res = json.loads((ev / "results.json").read_text())
+    assert len(res["episodes"]) == 1 and res["episodes"][0]["steps"] == 4
+    le = tmp_path / "le"
+    proc = subprocess.run(
+        [str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--env.type=modattn", "--env.task=pick",
+         f"--env.camera_size={PX}", "--env.episode_length=4", "--eval.n_episodes=1", "--eval.batch_size=1",
+         "--policy.device=cpu", f"--output_dir={le}"],
+        env=ENV, capture_output=True, text=True, timeout=900,
+    )
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    assert json.loads((le / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
