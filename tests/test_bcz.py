@@ -177,6 +177,7 @@ ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_
        "TOKENIZERS_PARALLELISM": "false", "OMP_NUM_THREADS": "1"}
 
 
+@pytest.mark.slow
 def test_lerobot_train_then_load_round_trip_and_eval(tmp_path):
     from modattn_data.eval.closed_loop import load_policy
 
