@@ -57,8 +57,7 @@ logger = logging.getLogger("modattn.experiments.cpu_scale")
 STEPS = ("record", "label", "train", "heldout", "dagger", "eval", "report", "ship")
 REPO_ID = "modattn/panda_all"
 ROOT = Path(__file__).resolve().parents[1]
-# One thread per process for lerobot-train: the trainer and its data worker share 2 cores, and torch's
-# default of one thread per core for each of them oversubscribes the machine (~3x slower here).
+# One torch thread per process for lerobot-train: the trainer and its data workers share the 2 cores.
 TRAIN_ENV = {"OMP_NUM_THREADS": "1"}
 
 

@@ -45,11 +45,6 @@ import torch.nn.functional as F  # noqa: N812
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.processor import (
-    TransitionKey,
-    UnnormalizerProcessorStep,
-    create_transition,
-)
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
@@ -68,6 +63,7 @@ from .augment import (
     crop_uv,
     geometric_transforms_of,
     geometric_transforms_of_config,
+    pixel_units,
     sample_views,
 )
 from .configuration_modattn import ENCODER_GROUPS, ModAttnConfig
@@ -357,19 +353,12 @@ class ModAttnPolicy(PreTrainedPolicy):
         LeRobot normalisation mode is a per-channel affine map)."""
         if self._pixel_affine is None or self._pixel_affine[0] != str(device):
             cam = self.config.camera_key
-            step = UnnormalizerProcessorStep(features={cam: self.config.image_features[cam]},
-                                             norm_map=self.config.normalization_mapping,
-                                             stats=self._image_stats, device=device)
-
-            def unnorm(v: float) -> Tensor:
-                z = torch.full((1, 3, 1, 1), v, dtype=torch.float32, device=device)
-                return step(create_transition(observation={cam: z}))[TransitionKey.OBSERVATION][cam].reshape(3)
-
-            p0, p1, p2 = unnorm(0.0), unnorm(1.0), unnorm(2.0)
-            if not torch.allclose(p2 - p1, p1 - p0, rtol=1e-4, atol=1e-6):
-                raise ConfigError(f"the normalisation of {cam} is not affine per channel: augment_colour cannot "
-                                  "work in pixel units; set --policy.augment_colour=0")
-            self._pixel_affine = (str(device), p1 - p0, p0)
+            try:
+                scale, offset = pixel_units(cam, self.config.image_features[cam], self.config.normalization_mapping,
+                                            self._image_stats, device)
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
+            self._pixel_affine = (str(device), scale, offset)
         return self._pixel_affine[1], self._pixel_affine[2]
 
     def _refuse_geometric_image_transforms(self) -> None:
