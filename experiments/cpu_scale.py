@@ -132,6 +132,7 @@ class Experiment:
         if self.runner.times[name] > 0:  # ran now (a skipped step keeps the time it took when it ran)
             entry["seconds"] = round(self.runner.times[name], 1)
             entry["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
+            entry["commit"] = git_commit()
         self.state_file.write_text(json.dumps(self.state, indent=2) + "\n")
 
     def train_dir(self, stage: str = "base") -> Path:
@@ -304,12 +305,13 @@ def write_report(exp: Experiment, results_dir: Path) -> tuple[Path, Path]:
         "",
         "## Steps",
         "",
-        "| step | wall time | command |",
-        "| --- | --- | --- |",
+        "| step | wall time | code (commit) | command |",
+        "| --- | --- | --- | --- |",
     ]
     for name, st in data["steps"].items():
         secs = st.get("seconds")
-        lines.append(f"| {name} | {'n/a' if secs is None else f'{secs / 60:.1f} min'} | `{st.get('command', '')}` |")
+        lines.append(f"| {name} | {'n/a' if secs is None else f'{secs / 60:.1f} min'} | {st.get('commit', 'n/a')} | "
+                     f"`{st.get('command', '')}` |")
     if ev:
         lo, hi = ev["success_ci95"]
         lines += ["", f"## Closed loop ({ev['episodes']} episodes: new layouts, held-out phrasings, eval seed {c.eval_seed})", "",
