@@ -595,6 +595,11 @@ class PutDownExpert(PickExpert):
         )
 
 
+PUSH_SPEED = 0.06  # m/s
+PUSH_RAMP = 0.04  # m: the push slows down over its last 4 cm ...
+PUSH_MIN_SPEED = 0.015  # m/s: ... to this speed
+
+
 class PushExpert(ScriptedExpert):
     """Push the target along the table, with a closed gripper held low, without lifting it."""
 
@@ -664,7 +669,10 @@ class PushExpert(ScriptedExpert):
             return "retreat", back, 0.2, s.ee_yaw, CLOSED
         if in_push_region and abs(lateral) <= (0.025 if in_contact else 0.015):
             ahead = c + d * (along + 0.05)
-            return "push", ahead, 0.06, yaw, CLOSED
+            # Slow down over the last PUSH_RAMP of the push: a tall target (the milk) that slides
+            # free when the gripper stops is braked by friction at its foot alone and tips forward.
+            ramp = float(np.clip((self.distance - progress) / PUSH_RAMP, PUSH_MIN_SPEED / PUSH_SPEED, 1.0))
+            return "push", ahead, PUSH_SPEED * ramp, yaw, CLOSED
         behind = c - d * (r + 0.045)
         above_z = max(self.table_z + TRANSIT_HEIGHT, s.obj[2] + 0.15)
         return self.approach(s, behind, above_z, yaw, CLOSED, low_ok=along < -(r + 0.02))
