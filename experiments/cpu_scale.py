@@ -201,7 +201,8 @@ class Experiment:
         result = self.out / "heldout_module_errors.json"
         self.run("heldout_module_errors", [sys.executable, "-m", "modattn_data.eval.module_errors",
                                            "--policy", str(self.final_checkpoint()), "--root", str(self.heldout_labeled),
-                                           "--repo-id", REPO_ID, "--json", str(result)], done=result)
+                                           "--repo-id", REPO_ID, "--last-fraction", "1", "--json", str(result)],
+                 done=result)
 
     def dagger(self) -> None:
         c = self.cfg

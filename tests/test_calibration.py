@@ -197,7 +197,7 @@ def test_sim_calibration_lands_on_segmentation(panda_scene):
     uv_c, _ = calib.project(env.world_to_base(corners_w))
     rows, cols = np.nonzero(seg == cube_geom)
     lo, hi = uv_c.min(0), uv_c.max(0)
-    eps = 0.02
+    eps = 0.1  # px: where exactly the rasteriser puts a silhouette edge that passes near a pixel centre
     assert lo[0] - eps <= cols.min() <= lo[0] + 1 + eps and hi[0] - 1 - eps <= cols.max() <= hi[0] + eps, (lo, hi, cols.min(), cols.max())
     assert lo[1] - eps <= rows.min() <= lo[1] + 1 + eps and hi[1] - 1 - eps <= rows.max() <= hi[1] + eps, (lo, hi, rows.min(), rows.max())
 
