@@ -9,6 +9,18 @@ recording never uses: episode ``i`` is `draw_eval_episode(seed, i, tasks, instru
 cycle with ``i``), so every result is reproducible from (seed, index). By default
 ``--episodes-per-task 30`` (90 episodes for ``--task all``); ``--episodes N`` sets the total instead.
 
+Language tests (file formats: `modattn_data.eval.language`):
+
+* ``--instructions-file FILE`` (``task<TAB>target<TAB>sentence`` lines): the file decides the
+  episodes — episode ``i`` plays line ``i`` (task, target and sentence, the sentence given to the
+  policy unchanged) in the layout of evaluation episode ``i`` of ``--seed``; with
+  ``--instructions-file-repeats K`` the file is played K times over (episode ``i`` plays line
+  ``i mod lines``, each pass in new layouts). ``--task``, ``--episodes``, ``--episodes-per-task`` and
+  ``--synonyms`` are refused with it; ``--instructions`` is not used.
+* ``--synonyms FILE`` (``object<TAB>synonym`` lines): the generated instructions name the target by
+  one of its synonyms (drawn from (seed, index)) instead of the template's object phrase; episodes,
+  layouts and the rest of each sentence are those of the same run without ``--synonyms``.
+
 Reported: success per task and overall with its 95% Wilson score interval
 (`modattn_data.eval.stats`); for every failed episode one failure category computed from the
 simulator state (`modattn_data.eval.failures`); for policies that expose their modules (ModAttn's
@@ -23,7 +35,9 @@ Output folder (``--out``, default ``<policy>/eval/<robot>``):
 * ``results.json`` — ``{"summary": ..., "episodes": [...]}``. Each episode: ``index``, ``task``,
   ``target``, ``instruction``, ``seed`` (layout seed), ``success``, ``failure`` (a category of
   `FAILURE_CATEGORIES`, None on success), ``steps``, ``TAR3D_cm`` / ``EE3D_cm`` / ``DISP_cm`` /
-  ``LANG_acc`` (None for a policy without that module). The summary::
+  ``LANG_acc`` (None for a policy without that module); ``line`` (the instructions file's line
+  number) with ``--instructions-file``, ``synonym`` (the target's name in the instruction, None for
+  an object without synonyms) with ``--synonyms``. The summary::
 
       episodes, successes, success_rate, success_ci95: [lo, hi]      all episodes
       failures: {category: count}                                    every category, zeros included
@@ -33,10 +47,15 @@ Output folder (``--out``, default ``<policy>/eval/<robot>``):
       policy, robot, seed, instructions, episodes_per_task (None with --episodes), max_steps,
       render_samples, device, action_execution: {n_action_steps, temporal_ensemble_coeff}, seconds
       run: {argv, git_commit, git_dirty, machine: {platform, python, cpu_count}}
+      instructions_file: {path, sha256, entries, repeats}            with --instructions-file
+      per_instruction: [{task, target, instruction, lines, episodes, successes, success_rate,
+                         success_ci95}]                              with --instructions-file: one
+                                                                     per distinct (task, target, sentence)
+      synonyms: {path, sha256, entries, objects: {object: [synonym, ...]}}   with --synonyms
 
   ``run.argv`` is the command as given; ``git_commit`` / ``git_dirty`` describe the checkout the
   package was run from (None outside a git checkout).
-* ``results.md`` — the same per task as a markdown table.
+* ``results.md`` — the same per task as a markdown table (and per sentence with ``--instructions-file``).
 * ``episode_NNN.mp4`` — with ``--video``.
 """
 
@@ -59,7 +78,7 @@ from modattn_data.cli import echo
 from modattn_data.config import parse_config
 from modattn_data.errors import ConfigError
 from modattn_data.eval.failures import FAILURE_CATEGORIES
-from modattn_data.eval.rollout import EvalEpisode, Rollout, draw_eval_episode
+from modattn_data.eval.rollout import EvalEpisode, Rollout, draw_eval_episode, file_episode
 from modattn_data.eval.stats import wilson_interval
 from modattn_data.sim.options import check_scene_options
 from modattn_data.sim.tasks import TASK_NAMES
@@ -68,6 +87,7 @@ logger = logging.getLogger(__name__)
 
 MODULE_METRICS = ("TAR3D_cm", "EE3D_cm", "DISP_cm", "LANG_acc")
 ATTENTION_MODULE = "TAR2D"  # whose image attention the --video overlay draws
+DEFAULT_EPISODES_PER_TASK = 30
 
 
 @dataclass
@@ -79,13 +99,22 @@ class EvalConfig:
     robot: str = "panda"
     # pick, push, putdown or all.
     task: str = "all"
-    # Episodes of each task (episode i plays task i mod the number of tasks).
-    episodes_per_task: int = 30
+    # Episodes of each task (episode i plays task i mod the number of tasks); default 30.
+    episodes_per_task: int | None = None
     # Total number of episodes instead (overrides --episodes-per-task).
     episodes: int | None = None
     seed: int = 0
     # Instruction phrasings: eval (held out from training), train or all.
     instructions: str = "eval"
+    # Tab-separated lines task<TAB>target object<TAB>sentence, one per episode, in order: the file
+    # decides the episodes (not with --task, --episodes, --episodes-per-task or --synonyms); each
+    # sentence goes to the policy as written. Layouts are those of the same episode index without it.
+    instructions_file: str = ""
+    # --instructions-file: play the file this many times (each pass in new layouts).
+    instructions_file_repeats: int = 1
+    # Tab-separated lines object<TAB>synonym (several per object allowed): the generated instructions
+    # name the target by one of its synonyms instead of the template's name (the synonym test).
+    synonyms: str = ""
     # Where to write results.json, results.md (and videos when --video); default <policy>/eval/<robot>.
     out: str = ""
     # Save an mp4 per episode, with the module overlay for policies that expose their modules.
@@ -109,11 +138,39 @@ class EvalConfig:
         if not self.policy:
             raise ConfigError("--policy is required: a checkpoint folder (e.g. outputs/train/…/checkpoints/last/pretrained_model)")
         check_policy_folder(self.policy)
-        if self.episodes is None and self.episodes_per_task < 1:
+        if self.episodes_per_task is not None and self.episodes_per_task < 1:
             raise ConfigError(f"--episodes-per-task must be >= 1, got {self.episodes_per_task}")
+        self._check_language_files()
         self.robot = check_scene_options(self.robot, self.task, self.n_episodes, self.instructions, self.render_samples)
         if self.video and (self.video_size < 64 or self.video_size % 2):
             raise ConfigError(f"--video-size must be an even number of pixels >= 64, got {self.video_size}")
+
+    def _check_language_files(self) -> None:
+        from modattn_data.eval.language import read_instructions_file, read_synonyms_file
+
+        self._lines = self._synonyms = None
+        if self.instructions_file_repeats < 1:
+            raise ConfigError(f"--instructions-file-repeats must be >= 1, got {self.instructions_file_repeats}")
+        if self.instructions_file:
+            clash = [opt for opt, given in (("--task", self.task != "all"), ("--episodes", self.episodes is not None),
+                                            ("--episodes-per-task", self.episodes_per_task is not None),
+                                            ("--synonyms", bool(self.synonyms))) if given]
+            if clash:
+                raise ConfigError(f"--instructions-file decides the episodes (one per line, with its task): leave "
+                                  f"{', '.join(clash)} out, or drop --instructions-file")
+            self._lines = read_instructions_file(self.instructions_file)
+        elif self.instructions_file_repeats != 1:
+            raise ConfigError("--instructions-file-repeats needs --instructions-file")
+        if self.synonyms:
+            self._synonyms = read_synonyms_file(self.synonyms)
+
+    def plan(self) -> list[EvalEpisode]:
+        """The episodes to play, in order (validate() first)."""
+        if self._lines:
+            lines = self._lines
+            return [file_episode(self.seed, i, lines[i % len(lines)].task, lines[i % len(lines)].target,
+                                 lines[i % len(lines)].sentence) for i in range(self.n_episodes)]
+        return [draw_eval_episode(self.seed, i, self.tasks, self.instructions, self._synonyms) for i in range(self.n_episodes)]
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -126,9 +183,17 @@ class EvalConfig:
         return {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
 
     @property
+    def per_task(self) -> int:
+        """--episodes-per-task, 30 when not given."""
+        return DEFAULT_EPISODES_PER_TASK if self.episodes_per_task is None else self.episodes_per_task
+
+    @property
     def n_episodes(self) -> int:
-        """--episodes when given, else --episodes-per-task for each task."""
-        return self.episodes if self.episodes is not None else self.episodes_per_task * len(self.tasks)
+        """The instructions file's lines (times its repeats), else --episodes when given, else
+        --episodes-per-task for each task."""
+        if getattr(self, "_lines", None):
+            return len(self._lines) * self.instructions_file_repeats
+        return self.episodes if self.episodes is not None else self.per_task * len(self.tasks)
 
 
 def check_policy_folder(path: str, option: str = "--policy") -> None:
@@ -288,6 +353,7 @@ def evaluate(cfg: EvalConfig, argv: list[str] | None = None) -> dict:
     from modattn_data.sim.scene import make_env
 
     cfg.validate()
+    episodes = cfg.plan()
     policy, pre, post = load_policy(cfg.policy, cfg.device, cfg.action_overrides)
     cams, size = _camera_setup(policy)
     env = make_env(cfg.robot, camera_size=size, cameras=tuple(cams), render_samples=cfg.render_samples)
@@ -306,10 +372,14 @@ def evaluate(cfg: EvalConfig, argv: list[str] | None = None) -> dict:
     t0 = time.time()
     rollout = Rollout(env, cams, cfg.max_steps)
     try:
-        for i in tqdm(range(cfg.n_episodes), desc=f"eval {cfg.robot}", unit="ep", disable=cfg.quiet):
-            episode = draw_eval_episode(cfg.seed, i, cfg.tasks, cfg.instructions)
+        for i, episode in enumerate(tqdm(episodes, desc=f"eval {cfg.robot}", unit="ep", disable=cfg.quiet)):
             frames = [] if cfg.video else None
-            results.append({"index": i, **run_episode(rollout, episode, policy, pre, post, cams, frames, draw)})
+            result = {"index": i, **run_episode(rollout, episode, policy, pre, post, cams, frames, draw)}
+            if cfg._lines:
+                result["line"] = cfg._lines[i % len(cfg._lines)].line
+            if cfg._synonyms is not None:
+                result["synonym"] = episode.synonym
+            results.append(result)
             if frames:
                 _write_video(out / f"episode_{i:03d}.mp4", frames, int(env.control_freq))
     finally:
@@ -317,15 +387,45 @@ def evaluate(cfg: EvalConfig, argv: list[str] | None = None) -> dict:
     summary = summarise(results)
     summary.update(
         policy=cfg.policy, robot=cfg.robot, seed=cfg.seed, instructions=cfg.instructions,
-        episodes_per_task=None if cfg.episodes is not None else cfg.episodes_per_task,
+        episodes_per_task=None if cfg.episodes is not None or cfg._lines else cfg.per_task,
         max_steps=cfg.max_steps, render_samples=cfg.render_samples, device=cfg.device,
         action_execution={k: getattr(policy.config, k, None) for k in ("n_action_steps", "temporal_ensemble_coeff")},
         seconds=round(time.time() - t0, 1), run=run_info(argv),
     )
+    summary.update(language_summary(cfg, results))
     (out / "results.json").write_text(json.dumps({"summary": summary, "episodes": results}, indent=2) + "\n")
     (out / "results.md").write_text(results_markdown(summary))
     summary["results_file"] = str(out / "results.json")
     return summary
+
+
+def language_summary(cfg: EvalConfig, results: list[dict]) -> dict:
+    """The summary entries of --instructions-file (the file, per_instruction) and --synonyms (the file)."""
+    from modattn_data.eval.language import file_record
+
+    out = {}
+    if cfg._lines:
+        out["instructions_file"] = {**file_record(cfg.instructions_file, len(cfg._lines)),
+                                    "repeats": cfg.instructions_file_repeats}
+        out["per_instruction"] = per_instruction(results)
+    if cfg._synonyms is not None:
+        n = sum(len(v) for v in cfg._synonyms.values())
+        out["synonyms"] = {**file_record(cfg.synonyms, n), "objects": {k: list(v) for k, v in cfg._synonyms.items()}}
+    return out
+
+
+def per_instruction(results: list[dict]) -> list[dict]:
+    """Success per distinct (task, target, sentence), in the order of first appearance."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["task"], r["target"], r["instruction"]), []).append(r)
+    rows = []
+    for (task, target, sentence), rs in groups.items():
+        n, k = len(rs), sum(bool(r["success"]) for r in rs)
+        rows.append({"task": task, "target": target, "instruction": sentence,
+                     "lines": sorted({r["line"] for r in rs if r.get("line") is not None}),
+                     "episodes": n, "successes": k, "success_rate": k / n, "success_ci95": list(wilson_interval(k, n))})
+    return rows
 
 
 def run_info(argv: list[str] | None) -> dict:
@@ -398,20 +498,36 @@ def results_markdown(s: dict) -> str:
         return "| " + " | ".join(cells) + " |"
 
     run = s.get("run", {})
+    ifile, syn = s.get("instructions_file"), s.get("synonyms")
+    source = (f"instructions from {ifile['path']}" + (f" (played {ifile['repeats']} times)" if ifile.get("repeats", 1) > 1 else "")
+              if ifile else f"{s.get('instructions')} instructions")
     lines = [
         f"# modattn-data eval: {s.get('policy', '')}",
         "",
-        f"Robot {s.get('robot')}, seed {s.get('seed')}, {s.get('instructions')} instructions, {s['episodes']} episodes"
+        f"Robot {s.get('robot')}, seed {s.get('seed')}, {source}, {s['episodes']} episodes"
         + (f", commit {run['git_commit']}{' (modified)' if run.get('git_dirty') else ''}" if run.get("git_commit") else "")
         + ".",
         "",
     ]
+    if ifile:
+        lines += [f"Instructions file: `{ifile['path']}` ({ifile['entries']} lines, sha256 {ifile['sha256']}).", ""]
+    if syn:
+        lines += [f"Synonyms file: `{syn['path']}` ({syn['entries']} synonyms, sha256 {syn['sha256']}); the generated "
+                  "instructions name the target by a synonym.", ""]
     if run.get("argv"):
         lines += ["    " + " ".join(run["argv"]), ""]
     lines += ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
     lines += [row(t, g) for t, g in s["tasks"].items()]
     if len(s["tasks"]) > 1:
         lines.append(row("all", s))
+    if s.get("per_instruction"):
+        lines += ["", "| line | task | target | instruction | episodes | successes | success % [95% CI] |",
+                  "|---|---|---|---|---|---|---|"]
+        for g in s["per_instruction"]:
+            lo, hi = g["success_ci95"]
+            text = g["instruction"].replace("|", "\\|")
+            lines.append(f"| {', '.join(map(str, g['lines']))} | {g['task']} | {g['target']} | {text} | {g['episodes']} | "
+                         f"{g['successes']} | {_pct(g['success_rate'])} [{_pct(lo)}, {_pct(hi)}] |")
     lines += ["", "Failure categories: modattn_data/eval/failures.py; intervals: Wilson score, 95%.", ""]
     return "\n".join(lines)
 
@@ -446,6 +562,11 @@ def format_summary(s: dict) -> str:
         errs.append(f"LANG {_pct(s['LANG_acc'])}% correct")
     if errs:
         lines.append("module errors: " + ", ".join(errs))
+    if s.get("instructions_file"):
+        lines.append(f"instructions: {s['instructions_file']['path']} ({len(s['per_instruction'])} sentences; "
+                     "per sentence in results.md)")
+    if s.get("synonyms"):
+        lines.append(f"synonyms: {s['synonyms']['path']}")
     return "\n".join(lines)
 
 

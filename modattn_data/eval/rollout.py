@@ -2,7 +2,8 @@
 `lerobot-eval` env (`modattn_data.eval.gym_env`).
 
 An evaluation episode is drawn from ``(seed, index)`` alone (`draw_eval_episode`: task, target,
-instruction and layout seed, disjoint from every recorded episode). `Rollout` plays it in a scene:
+instruction and layout seed, disjoint from every recorded episode), or given a task, target and
+sentence in the layout of that index (`file_episode`, an instructions file's line). `Rollout` plays it in a scene:
 
 * ``reset(episode)`` — the seeded layout, then `SETTLE_STEPS` steps holding the arm's pose while the
   objects settle (as the recorder does), then the task's success monitor starts;
@@ -40,11 +41,18 @@ class EvalEpisode:
     target: str
     instruction: str
     layout_seed: int
+    synonym: str | None = None  # the synonym that names the target in `instruction` (--synonyms)
 
 
-def draw_eval_episode(seed: int, index: int, tasks: tuple[str, ...], split: str) -> EvalEpisode:
+def draw_eval_episode(seed: int, index: int, tasks: tuple[str, ...], split: str,
+                      synonyms: dict[str, tuple[str, ...]] | None = None) -> EvalEpisode:
     """Evaluation episode `index` of base `seed` (tasks cycle with `index`), from (seed, index) alone
-    and disjoint from every recorded episode's seeds; `split` picks the instruction phrasings."""
+    and disjoint from every recorded episode's seeds; `split` picks the instruction phrasings.
+
+    `synonyms` ({object: synonyms}, `modattn_data.eval.language.read_synonyms_file`): the
+    instruction names the target by one of its synonyms, drawn from its own stream of (seed, index),
+    in place of the template's object phrase; task, target, layout and the rest of the sentence are
+    those of the episode without synonyms. A target without synonyms keeps its phrase."""
     from modattn_data.sim.instructions import generate
 
     unknown = [t for t in tasks if t not in TASK_NAMES]
@@ -53,9 +61,28 @@ def draw_eval_episode(seed: int, index: int, tasks: tuple[str, ...], split: str)
     rng = np.random.default_rng(np.random.SeedSequence([seed, EVAL_SEED_OFFSET + index]))
     task = tasks[index % len(tasks)]
     target = OBJECT_NAMES[int(rng.integers(len(OBJECT_NAMES)))]
-    instruction = generate(task, target, rng, split=split)
-    layout_seed = int(np.random.SeedSequence([seed, EVAL_SEED_OFFSET + index, 0]).generate_state(1)[0])
-    return EvalEpisode(task, target, instruction, layout_seed)
+    phrase = None
+    if synonyms and synonyms.get(target):
+        options = synonyms[target]
+        pick = np.random.default_rng(np.random.SeedSequence([seed, EVAL_SEED_OFFSET + index, 1]))
+        phrase = options[int(pick.integers(len(options)))]
+    instruction = generate(task, target, rng, split=split, object_phrase=phrase)
+    return EvalEpisode(task, target, instruction, eval_layout_seed(seed, index), phrase)
+
+
+def eval_layout_seed(seed: int, index: int) -> int:
+    """The layout seed of evaluation episode `index` of base `seed` (whatever its task or instruction)."""
+    return int(np.random.SeedSequence([seed, EVAL_SEED_OFFSET + index, 0]).generate_state(1)[0])
+
+
+def file_episode(seed: int, index: int, task: str, target: str, sentence: str) -> EvalEpisode:
+    """Evaluation episode `index` with a given task, target and sentence (an instructions file's
+    line): the layout of `draw_eval_episode(seed, index, ...)`, the sentence unchanged."""
+    if task not in TASK_NAMES:
+        raise ConfigError(f"unknown task {task!r}; valid tasks: {', '.join(TASK_NAMES)}")
+    if target not in OBJECT_NAMES:
+        raise ConfigError(f"unknown object {target!r}; valid objects: {', '.join(OBJECT_NAMES)}")
+    return EvalEpisode(task, target, sentence, eval_layout_seed(seed, index))
 
 
 class _ContactFlags:

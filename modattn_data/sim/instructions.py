@@ -85,9 +85,16 @@ def phrasings_in_split(task: str, target: str, split: str) -> list[Phrasing]:
     return evals if split == "eval" else [p for p in all_ if p not in evals]
 
 
-def render(phrasing: Phrasing, rng: np.random.Generator, paraphrase: bool = True) -> str:
-    """Turn a phrasing into a sentence, with paraphrase variation when asked."""
-    obj = " ".join(w for w in (phrasing.adjective, phrasing.noun) if w)
+def noun_phrase(phrasing: Phrasing) -> str:
+    """The object phrase a sentence of `phrasing` names its object by: "<adj> <noun>"."""
+    return " ".join(w for w in (phrasing.adjective, phrasing.noun) if w)
+
+
+def render(phrasing: Phrasing, rng: np.random.Generator, paraphrase: bool = True, object_phrase: str | None = None) -> str:
+    """Turn a phrasing into a sentence, with paraphrase variation when asked. `object_phrase`, when
+    given, names the object instead of the phrasing's "<adj> <noun>" (a synonym); the random draws
+    are the same either way, so the sentence differs in that phrase alone (casing applied to it too)."""
+    obj = object_phrase if object_phrase is not None else noun_phrase(phrasing)
     if not paraphrase:
         return f"{phrasing.verb.capitalize()} the {obj}!"
     article = ARTICLES[rng.integers(len(ARTICLES))]
@@ -112,7 +119,9 @@ def render(phrasing: Phrasing, rng: np.random.Generator, paraphrase: bool = True
     return sentence
 
 
-def generate(task: str, target: str, rng: np.random.Generator, split: str = "train", paraphrase: bool = True) -> str:
-    """A random instruction for `task` on `target`, from the phrasings of `split`."""
+def generate(task: str, target: str, rng: np.random.Generator, split: str = "train", paraphrase: bool = True,
+             object_phrase: str | None = None) -> str:
+    """A random instruction for `task` on `target`, from the phrasings of `split`; `object_phrase`
+    replaces the phrasing's object phrase (see `render`)."""
     options = phrasings_in_split(task, target, split)
-    return render(options[rng.integers(len(options))], rng, paraphrase)
+    return render(options[rng.integers(len(options))], rng, paraphrase, object_phrase)
