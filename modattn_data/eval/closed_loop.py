@@ -44,7 +44,7 @@ Output folder (``--out``, default ``<policy>/eval/<robot>``):
       TAR3D_cm, EE3D_cm, DISP_cm, LANG_acc                           mean over episodes (or None)
       tasks: {task: {episodes, successes, success_rate, success_ci95, failures,
                      TAR3D_cm, EE3D_cm, DISP_cm, LANG_acc}}          each task evaluated
-      policy, robot, seed, instructions, episodes_per_task (None with --episodes), max_steps,
+      policy, robot, seed, instructions, episodes_per_task (both None when not used), max_steps,
       render_samples, device, action_execution: {n_action_steps, temporal_ensemble_coeff}, seconds
       run: {argv, git_commit, git_dirty, machine: {platform, python, cpu_count}}
       instructions_file: {path, sha256, entries, repeats}            with --instructions-file
@@ -386,7 +386,7 @@ def evaluate(cfg: EvalConfig, argv: list[str] | None = None) -> dict:
         env.close()
     summary = summarise(results)
     summary.update(
-        policy=cfg.policy, robot=cfg.robot, seed=cfg.seed, instructions=cfg.instructions,
+        policy=cfg.policy, robot=cfg.robot, seed=cfg.seed, instructions=None if cfg._lines else cfg.instructions,
         episodes_per_task=None if cfg.episodes is not None or cfg._lines else cfg.per_task,
         max_steps=cfg.max_steps, render_samples=cfg.render_samples, device=cfg.device,
         action_execution={k: getattr(policy.config, k, None) for k in ("n_action_steps", "temporal_ensemble_coeff")},

@@ -1,0 +1,267 @@
+"""The language tests of `modattn-data eval`: --instructions-file, --synonyms, experiments/language.py."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import logging
+import sys
+from pathlib import Path
+
+import pytest
+from test_eval import checkpoint  # noqa: F401  (the tiny trained policy)
+
+from modattn_data.cli import main as modattn_data
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "experiments" / "data"
+TASKS = ("pick", "push", "putdown")
+
+
+def _write(path: Path, lines: list[str]) -> Path:
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture
+def captured_tasks(monkeypatch):
+    """The `task` strings of every batch the policy's preprocessor receives during `evaluate`."""
+    from modattn_data.eval import closed_loop
+
+    seen: list[str] = []
+    load = closed_loop.load_policy
+
+    def load_and_watch(*args, **kwargs):
+        policy, pre, post = load(*args, **kwargs)
+
+        def watched(batch):
+            seen.extend(batch["task"])
+            return pre(batch)
+
+        return policy, watched, post
+
+    monkeypatch.setattr(closed_loop, "load_policy", load_and_watch)
+    return seen
+
+
+def _in_order(seen: list[str]) -> list[str]:
+    """The sequence of distinct consecutive strings (one per episode: a policy is queried every step)."""
+    return [s for i, s in enumerate(seen) if i == 0 or seen[i - 1] != s]
+
+
+# -- the files ----------------------------------------------------------------------------------
+
+def test_shipped_files_parse():
+    from modattn_data.eval.language import read_instructions_file, read_synonyms_file
+    from modattn_data.sim.objects import OBJECT_NAMES
+
+    lines = read_instructions_file(str(DATA / "free_form_instructions.tsv"))
+    assert len(lines) == 30 and all(sum(x.task == t for x in lines) == 10 for t in TASKS)
+    assert {x.target for x in lines} == set(OBJECT_NAMES)
+    assert len({x.sentence for x in lines}) == 30
+    syn = read_synonyms_file(str(DATA / "object_synonyms.tsv"))
+    assert set(syn) == set(OBJECT_NAMES) and all(2 <= len(v) <= 3 for v in syn.values())
+    assert "red block" in syn["cube"]
+
+
+def test_instructions_file_errors(tmp_path):
+    from modattn_data.errors import ConfigError
+    from modattn_data.eval.language import read_instructions_file
+
+    ok = ["# a comment", "", "pick\tcube\tLift the red block.", "push\tCoke can (red)\tShove the coke.",
+          "putdown\tpepsi can\tSet it down."]
+    lines = read_instructions_file(str(_write(tmp_path / "ok.tsv", ok)))
+    assert [(x.task, x.target, x.line) for x in lines] == [("pick", "cube", 3), ("push", "coke", 4), ("putdown", "pepsi", 5)]
+    assert lines[0].sentence == "Lift the red block."
+
+    cases = {
+        "bad task": (["pick\tcube\tfine", "stack\tcube\tStack it."], r"line 2: unknown task 'stack'; valid tasks: pick, push, putdown"),
+        "unknown object": (["pick\tbanana\tGrab the banana."], r"line 1: unknown object 'banana'; valid objects: cube \(red cube\), coke"),
+        "columns": (["pick\tcube\tok", "", "pick cube no tabs"], r"line 3: expected 3 tab-separated columns .* got 1 tab-separated"),
+        "four columns": (["pick\tcube\tone\ttwo"], r"line 1: expected 3 .* got 4 tab-separated"),
+        "empty column": (["pick\t\tLift it."], r"line 1: .* got an empty column"),
+        "empty": (["# only a comment"], r"has no instruction lines"),
+    }
+    for name, (text, message) in cases.items():
+        with pytest.raises(ConfigError, match=message):
+            read_instructions_file(str(_write(tmp_path / f"{name}.tsv", text)))
+    with pytest.raises(ConfigError, match=r"--instructions-file .*missing.tsv: no such file"):
+        read_instructions_file(str(tmp_path / "missing.tsv"))
+
+
+def test_synonyms_file_errors_and_warning(tmp_path, caplog):
+    from modattn_data.errors import ConfigError
+    from modattn_data.eval.language import read_synonyms_file
+
+    with caplog.at_level(logging.WARNING, logger="modattn_data.eval.language"):
+        syn = read_synonyms_file(str(_write(tmp_path / "s.tsv", ["cube\tred block", "red cube\tscarlet box",
+                                                                     "cube\tred block", "coke\tcola"])))
+    assert syn["cube"] == ("red block", "scarlet box") and syn["coke"] == ("cola",) and syn["milk"] == ()
+    assert "no synonym for pepsi, milk, bottle, bread" in caplog.text
+    with pytest.raises(ConfigError, match=r"--synonyms .* line 2: unknown object 'banana'; valid objects: cube"):
+        read_synonyms_file(str(_write(tmp_path / "bad.tsv", ["cube\tblock", "banana\tyellow thing"])))
+    with pytest.raises(ConfigError, match=r"line 1: expected 2 tab-separated columns"):
+        read_synonyms_file(str(_write(tmp_path / "cols.tsv", ["cube\tblock\tbrick"])))
+    with pytest.raises(ConfigError, match="no such file"):
+        read_synonyms_file(str(tmp_path / "nope.tsv"))
+
+
+def test_synonyms_replace_the_template_phrase_only():
+    from modattn_data.eval.rollout import draw_eval_episode
+    from modattn_data.sim.instructions import noun_phrase, phrasings
+
+    syn = {"cube": ("red block",), "coke": ("cola tin",), "pepsi": ("blue soda",), "milk": ("milk pack",),
+           "bottle": ("green flask",), "bread": ("loaf",)}
+    for i in range(12):
+        plain = draw_eval_episode(3, i, TASKS, "eval")
+        with_syn = draw_eval_episode(3, i, TASKS, "eval", syn)
+        assert (with_syn.task, with_syn.target, with_syn.layout_seed) == (plain.task, plain.target, plain.layout_seed)
+        assert with_syn.synonym == syn[plain.target][0] and plain.synonym is None
+        # the sentence is the same but for the template's "<adjective> <noun>" phrase
+        phrases = sorted({noun_phrase(p) for p in phrasings(plain.task, plain.target)}, key=len, reverse=True)
+        low = plain.instruction.lower()
+        used = next(p for p in phrases if f" {p}" in low)
+        assert with_syn.instruction.lower() == low.replace(f" {used}", f" {with_syn.synonym}", 1)
+    # an object without synonyms keeps its phrase
+    assert draw_eval_episode(3, 0, TASKS, "eval", {}).instruction == draw_eval_episode(3, 0, TASKS, "eval").instruction
+
+
+def test_eval_refuses_options_that_clash_with_the_file(tmp_path, capsys):
+    (tmp_path / "config.json").write_text("{}")
+    f = _write(tmp_path / "i.tsv", ["pick\tcube\tLift the red block."])
+    base = ["eval", "--policy", str(tmp_path), "--instructions-file", str(f)]
+    for extra, named in ((["--episodes", "3"], "--episodes"), (["--task", "pick"], "--task"),
+                         (["--episodes-per-task", "2"], "--episodes-per-task"), (["--synonyms", str(f)], "--synonyms")):
+        assert modattn_data([*base, *extra]) == 2
+        err = capsys.readouterr().err
+        assert "--instructions-file decides the episodes" in err and f"leave {named} out" in err
+    assert modattn_data(["eval", "--policy", str(tmp_path), "--instructions-file-repeats", "2"]) == 2
+    assert "--instructions-file-repeats needs --instructions-file" in capsys.readouterr().err
+    assert modattn_data(["eval", "--policy", str(tmp_path), "--instructions-file", str(tmp_path / "no.tsv")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    bad = _write(tmp_path / "bad.tsv", ["pick\tcube\tok", "pick\tufo\tGrab the UFO."])
+    assert modattn_data(["eval", "--policy", str(tmp_path), "--instructions-file", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "line 2: unknown object 'ufo'" in err and "bread (loaf of bread" in err
+
+
+def test_episode_counts_with_a_file(tmp_path):
+    from modattn_data.eval.closed_loop import EvalConfig
+
+    (tmp_path / "config.json").write_text("{}")
+    f = _write(tmp_path / "i.tsv", ["pick\tcube\tA.", "push\tmilk\tB.", "putdown\tbread\tC."])
+    cfg = EvalConfig(policy=str(tmp_path), instructions_file=str(f), instructions_file_repeats=2)
+    cfg.validate()
+    episodes = cfg.plan()
+    assert cfg.n_episodes == 6 and [e.instruction for e in episodes] == ["A.", "B.", "C."] * 2
+    assert len({e.layout_seed for e in episodes}) == 6  # each pass in new layouts
+
+
+# -- closed loop with the tiny checkpoint -------------------------------------------------------------
+
+def test_eval_plays_the_instructions_file_in_order(checkpoint, tmp_path, captured_tasks, capsys):  # noqa: F811
+    from modattn_data.eval.rollout import draw_eval_episode
+
+    sentences = ["Put the white box down, please.", "grab the little red block", "Shove | the Pepsi can!"]
+    f = _write(tmp_path / "mine.tsv", ["# mine", f"putdown\tmilk\t{sentences[0]}", "",
+                                       f"pick\tred cube\t{sentences[1]}", f"push\tPepsi can (blue)\t{sentences[2]}"])
+    out = tmp_path / "ev"
+    assert modattn_data(["eval", "--policy", str(checkpoint), "--instructions-file", str(f), "--max-steps", "2",
+                         "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "instructions:" in printed and "3 sentences" in printed
+    assert _in_order(captured_tasks) == sentences and len(captured_tasks) == 6  # 2 steps an episode, unchanged text
+    res = json.loads((out / "results.json").read_text())
+    eps = res["episodes"]
+    assert [(e["task"], e["target"], e["instruction"], e["line"]) for e in eps] == [
+        ("putdown", "milk", sentences[0], 2), ("pick", "cube", sentences[1], 4), ("push", "pepsi", sentences[2], 5)]
+    assert [e["seed"] for e in eps] == [draw_eval_episode(0, i, TASKS, "eval").layout_seed for i in range(3)]
+    s = res["summary"]
+    assert s["episodes"] == 3 and s["episodes_per_task"] is None and s["instructions"] is None
+    assert s["instructions_file"] == {"path": str(f.resolve()), "sha256": hashlib.sha256(f.read_bytes()).hexdigest(),
+                                      "entries": 3, "repeats": 1}
+    rows = s["per_instruction"]
+    assert [r["instruction"] for r in rows] == sentences and [r["lines"] for r in rows] == [[2], [4], [5]]
+    assert all(r["episodes"] == 1 and 0 <= r["success_ci95"][0] <= r["success_ci95"][1] <= 1 for r in rows)
+    md = (out / "results.md").read_text()
+    assert f"instructions from {f.resolve()}" in md and s["instructions_file"]["sha256"] in md
+    assert "| 4 | pick | cube | grab the little red block | 1 |" in md and "Shove \\| the Pepsi can!" in md
+
+
+def test_eval_synonyms_reach_the_policy(checkpoint, tmp_path, captured_tasks):  # noqa: F811
+    from modattn_data.eval.language import read_synonyms_file
+    from modattn_data.eval.rollout import draw_eval_episode
+
+    out = tmp_path / "syn"
+    f = DATA / "object_synonyms.tsv"
+    assert modattn_data(["eval", "--policy", str(checkpoint), "--episodes", "2", "--max-steps", "2",
+                         "--synonyms", str(f), "--out", str(out), "--quiet"]) == 0
+    syn = read_synonyms_file(str(f))
+    expected = [draw_eval_episode(0, i, TASKS, "eval", syn) for i in range(2)]
+    plain = [draw_eval_episode(0, i, TASKS, "eval") for i in range(2)]
+    assert _in_order(captured_tasks) == [e.instruction for e in expected]
+    for e, p in zip(expected, plain, strict=True):
+        assert e.synonym in syn[e.target] and e.synonym.lower() in e.instruction.lower() and e.instruction != p.instruction
+    res = json.loads((out / "results.json").read_text())
+    assert [ep["synonym"] for ep in res["episodes"]] == [e.synonym for e in expected]
+    s = res["summary"]
+    assert s["synonyms"]["sha256"] == hashlib.sha256(f.read_bytes()).hexdigest() and s["synonyms"]["entries"] == 18
+    assert s["synonyms"]["objects"]["cube"] == list(syn["cube"]) and "per_instruction" not in s
+    assert "Synonyms file:" in (out / "results.md").read_text()
+
+
+# -- experiments/language.py ----------------------------------------------------------------------------
+
+def _language_module():
+    spec = importlib.util.spec_from_file_location("language_experiment", ROOT / "experiments" / "language.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_language_experiment_commands(tmp_path, capsys):
+    lang = _language_module()
+    assert lang.main(["--policy", "ckpt", "--out", str(tmp_path), "--episodes-per-task", "1", "--max-steps", "3",
+                      "--dry-run"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert [p.split(":")[0] for p in printed] == ["templates", "free_form", "synonyms"]
+    for p in printed:
+        assert " eval --policy ckpt --robot panda --seed 0" in p and "--max-steps 3" in p
+    templates, free_form, synonyms = printed
+    assert "--episodes-per-task 1 --instructions eval" in templates and "--synonyms" not in templates
+    assert f"--instructions-file {DATA / 'free_form_instructions.tsv'} --instructions-file-repeats 1" in free_form
+    assert "--episodes-per-task" not in free_form
+    assert f"--synonyms {DATA / 'object_synonyms.tsv'}" in synonyms and f"--out {tmp_path / 'synonyms'}" in synonyms
+    cfg = lang.LanguageConfig(policy="ckpt", scale="paper")
+    cmds = lang.commands(cfg, tmp_path)
+    assert "30" == cmds["templates"][cmds["templates"].index("--episodes-per-task") + 1]
+    assert "3" == cmds["free_form"][cmds["free_form"].index("--instructions-file-repeats") + 1]
+
+
+def test_language_experiment_refuses_bad_options(capsys):
+    from modattn_data.cli import run_command
+
+    lang = _language_module()
+    assert run_command("language", lang.main, ["--policy", "ckpt", "--scale", "gpu"]) == 2
+    assert "--scale must be one of cpu, paper" in capsys.readouterr().err
+    assert run_command("language", lang.main, ["--dry-run"]) == 2
+    assert "--policy is required" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_language_experiment_tiny_run(checkpoint, tmp_path):  # noqa: F811
+    lang = _language_module()
+    f = _write(tmp_path / "two.tsv", ["pick\tcube\tLift the red block.", "push\tbread\tPush the loaf."])
+    results = tmp_path / "results"
+    assert lang.main(["--policy", str(checkpoint), "--out", str(tmp_path / "run"), "--episodes-per-task", "1",
+                      "--max-steps", "2", "--instructions-file", str(f), "--results", str(results)]) == 0
+    data = json.loads((results / "language.json").read_text())
+    conds = data["conditions"]
+    assert list(conds) == ["templates", "free_form", "synonyms"]
+    assert [conds[c]["episodes"] for c in conds] == [3, 2, 3]
+    assert [r["instruction"] for r in conds["free_form"]["per_instruction"]] == ["Lift the red block.", "Push the loaf."]
+    md = (results / "language.md").read_text()
+    assert "| free_form |" in md and "| 1 | pick | cube | Lift the red block. |" in md and "sha256" in md
+    assert data["machine"] and "--synonyms" in conds["synonyms"]["command"]
