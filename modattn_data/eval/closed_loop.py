@@ -563,8 +563,9 @@ def format_summary(s: dict) -> str:
     if errs:
         lines.append("module errors: " + ", ".join(errs))
     if s.get("instructions_file"):
-        lines.append(f"instructions: {s['instructions_file']['path']} ({len(s['per_instruction'])} sentences; "
-                     "per sentence in results.md)")
+        n = len(s["per_instruction"])
+        lines.append(f"instructions: {s['instructions_file']['path']} ({n} sentence{'s' if n != 1 else ''}; "
+                     "success per sentence in results.md)")
     if s.get("synonyms"):
         lines.append(f"synonyms: {s['synonyms']['path']}")
     return "\n".join(lines)
