@@ -285,6 +285,11 @@ def collect(exp: Experiment) -> dict:
     }
 
 
+def shown(cmd: str) -> str:
+    """A step's command as a user in the repository types it: paths relative to it, no venv prefix."""
+    return cmd.replace(str(Path(sys.executable).parent) + "/", "").replace(str(ROOT) + "/", "")
+
+
 def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{100 * x:.1f}%"
 
@@ -312,7 +317,7 @@ def write_report(exp: Experiment, results_dir: Path) -> tuple[Path, Path]:
     for name, st in data["steps"].items():
         secs = st.get("seconds")
         lines.append(f"| {name} | {'n/a' if secs is None else f'{secs / 60:.1f} min'} | {st.get('commit', 'n/a')} | "
-                     f"`{st.get('command', '')}` |")
+                     f"`{shown(st.get('command', ''))}` |")
     if ev:
         lo, hi = ev["success_ci95"]
         lines += ["", f"## Closed loop ({ev['episodes']} episodes: new layouts, held-out phrasings, eval seed {c.eval_seed})", "",
@@ -342,18 +347,20 @@ def write_report(exp: Experiment, results_dir: Path) -> tuple[Path, Path]:
 def write_checkpoint_readme(exp: Experiment, dst: Path) -> None:
     data = collect(exp)
     c, ev = exp.cfg, data["eval"]
-    train_cmds = [st["command"] for name, st in exp.state.items() if name.endswith("train") and "command" in st]
+    train_cmds = [shown(st["command"]) for name, st in exp.state.items() if name.endswith("train") and "command" in st]
+    step_commit = lambda name: exp.state.get(name, {}).get("commit", "n/a")  # noqa: E731
     lines = [
         "# panda_small: ModAttn, small preset, trained on the CPU",
         "",
-        f"Trained by `python experiments/cpu_scale.py` (commit {data['commit']}) on {data['recording']['episodes']} "
+        f"Trained by `python experiments/cpu_scale.py --out runs/cpu_scale` on {data['recording']['episodes']} "
         f"Panda demonstrations of all three tasks ({data['recording']['frames']} frames, {c.camera_size} px, "
-        f"`--noise {c.noise}`, recording seed {c.seed}), recorded and labelled by:",
+        f"`--noise {c.noise}`, recording seed {c.seed}), recorded (code of commit {step_commit('record')}) and "
+        f"labelled (commit {step_commit('label')}) by:",
         "",
-        "    " + exp.state.get("record", {}).get("command", "n/a"),
-        "    " + exp.state.get("label", {}).get("command", "n/a"),
+        "    " + shown(exp.state.get("record", {}).get("command", "n/a")),
+        "    " + shown(exp.state.get("label", {}).get("command", "n/a")),
         "",
-        "and trained with:",
+        f"and trained (commit {step_commit('train')}) with:",
         "",
         *("    " + cmd for cmd in train_cmds),
         "",
