@@ -34,7 +34,7 @@ from pathlib import Path
 from modattn_data.record.recorder import (
     EpisodeSpec,
     RecordConfig,
-    _llvmpipe_threads,
+    llvmpipe_threads,
     record,
 )
 from modattn_data.sim.episode import run_expert_episode
@@ -64,7 +64,7 @@ _BARE_ENV = None
 
 def _bare_worker_init(cfg: RecordConfig, render_threads: int) -> None:
     global _BARE_ENV
-    with _llvmpipe_threads(render_threads):
+    with llvmpipe_threads(render_threads):
         _BARE_ENV = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras),
                              render_samples=cfg.render_samples)
         _BARE_ENV.reset()

@@ -24,9 +24,13 @@ Steps:
             closed-loop TAR3D is compared with;
 * dagger  — `--dagger-rounds` rounds: the latest checkpoint drives (`record --policy --beta`), the
             reactive expert labels every frame, the episodes are merged into the recordings so far
-            (`lerobot-edit-dataset --operation.type=merge`), labelled, and training continues from
-            the checkpoint for `--dagger-steps` steps;
-* eval    — `modattn-data eval`, `--eval-episodes-per-task` per task, new layouts, held-out phrasings;
+            (`lerobot-edit-dataset --operation.type=merge`; a recording of an earlier `record` is first
+            copied into the current format by `modattn-data upgrade`), labelled, and training
+            continues from the checkpoint for `--dagger-steps` steps;
+* eval    — `modattn-data eval --workers --resume` of each stage's checkpoint (base, dagger_1, ...),
+            `--eval-episodes-per-task` per task, new layouts, held-out phrasings, the same episodes
+            for every stage; with `--eval-ensemble` also the final checkpoint with temporal
+            ensembling; and the held-out module errors of each DAgger stage;
 * report  — `docs/results/cpu_scale.md` and `.json`: commands, commit, machine, step times and
             every figure;
 * ship    — copies the final `pretrained_model` to `--ship-to` (default `checkpoints/panda_small`)
@@ -59,6 +63,7 @@ REPO_ID = "modattn/panda_all"
 ROOT = Path(__file__).resolve().parents[1]
 # One torch thread per process for lerobot-train: the trainer and its data workers share the 2 cores.
 TRAIN_ENV = {"OMP_NUM_THREADS": "1"}
+ENSEMBLE_COEFF = 0.01  # ACT's temporal ensembling weight exp(-coeff * i) (ACT's default)
 
 
 @dataclass
@@ -92,6 +97,8 @@ class CpuScaleConfig:
     dagger_beta: float = 0.5
     dagger_steps: int = 2000
     eval_episodes_per_task: int = 30
+    # Also evaluate the final checkpoint with ACT's temporal ensembling (n_action_steps 1).
+    eval_ensemble: bool = False
     eval_seed: int = 0
     # Where `ship` puts the final checkpoint (the repository's checkpoints/panda_small by default).
     ship_to: str = str(ROOT / "checkpoints" / "panda_small")
@@ -198,16 +205,33 @@ class Experiment:
                  done=self.heldout / "meta" / "info.json")
         self.run("heldout_label", [self.mdata, "label", "--root", str(self.heldout), "--out", str(self.heldout_labeled)],
                  done=self.heldout_labeled / "meta" / "info.json")
-        result = self.out / "heldout_module_errors.json"
-        self.run("heldout_module_errors", [sys.executable, "-m", "modattn_data.eval.module_errors",
-                                           "--policy", str(self.final_checkpoint()), "--root", str(self.heldout_labeled),
-                                           "--repo-id", REPO_ID, "--last-fraction", "1", "--json", str(result)],
+        self.module_errors("base")
+
+    def heldout_result(self, stage: str) -> Path:
+        return self.out / ("heldout_module_errors.json" if stage == "base" else f"heldout_module_errors_{stage}.json")
+
+    def module_errors(self, stage: str) -> None:
+        """The module errors of `stage`'s checkpoint on the held-out recorded episodes (offline)."""
+        result = self.heldout_result(stage)
+        ckpt = self.train_dir(stage) / "checkpoints" / "last" / "pretrained_model"
+        self.run("heldout_module_errors" + ("" if stage == "base" else f"_{stage}"),
+                 [sys.executable, "-m", "modattn_data.eval.module_errors", "--policy", str(ckpt),
+                  "--root", str(self.heldout_labeled), "--repo-id", REPO_ID, "--last-fraction", "1",
+                  "--json", str(result)],
                  done=result)
 
     def dagger(self) -> None:
+        from modattn_data.record.upgrade import needs_upgrade
+
         c = self.cfg
         init = self.train_dir("base") / "checkpoints" / "last" / "pretrained_model"
         root = self.data  # the recordings so far (unlabelled); merged, then labelled, each round
+        if needs_upgrade(json.loads((root / "meta" / "info.json").read_text())["features"]):
+            # recorded by an earlier `record` (no sim.driver): upgraded so that it merges with DAgger data
+            upgraded = root.with_name(root.name + "_upgraded")
+            self.run("upgrade", [self.mdata, "upgrade", "--root", str(root), "--out", str(upgraded)],
+                     done=upgraded / "meta" / "info.json")
+            root = upgraded
         for k in range(1, c.dagger_rounds + 1):
             raw = self.out / "data" / f"dagger_{k}"
             merged = self.out / "data" / f"train_round_{k}"
@@ -215,7 +239,7 @@ class Experiment:
             self.run(f"dagger_{k}_record", [self.mdata, "record", "--robot", c.robot, "--task", "all",
                                             "--episodes", str(c.dagger_episodes), "--root", str(raw),
                                             "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
-                                            "--seed", str(100 + k), "--policy", str(init),
+                                            "--workers", str(c.workers), "--seed", str(100 + k), "--policy", str(init),
                                             "--beta", str(c.dagger_beta), "--quiet"],
                      done=raw / "meta" / "info.json")
             self.run(f"dagger_{k}_merge", [bin_path("lerobot-edit-dataset"), f"--new_repo_id={REPO_ID}",
@@ -230,15 +254,33 @@ class Experiment:
                      done=self._done_training(out_dir, c.dagger_steps), env=TRAIN_ENV)
             init, root = out_dir / "checkpoints" / "last" / "pretrained_model", merged
 
+    def eval_runs(self) -> list[tuple[str, str, Path, list[str]]]:
+        """(step name, label, output folder, extra eval options) of every evaluation: the checkpoint of
+        each stage (base, dagger_1, ...) as trained, and with --eval-ensemble the final one with ACT's
+        temporal ensembling (a prediction every step, ENSEMBLE_COEFF)."""
+        c = self.cfg
+        stages = ["base", *(f"dagger_{k}" for k in range(1, c.dagger_rounds + 1))]
+        runs = [("eval" if st == "base" else f"eval_{st}", st, self.out / "eval" / ("final" if st == "base" else st), [])
+                for st in stages]
+        if c.eval_ensemble:
+            runs.append((f"eval_{stages[-1]}_ensemble", f"{stages[-1]}, temporal ensembling",
+                         self.out / "eval" / f"{stages[-1]}_ensemble",
+                         ["--n-action-steps", "1", "--temporal-ensemble-coeff", str(ENSEMBLE_COEFF)]))
+        return runs
+
     def eval(self) -> None:
         c = self.cfg
-        out = self.out / "eval" / ("final" if c.dagger_rounds == 0 else f"dagger_{c.dagger_rounds}")
-        self.run("eval", [self.mdata, "eval", "--policy", str(self.final_checkpoint()), "--robot", c.robot,
-                          "--episodes-per-task", str(c.eval_episodes_per_task), "--seed", str(c.eval_seed),
-                          "--instructions", "eval", "--out", str(out), "--quiet"],
-                 done=out / "results.json")
-        self.state["eval"]["results"] = str(out / "results.json")
-        self.state_file.write_text(json.dumps(self.state, indent=2) + "\n")
+        for k in range(1, c.dagger_rounds + 1):
+            self.module_errors(f"dagger_{k}")
+        for name, stage, out, extra in self.eval_runs():
+            ckpt = self.train_dir(stage.split(",")[0]) / "checkpoints" / "last" / "pretrained_model"
+            self.run(name, [self.mdata, "eval", "--policy", str(ckpt), "--robot", c.robot,
+                            "--episodes-per-task", str(c.eval_episodes_per_task), "--seed", str(c.eval_seed),
+                            "--instructions", "eval", *extra, "--workers", str(c.workers), "--resume",
+                            "--out", str(out), "--quiet"],
+                     done=out / "results.json")
+            self.state[name]["results"] = str(out / "results.json")
+            self.state_file.write_text(json.dumps(self.state, indent=2) + "\n")
 
     def report(self) -> None:
         md, js = write_report(self, Path(self.cfg.results))
@@ -266,8 +308,21 @@ def _read_json(path: Path) -> dict | None:
 def collect(exp: Experiment) -> dict:
     """Every figure of the run, from the files its steps wrote."""
     info = _read_json(exp.data / "meta" / "info.json") or {}
-    ev = _read_json(Path(exp.state.get("eval", {}).get("results", exp.out / "eval" / "final" / "results.json")))
-    offline = _read_json(exp.out / "heldout_module_errors.json")
+    runs = exp.eval_runs()
+    final = [r for r in runs if "ensemble" not in r[0]][-1]
+    ev = _read_json(final[2] / "results.json")
+    stages = []
+    for name, label, out, extra in runs:
+        res = _read_json(out / "results.json")
+        if res:
+            stages.append({"step": name, "checkpoint": label, "command": exp.state.get(name, {}).get("command"),
+                           "action_execution": res["summary"].get("action_execution"),
+                           **{k: res["summary"].get(k) for k in ("episodes", "successes", "success_rate", "success_ci95",
+                                                                 "failures", "TAR3D_cm", "EE3D_cm", "DISP_cm", "seconds")},
+                           "tasks": {t: {k: g[k] for k in ("episodes", "successes", "success_rate", "success_ci95")}
+                                     for t, g in res["summary"]["tasks"].items()}})
+    rounds = exp.cfg.dagger_rounds
+    offline = _read_json(exp.heldout_result(f"dagger_{rounds}" if rounds else "base"))
     summary = ev["summary"] if ev else None
     closed = {k: summary.get(k) for k in ("TAR3D_cm", "EE3D_cm", "DISP_cm", "LANG_acc")} if summary else {}
     off_cm = {k: 100 * offline[f"{k}_err_m"] for k in ("TAR3D", "EE3D", "DISP") if offline and f"{k}_err_m" in offline}
@@ -279,6 +334,7 @@ def collect(exp: Experiment) -> dict:
         "recording": {"episodes": info.get("total_episodes"), "frames": info.get("total_frames"),
                       "camera_size": exp.cfg.camera_size, "noise": exp.cfg.noise},
         "eval": summary,
+        "eval_stages": stages,
         "offline_heldout": offline,
         "closed_vs_offline_TAR3D": (closed.get("TAR3D_cm") / off_cm["TAR3D"]) if closed.get("TAR3D_cm") and off_cm.get("TAR3D") else None,
         "offline_cm": off_cm,
@@ -331,6 +387,20 @@ def write_report(exp: Experiment, results_dir: Path) -> tuple[Path, Path]:
         lines.append(f"| **all** | **{ev['successes']}/{ev['episodes']} ({_pct(ev['success_rate'])})** | {_pct(lo)}–{_pct(hi)} | "
                      f"{fails} | {cm(ev.get('TAR3D_cm'))} | {cm(ev.get('EE3D_cm'))} | {cm(ev.get('DISP_cm'))} |")
         lines += ["", "Targets: overall ≥ 60%, each task ≥ 40% (the paper: 82.4% with 1600 demonstrations on a GPU)."]
+    if len(data["eval_stages"]) > 1:
+        lines += ["", "## Recipe stages (the same evaluation episodes)", "",
+                  "| checkpoint | action execution | success | 95% interval | pick | push | putdown | TAR3D |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for st in data["eval_stages"]:
+            ae = st.get("action_execution") or {}
+            how = (f"ensemble, coeff {ae['temporal_ensemble_coeff']}" if ae.get("temporal_ensemble_coeff") is not None
+                   else f"chunks of {ae.get('n_action_steps')}")
+            per = [f"{st['tasks'][t]['successes']}/{st['tasks'][t]['episodes']}" if t in st["tasks"] else "–"
+                   for t in ("pick", "push", "putdown")]
+            lines.append(f"| {st['checkpoint']} | {how} | {st['successes']}/{st['episodes']} ({_pct(st['success_rate'])}) | "
+                         f"{_pct(st['success_ci95'][0])}–{_pct(st['success_ci95'][1])} | " + " | ".join(per)
+                         + f" | {cm(st.get('TAR3D_cm'))} |")
+        lines += ["", "Commands: the eval rows of the steps table."]
     off = data["offline_cm"]
     if off:
         lines += ["", f"## Module errors: closed loop against held-out recorded frames ({c.heldout_episodes} new episodes)", "",

@@ -24,6 +24,7 @@ COMMANDS = {
     "render": ("modattn_data.eval.overlay", "render an episode with the policy's module outputs overlaid"),
     "describe-robot": ("modattn_data.label.describe", "write a robot description (joints, units, gripper) for a dataset and a URDF/MJCF model"),
     "view": ("modattn_data.label.view", "write an episode of a labelled dataset as an mp4 with the label points drawn"),
+    "upgrade": ("modattn_data.record.upgrade", "copy a recording of an earlier version into the current data contract"),
 }
 
 

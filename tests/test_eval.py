@@ -67,6 +67,34 @@ def test_eval_rolls_out_and_reports(checkpoint, tmp_path, capsys):
     assert "| pick | 1 |" in md and "| push | 1 |" in md and "| all | 2 |" in md and "never_reached" in md
 
 
+def test_eval_workers_and_resume(checkpoint, tmp_path):
+    """--workers 2 plays the same episodes as one process; each finished episode is kept in
+    <out>/episodes/, and --resume plays only the missing ones (of the same evaluation only)."""
+    base = ["eval", "--policy", str(checkpoint), "--robot", "panda", "--episodes", "3", "--max-steps", "8", "--quiet"]
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert modattn_data([*base, "--out", str(one)]) == 0
+    assert modattn_data([*base, "--out", str(two), "--workers", "2"]) == 0
+    a, b = (json.loads((d / "results.json").read_text()) for d in (one, two))
+    keys = ("index", "task", "target", "instruction", "seed", "steps", "success")
+    assert [[e[k] for k in keys] for e in a["episodes"]] == [[e[k] for k in keys] for e in b["episodes"]]
+    for x, y in zip(a["episodes"], b["episodes"]):
+        assert x["EE3D_cm"] == pytest.approx(y["EE3D_cm"], abs=0.5)
+    assert b["summary"]["workers"] == 2 and b["summary"]["resumed_episodes"] == 0
+    assert sorted(p.name for p in (one / "episodes").iterdir()) == ["0000.json", "0001.json", "0002.json", "plan.json"]
+    # an interrupted run: episode 1 never finished
+    (one / "episodes" / "0001.json").unlink()
+    kept = (one / "episodes" / "0002.json").read_text()
+    assert modattn_data([*base, "--out", str(one), "--resume"]) == 0
+    r = json.loads((one / "results.json").read_text())
+    assert r["summary"]["resumed_episodes"] == 2 and [e["index"] for e in r["episodes"]] == [0, 1, 2]
+    assert (one / "episodes" / "0002.json").read_text() == kept
+    assert [[e[k] for k in keys] for e in r["episodes"]] == [[e[k] for k in keys] for e in a["episodes"]]
+    # --resume of another evaluation (other layouts) is refused; without --resume it starts over
+    assert modattn_data([*base, "--out", str(one), "--resume", "--seed", "3"]) == 2
+    assert modattn_data([*base, "--out", str(one), "--episodes", "1"]) == 0
+    assert sorted(p.name for p in (one / "episodes").iterdir()) == ["0000.json", "plan.json"]
+
+
 def test_eval_video_draws_the_module_overlay(checkpoint, tmp_path):
     import av
 
@@ -141,6 +169,8 @@ def test_eval_bad_inputs(tmp_path, capsys):
     assert "--episodes must be >= 1" in capsys.readouterr().err
     assert modattn_data(["eval", "--policy", str(tmp_path), "--video", "--video-size", "65"]) == 2
     assert "--video-size must be an even number" in capsys.readouterr().err
+    assert modattn_data(["eval", "--policy", str(tmp_path), "--workers", "0"]) == 2
+    assert "--workers must be >= 1" in capsys.readouterr().err
 
 
 def test_lerobot_eval_runs_the_scene(checkpoint, tmp_path):

@@ -294,6 +294,46 @@ def test_resume_extends_a_recording_with_run_parameters_in_its_feature_info(tmp_
     assert (first["episode_to"], second["episode_from"], second["episode_to"]) == (1, 1, 2)
 
 
+def test_upgrade_copies_an_earlier_recording_into_the_current_contract(reference, tmp_path):
+    """A recording of an earlier `record` (no sim.driver / sim.episode_success, run parameters in the
+    feature info) is copied by `modattn-data upgrade` into one with the current features: the source is
+    left as it was, the expert drove every frame and every episode is done, the run parameters are in
+    the run record, and the copy merges with a current recording."""
+    from lerobot.datasets.dataset_tools import merge_datasets, remove_feature
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    old = tmp_path / "old"
+    remove_feature(LeRobotDataset("modattn/panda_all", root=reference, video_backend="pyav"),
+                   [SIM_DRIVER, SIM_EPISODE_SUCCESS], output_dir=old, repo_id="modattn/panda_all")
+    info = json.loads((old / "meta" / "info.json").read_text())
+    legacy = {"seed": 0, "tasks": ["pick", "push", "putdown"], "instructions": "train", "noise": None}
+    info["features"] = with_feature_meta(info["features"], recording={**feature_meta(info["features"], "recording"), **legacy})
+    (old / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    before = {p: p.read_bytes() for p in old.rglob("*") if p.is_file()}
+    with pytest.raises(ConfigError, match="earlier version.*modattn-data upgrade"):
+        record(_cfg(old, episodes=4, resume=True))
+
+    new = tmp_path / "new"
+    assert cli_main(["upgrade", "--root", str(old), "--out", str(new)]) == 0
+    assert {p: p.read_bytes() for p in old.rglob("*") if p.is_file()} == before
+    ref_info = json.loads((reference / "meta" / "info.json").read_text())
+    new_info = json.loads((new / "meta" / "info.json").read_text())
+    assert new_info["features"] == ref_info["features"]
+    (run,) = read_runs(new)
+    assert run["params"] == {**legacy, "policy": None, "beta": None, "max_steps": None}
+    assert (run["episode_from"], run["episode_to"]) == (0, 3)
+    frames, ref = _frames(new), _frames(reference)
+    assert (np.stack(frames[SIM_DRIVER]) == 0).all() and (np.stack(frames[SIM_EPISODE_SUCCESS]) == 1).all()
+    np.testing.assert_array_equal(np.stack(frames["action"]), np.stack(ref["action"]))
+    merged = merge_datasets([LeRobotDataset("modattn/panda_all", root=new, video_backend="pyav"),
+                             LeRobotDataset("modattn/panda_all", root=reference, video_backend="pyav")],
+                            output_repo_id="local/merged", output_dir=tmp_path / "merged")
+    assert merged.meta.total_episodes == 6
+    # nothing to do on a current recording; --out must not exist
+    assert cli_main(["upgrade", "--root", str(new), "--out", str(tmp_path / "again")]) == 2
+    assert cli_main(["upgrade", "--root", str(old), "--out", str(new)]) == 2
+
+
 def test_workers_give_the_same_episodes(reference, tmp_path):
     root = record(_cfg(tmp_path / "two", workers=2))
     assert_same_episodes(reference, root, images_at=(0, 150, -1))

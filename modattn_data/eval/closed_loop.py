@@ -132,12 +132,19 @@ class EvalConfig:
     # coefficient (needs --n-action-steps 1).
     n_action_steps: int | None = None
     temporal_ensemble_coeff: float | None = None
+    # Processes playing episodes at once (each loads the policy and builds its own scene); the
+    # results do not depend on it.
+    workers: int = 1
+    # Keep the finished episodes of an interrupted run of the same evaluation in --out and play the rest.
+    resume: bool = False
     quiet: bool = False
 
     def validate(self) -> None:
         if not self.policy:
             raise ConfigError("--policy is required: a checkpoint folder (e.g. outputs/train/…/checkpoints/last/pretrained_model)")
         check_policy_folder(self.policy)
+        if self.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
         if self.episodes_per_task is not None and self.episodes_per_task < 1:
             raise ConfigError(f"--episodes-per-task must be >= 1, got {self.episodes_per_task}")
         self._check_language_files()
@@ -171,6 +178,11 @@ class EvalConfig:
             return [file_episode(self.seed, i, lines[i % len(lines)].task, lines[i % len(lines)].target,
                                  lines[i % len(lines)].sentence) for i in range(self.n_episodes)]
         return [draw_eval_episode(self.seed, i, self.tasks, self.instructions, self._synonyms) for i in range(self.n_episodes)]
+
+    @property
+    def output_dir(self) -> str:
+        """--out, default <policy>/eval/<robot>."""
+        return self.out or str(Path(self.policy) / "eval" / self.robot)
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -347,50 +359,174 @@ def _scene_projector(env, camera: str, size: int, robot: str):
     return calibration_projector(calibration_from_sim(env.sim, camera, size, size, robot))
 
 
+class _Evaluator:
+    """One process's policy, scene and rollout; plays episodes of the plan by index and writes each
+    result to `episode_file` (and its video) as soon as it is done."""
+
+    def __init__(self, cfg: EvalConfig, threads: int):
+        import torch
+
+        from modattn_data.record.recorder import llvmpipe_threads
+        from modattn_data.sim.scene import make_env
+
+        torch.set_num_threads(threads)
+        self.cfg, self.out = cfg, Path(cfg.output_dir)
+        self.policy, self.pre, self.post = load_policy(cfg.policy, cfg.device, cfg.action_overrides)
+        self.cams, size = _camera_setup(self.policy)
+        with llvmpipe_threads(threads):
+            self.env = make_env(cfg.robot, camera_size=size, cameras=tuple(self.cams), render_samples=cfg.render_samples)
+        n_state = self.policy.config.input_features["observation.state"].shape[0]
+        if n_state != len(self.env.arm_joint_names()) + 1:
+            self.env.close()
+            raise state_size_error(n_state, cfg.robot, len(self.env.arm_joint_names()) + 1)
+        self.draw = None
+        if cfg.video:
+            with_modules = hasattr(self.policy, "select_action_with_modules")
+            project = _scene_projector(self.env, self.cams[0], size, cfg.robot) if with_modules else None
+            self.draw = _frame_drawer(cfg.video_size, project)
+        self.rollout = Rollout(self.env, self.cams, cfg.max_steps)
+
+    def run(self, i: int, episode: EvalEpisode) -> dict:
+        cfg = self.cfg
+        frames = [] if cfg.video else None
+        result = {"index": i, **run_episode(self.rollout, episode, self.policy, self.pre, self.post, self.cams,
+                                             frames, self.draw)}
+        if cfg._lines:
+            result["line"] = cfg._lines[i % len(cfg._lines)].line
+        if cfg._synonyms is not None:
+            result["synonym"] = episode.synonym
+        if frames:
+            _write_video(self.out / f"episode_{i:03d}.mp4", frames, int(self.env.control_freq))
+        path = episode_file(self.out, i)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(result) + "\n")
+        os.replace(tmp, path)  # an episode's file exists only once it is complete
+        return result
+
+    def close(self) -> None:
+        self.env.close()
+
+
+_WORKER: _Evaluator | None = None  # the evaluator of a --workers process
+
+
+def _init_worker(cfg: EvalConfig, threads: int) -> None:
+    global _WORKER
+    logging.getLogger().setLevel(logging.WARNING)
+    _WORKER = _Evaluator(cfg, threads)
+
+
+def _run_in_worker(i: int, episode: EvalEpisode) -> dict:
+    return _WORKER.run(i, episode)
+
+
+EPISODES_DIR = "episodes"  # <out>/episodes/: plan.json and one NNNN.json per finished episode
+
+
+def episode_file(out: Path, i: int) -> Path:
+    return out / EPISODES_DIR / f"{i:04d}.json"
+
+
+def _plan_record(cfg: EvalConfig, episodes: list[EvalEpisode]) -> dict:
+    """What decides the episodes' results: the checkpoint's files, the settings and the episodes."""
+    import hashlib
+
+    folder = Path(cfg.policy)
+    files = {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in sorted(folder.iterdir())
+             if f.is_file() and f.suffix in (".json", ".safetensors")}
+    return {
+        "policy": str(folder.resolve()), "policy_files": files, "robot": cfg.robot, "device": cfg.device,
+        "max_steps": cfg.max_steps, "render_samples": cfg.render_samples, "action_overrides": cfg.action_overrides,
+        "episodes": [[e.task, e.target, e.instruction, e.layout_seed] for e in episodes],
+    }
+
+
+def _prepare_output(cfg: EvalConfig, episodes: list[EvalEpisode]) -> dict[int, dict]:
+    """Create <out>/episodes/ with plan.json; returns the finished episodes' results of an earlier
+    run of the same plan with --resume (else clears them)."""
+    folder = Path(cfg.output_dir) / EPISODES_DIR
+    plan, plan_file = _plan_record(cfg, episodes), folder / "plan.json"
+    done: dict[int, dict] = {}
+    if cfg.resume and plan_file.is_file():
+        old = json.loads(plan_file.read_text())
+        diff = [k for k in plan if old.get(k) != plan[k]]
+        if diff:
+            raise ConfigError(f"--resume: {folder} holds episodes of another evaluation (it differs in "
+                              f"{', '.join(diff)}); drop --resume to start over, or choose another --out")
+        for f in folder.glob("[0-9]*.json"):
+            r = json.loads(f.read_text())
+            done[int(r["index"])] = r
+        logger.info("--resume: %d of %d episodes are done", len(done), len(episodes))
+    elif folder.exists():
+        for f in folder.iterdir():
+            f.unlink()
+    folder.mkdir(parents=True, exist_ok=True)
+    plan_file.write_text(json.dumps(plan, indent=1) + "\n")
+    return done
+
+
+def _play(cfg: EvalConfig, todo: list[tuple[int, EvalEpisode]], bar) -> list[dict]:
+    """Play `todo` with cfg.workers processes (in this one when 1); results in completion order."""
+    results = []
+    if not todo:
+        return results
+    workers = min(cfg.workers, len(todo))
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    if workers == 1:
+        evaluator = _Evaluator(cfg, threads)
+        try:
+            for i, episode in todo:
+                results.append(evaluator.run(i, episode))
+                bar.update(1)
+        finally:
+            evaluator.close()
+        return results
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg, threads)) as pool:
+        futures = [pool.submit(_run_in_worker, i, episode) for i, episode in todo]
+        try:
+            for future in as_completed(futures):
+                results.append(future.result())
+                bar.update(1)
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+    return results
+
+
 def evaluate(cfg: EvalConfig, argv: list[str] | None = None) -> dict:
     """Run the evaluation `cfg`; writes results.json and results.md (see the module doc) and returns
     the summary (plus ``results_file``). `argv`: the command line, recorded in the summary."""
-    from modattn_data.sim.scene import make_env
+    from modattn_data.sim.robots import robot_info
 
     cfg.validate()
     episodes = cfg.plan()
-    policy, pre, post = load_policy(cfg.policy, cfg.device, cfg.action_overrides)
-    cams, size = _camera_setup(policy)
-    env = make_env(cfg.robot, camera_size=size, cameras=tuple(cams), render_samples=cfg.render_samples)
-    n_state = policy.config.input_features["observation.state"].shape[0]
-    if n_state != len(env.arm_joint_names()) + 1:
-        env.close()
-        raise state_size_error(n_state, cfg.robot, len(env.arm_joint_names()) + 1)
-    out = Path(cfg.out) if cfg.out else Path(cfg.policy) / "eval" / cfg.robot
+    config = load_policy_config(cfg.policy)
+    _, _, n_state = policy_inputs(config)
+    robot_state = robot_info(cfg.robot).arm_dof + 1
+    if n_state is not None and n_state != robot_state:
+        raise state_size_error(n_state, cfg.robot, robot_state)
+    out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    draw = None
-    if cfg.video:
-        with_modules = hasattr(policy, "select_action_with_modules")
-        project = _scene_projector(env, cams[0], size, cfg.robot) if with_modules else None
-        draw = _frame_drawer(cfg.video_size, project)
-    results = []
+    done = _prepare_output(cfg, episodes)
+    todo = [(i, e) for i, e in enumerate(episodes) if i not in done]
     t0 = time.time()
-    rollout = Rollout(env, cams, cfg.max_steps)
-    try:
-        for i, episode in enumerate(tqdm(episodes, desc=f"eval {cfg.robot}", unit="ep", disable=cfg.quiet)):
-            frames = [] if cfg.video else None
-            result = {"index": i, **run_episode(rollout, episode, policy, pre, post, cams, frames, draw)}
-            if cfg._lines:
-                result["line"] = cfg._lines[i % len(cfg._lines)].line
-            if cfg._synonyms is not None:
-                result["synonym"] = episode.synonym
-            results.append(result)
-            if frames:
-                _write_video(out / f"episode_{i:03d}.mp4", frames, int(env.control_freq))
-    finally:
-        env.close()
+    with tqdm(total=len(episodes), initial=len(done), desc=f"eval {cfg.robot}", unit="ep", disable=cfg.quiet) as bar:
+        played = _play(cfg, todo, bar)
+    results = sorted([*done.values(), *played], key=lambda r: r["index"])
     summary = summarise(results)
+    for key, value in cfg.action_overrides.items():
+        setattr(config, key, value)
     summary.update(
         policy=cfg.policy, robot=cfg.robot, seed=cfg.seed, instructions=None if cfg._lines else cfg.instructions,
         episodes_per_task=None if cfg.episodes is not None or cfg._lines else cfg.per_task,
         max_steps=cfg.max_steps, render_samples=cfg.render_samples, device=cfg.device,
-        action_execution={k: getattr(policy.config, k, None) for k in ("n_action_steps", "temporal_ensemble_coeff")},
-        seconds=round(time.time() - t0, 1), run=run_info(argv),
+        action_execution={k: getattr(config, k, None) for k in ("n_action_steps", "temporal_ensemble_coeff")},
+        workers=cfg.workers, seconds=round(time.time() - t0, 1), resumed_episodes=len(done), run=run_info(argv),
     )
     summary.update(language_summary(cfg, results))
     (out / "results.json").write_text(json.dumps({"summary": summary, "episodes": results}, indent=2) + "\n")

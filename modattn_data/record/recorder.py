@@ -304,7 +304,7 @@ def dataset_features(camera_size: int, cameras: list[str], joint_names: list[str
 
 
 @contextmanager
-def _llvmpipe_threads(n: int):
+def llvmpipe_threads(n: int):
     """LP_NUM_THREADS=n while the scene's rendering context is created (Mesa's llvmpipe, what EGL
     renders with without a GPU, reads it then), unless the user exported a value."""
     if "LP_NUM_THREADS" in os.environ:
@@ -334,7 +334,7 @@ class EpisodeRecorder:
         datasets.disable_progress_bars()  # LeRobot's per-episode `map` bars would break up the progress bar
         quiet_ffmpeg_log()
         self.cfg, self.threads = cfg, threads
-        with _llvmpipe_threads(threads):
+        with llvmpipe_threads(threads):
             self.env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras),
                                 render_samples=cfg.render_samples)
             self.env.reset()
@@ -907,6 +907,11 @@ def record(cfg: RecordConfig) -> Path:
     interrupted = json.loads((shards / "plan.json").read_text()) if (shards / "plan.json").exists() else None
     if _is_dataset(root):
         info = json.loads((root / "meta" / "info.json").read_text())
+        missing = [k for k in (SIM_DRIVER, SIM_EPISODE_SUCCESS) if k not in info["features"]]
+        if missing and feature_meta(info["features"], "recording") is not None:
+            raise ConfigError(f"{root} was recorded by an earlier version (it lacks {', '.join(missing)}); "
+                              f"copy it into the current format with `modattn-data upgrade --root {root} --out NEW`, "
+                              "then --resume NEW")
         _check_compatible(cfg, root, feature_meta(info["features"], "recording"), interrupted)
         if info["total_episodes"] == cfg.episodes and interrupted is None:
             logger.info("%s already holds %d episodes", root, cfg.episodes)
