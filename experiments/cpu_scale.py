@@ -99,7 +99,12 @@ class CpuScaleConfig:
     eval_episodes_per_task: int = 30
     # Also evaluate the final checkpoint with ACT's temporal ensembling (n_action_steps 1).
     eval_ensemble: bool = False
+    # Evaluate each stage's checkpoint as trained (its chunks of --n-action-steps); false with
+    # --eval-ensemble: only the final checkpoint, with temporal ensembling.
+    eval_chunks: bool = True
     eval_seed: int = 0
+    # `ship` sets temporal ensembling (n_action_steps 1, ENSEMBLE_COEFF) in the shipped config.json.
+    ship_ensemble: bool = False
     # Where `ship` puts the final checkpoint (the repository's checkpoints/panda_small by default).
     ship_to: str = str(ROOT / "checkpoints" / "panda_small")
     # Where `report` writes cpu_scale.md / cpu_scale.json.
@@ -134,8 +139,12 @@ class Experiment:
     # -- bookkeeping ----------------------------------------------------------------------------
     def run(self, name: str, cmd: list[str], done: Path | None = None, env: dict | None = None) -> None:
         self.runner.run(name, cmd, done, env)
+        if self.state_file.exists():  # another call of this script may have recorded steps meanwhile
+            self.state = {**json.loads(self.state_file.read_text()), **{k: v for k, v in self.state.items()
+                                                                        if k == name}}
         entry = self.state.setdefault(name, {})
-        entry["command"] = " ".join(self.runner.commands[name])
+        if self.runner.times[name] > 0 or "command" not in entry:  # a skipped step keeps the command that ran
+            entry["command"] = " ".join(self.runner.commands[name])
         if self.runner.times[name] > 0:  # ran now (a skipped step keeps the time it took when it ran)
             entry["seconds"] = round(self.runner.times[name], 1)
             entry["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
@@ -254,18 +263,19 @@ class Experiment:
                      done=self._done_training(out_dir, c.dagger_steps), env=TRAIN_ENV)
             init, root = out_dir / "checkpoints" / "last" / "pretrained_model", merged
 
-    def eval_runs(self) -> list[tuple[str, str, Path, list[str]]]:
-        """(step name, label, output folder, extra eval options) of every evaluation: the checkpoint of
+    def eval_runs(self, every_ensemble: bool = False) -> list[tuple[str, str, Path, list[str]]]:
+        """(step name, label, output folder, extra eval options) of the evaluations: the checkpoint of
         each stage (base, dagger_1, ...) as trained, and with --eval-ensemble the final one with ACT's
-        temporal ensembling (a prediction every step, ENSEMBLE_COEFF)."""
+        temporal ensembling (a prediction every step, ENSEMBLE_COEFF); `every_ensemble`: the
+        ensembling runs of every stage (the report shows those that were run)."""
         c = self.cfg
         stages = ["base", *(f"dagger_{k}" for k in range(1, c.dagger_rounds + 1))]
-        runs = [("eval" if st == "base" else f"eval_{st}", st, self.out / "eval" / ("final" if st == "base" else st), [])
-                for st in stages]
-        if c.eval_ensemble:
-            runs.append((f"eval_{stages[-1]}_ensemble", f"{stages[-1]}, temporal ensembling",
-                         self.out / "eval" / f"{stages[-1]}_ensemble",
-                         ["--n-action-steps", "1", "--temporal-ensemble-coeff", str(ENSEMBLE_COEFF)]))
+        runs = []
+        for st in stages:
+            runs.append(("eval" if st == "base" else f"eval_{st}", st, self.out / "eval" / ("final" if st == "base" else st), []))
+            if every_ensemble or (c.eval_ensemble and st == stages[-1]):
+                runs.append((f"eval_{st}_ensemble", f"{st}, temporal ensembling", self.out / "eval" / f"{st}_ensemble",
+                             ["--n-action-steps", "1", "--temporal-ensemble-coeff", str(ENSEMBLE_COEFF)]))
         return runs
 
     def eval(self) -> None:
@@ -273,6 +283,8 @@ class Experiment:
         for k in range(1, c.dagger_rounds + 1):
             self.module_errors(f"dagger_{k}")
         for name, stage, out, extra in self.eval_runs():
+            if not extra and not c.eval_chunks:
+                continue
             ckpt = self.train_dir(stage.split(",")[0]) / "checkpoints" / "last" / "pretrained_model"
             self.run(name, [self.mdata, "eval", "--policy", str(ckpt), "--robot", c.robot,
                             "--episodes-per-task", str(c.eval_episodes_per_task), "--seed", str(c.eval_seed),
@@ -294,6 +306,11 @@ class Experiment:
         if dst.exists():
             shutil.rmtree(dst)
         shutil.copytree(src, dst, ignore=shutil.ignore_patterns("eval"))
+        if self.cfg.ship_ensemble:  # what `modattn-data eval --policy <ship_to>` and lerobot-eval then play
+            config_file = dst / "config.json"
+            config = json.loads(config_file.read_text())
+            config.update(n_action_steps=1, temporal_ensemble_coeff=ENSEMBLE_COEFF)
+            config_file.write_text(json.dumps(config, indent=4) + "\n")
         write_checkpoint_readme(self, dst)
         echo(f"copied {src} to {dst}")
 
@@ -308,9 +325,14 @@ def _read_json(path: Path) -> dict | None:
 def collect(exp: Experiment) -> dict:
     """Every figure of the run, from the files its steps wrote."""
     info = _read_json(exp.data / "meta" / "info.json") or {}
-    runs = exp.eval_runs()
-    final = [r for r in runs if "ensemble" not in r[0]][-1]
-    ev = _read_json(final[2] / "results.json")
+    runs = exp.eval_runs(every_ensemble=True)
+    # The final stage's evaluation: as trained, else with temporal ensembling (--eval-chunks false);
+    # `shipped`: the one of the action execution `ship` writes into the checkpoint.
+    last = f"dagger_{exp.cfg.dagger_rounds}" if exp.cfg.dagger_rounds else "base"
+    finals = {("ensemble" in name): _read_json(out / "results.json") for name, label, out, _ in runs
+              if label.split(",")[0] == last}
+    ev = finals.get(False) or finals.get(True)
+    shipped = finals.get(bool(exp.cfg.ship_ensemble))
     stages = []
     for name, label, out, extra in runs:
         res = _read_json(out / "results.json")
@@ -334,6 +356,7 @@ def collect(exp: Experiment) -> dict:
         "recording": {"episodes": info.get("total_episodes"), "frames": info.get("total_frames"),
                       "camera_size": exp.cfg.camera_size, "noise": exp.cfg.noise},
         "eval": summary,
+        "shipped_eval": shipped["summary"] if shipped else None,
         "eval_stages": stages,
         "offline_heldout": offline,
         "closed_vs_offline_TAR3D": (closed.get("TAR3D_cm") / off_cm["TAR3D"]) if closed.get("TAR3D_cm") and off_cm.get("TAR3D") else None,
@@ -416,8 +439,7 @@ def write_report(exp: Experiment, results_dir: Path) -> tuple[Path, Path]:
 
 def write_checkpoint_readme(exp: Experiment, dst: Path) -> None:
     data = collect(exp)
-    c, ev = exp.cfg, data["eval"]
-    train_cmds = [shown(st["command"]) for name, st in exp.state.items() if name.endswith("train") and "command" in st]
+    c, ev = exp.cfg, data["shipped_eval"]
     step_commit = lambda name: exp.state.get(name, {}).get("commit", "n/a")  # noqa: E731
     lines = [
         "# panda_small: ModAttn, small preset, trained on the CPU",
@@ -432,8 +454,22 @@ def write_checkpoint_readme(exp: Experiment, dst: Path) -> None:
         "",
         f"and trained (commit {step_commit('train')}) with:",
         "",
-        *("    " + cmd for cmd in train_cmds),
+        "    " + shown(exp.state.get("train", {}).get("command", "n/a")),
         "",
+    ]
+    for k in range(1, c.dagger_rounds + 1):
+        names = [f"dagger_{k}_record", "upgrade" if k == 1 else None, f"dagger_{k}_merge", f"dagger_{k}_label",
+                 f"dagger_{k}_train"]
+        cmds = [shown(exp.state[n]["command"]) for n in names if n and "command" in exp.state.get(n, {})]
+        lines += [f"DAgger round {k} (commit {step_commit(f'dagger_{k}_record')}): the previous checkpoint drove "
+                  f"{c.dagger_episodes} episodes with the expert labelling every frame (beta {c.dagger_beta}); "
+                  "they were merged into the recordings so far, labelled, and training went on:", "",
+                  *("    " + cmd for cmd in cmds), ""]
+    if c.ship_ensemble:
+        lines += [f"Its config.json plays the actions with ACT's temporal ensembling (`n_action_steps` 1, "
+                  f"`temporal_ensemble_coeff` {ENSEMBLE_COEFF}); it was trained with chunks of {c.n_action_steps}, "
+                  f"which `--n-action-steps {c.n_action_steps}` restores for one evaluation.", ""]
+    lines += [
         "Evaluate it on layouts of your own (any `--seed`):",
         "",
         "    modattn-data eval --policy checkpoints/panda_small --robot panda --seed 7",
@@ -441,7 +477,7 @@ def write_checkpoint_readme(exp: Experiment, dst: Path) -> None:
     ]
     if ev:
         lo, hi = ev["success_ci95"]
-        lines += [f"On {ev['episodes']} evaluation episodes (eval seed {c.eval_seed}, held-out phrasings) it succeeded in "
+        lines += [f"On {ev['episodes']} evaluation episodes (eval seed {c.eval_seed}, held-out phrasings), as shipped, it succeeded in "
                   f"{ev['successes']} ({_pct(ev['success_rate'])}, 95% interval {_pct(lo)}–{_pct(hi)}); per task: "
                   + ", ".join(f"{t} {g['successes']}/{g['episodes']}" for t, g in ev["tasks"].items())
                   + ". docs/results/cpu_scale.md has the full table.", ""]

@@ -106,11 +106,12 @@ def main(argv: list[str] | None = None) -> int:
                        "--num_workers=1", "--policy.device=cpu", tracking_off(),
                        "--policy.push_to_hub=false", f"--job_name=demo_{ROBOT}"], done=ckpt / "config.json")
     step.run("eval", [mdata, "eval", "--policy", str(ckpt), "--robot", ROBOT, "--episodes", str(args.eval_episodes),
-                      "--out", str(out / "eval"), "--quiet"], done=out / "eval" / "results.json")
+                      "--workers", str(args.workers), "--out", str(out / "eval"), "--quiet"], done=out / "eval" / "results.json")
     shipped = None
     if (SHIPPED_POLICY / "config.json").exists():
         step.run("eval_shipped", [mdata, "eval", "--policy", str(SHIPPED_POLICY), "--robot", ROBOT,
-                                  "--episodes", str(args.eval_episodes), "--out", str(out / "eval_shipped"), "--quiet"],
+                                  "--episodes", str(args.eval_episodes), "--workers", str(args.workers),
+                                  "--out", str(out / "eval_shipped"), "--quiet"],
                  done=out / "eval_shipped" / "results.json")
         shipped = json.loads((out / "eval_shipped" / "results.json").read_text())["summary"]
     else:

@@ -1,0 +1,69 @@
+"""experiments/cpu_scale.py: its evaluations of each recipe stage, the report, and its step record."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from experiments.cpu_scale import CpuScaleConfig, Experiment, write_report  # noqa: E402
+from modattn_data.eval.closed_loop import summarise  # noqa: E402
+
+
+def _results(folder: Path, successes: dict[str, int], ensemble: bool) -> None:
+    """A results.json of 4 episodes per task with the given successes per task."""
+    episodes = []
+    for task, k in successes.items():
+        for j in range(4):
+            ok = j < k
+            episodes.append({"index": len(episodes), "task": task, "success": ok,
+                             "failure": None if ok else "grasp_failed", "TAR3D_cm": 2.0, "EE3D_cm": 0.5,
+                             "DISP_cm": 2.5, "LANG_acc": 1.0})
+    s = summarise(episodes)
+    s["action_execution"] = {"n_action_steps": 1 if ensemble else 5, "temporal_ensemble_coeff": 0.01 if ensemble else None}
+    folder.mkdir(parents=True)
+    (folder / "results.json").write_text(json.dumps({"summary": s, "episodes": episodes}))
+
+
+def test_eval_runs_and_the_report_of_the_stages(tmp_path):
+    cfg = CpuScaleConfig(out=str(tmp_path / "run"), dagger_rounds=1, eval_ensemble=True, results=str(tmp_path / "res"))
+    exp = Experiment(cfg)
+    runs = exp.eval_runs()
+    assert [r[0] for r in runs] == ["eval", "eval_dagger_1", "eval_dagger_1_ensemble"]
+    assert runs[2][3] == ["--n-action-steps", "1", "--temporal-ensemble-coeff", "0.01"] and runs[0][3] == []
+    assert [r[0] for r in exp.eval_runs(every_ensemble=True)] == ["eval", "eval_base_ensemble", "eval_dagger_1",
+                                                                  "eval_dagger_1_ensemble"]
+    ev = exp.out / "eval"
+    _results(ev / "final", {"pick": 1, "push": 2, "putdown": 0}, False)
+    _results(ev / "dagger_1", {"pick": 2, "push": 2, "putdown": 0}, False)
+    _results(ev / "dagger_1_ensemble", {"pick": 3, "push": 3, "putdown": 1}, True)
+    md, js = write_report(exp, Path(cfg.results))
+    data = json.loads(js.read_text())
+    # the final evaluation is the last stage as trained, not the ensembling run
+    assert data["eval"]["successes"] == 4
+    assert [(st["checkpoint"], st["successes"]) for st in data["eval_stages"]] == [
+        ("base", 3), ("dagger_1", 4), ("dagger_1, temporal ensembling", 7)]
+    text = md.read_text()
+    assert "| base | chunks of 5 | 3/12 (25.0%) |" in text
+    assert "| dagger_1, temporal ensembling | ensemble, coeff 0.01 | 7/12 (58.3%) |" in text
+    assert "| 3/4 | 3/4 | 1/4 |" in text
+
+
+def test_steps_of_another_call_are_kept(tmp_path):
+    """Two calls of the script at once (say, an eval while a DAgger round records) both record
+    their steps: each merges the step record on disk before writing it."""
+    out = tmp_path / "run"
+    a, b = Experiment(CpuScaleConfig(out=str(out))), Experiment(CpuScaleConfig(out=str(out)))
+    a.run("first", [sys.executable, "-c", "pass"])
+    b.run("second", [sys.executable, "-c", "pass"])
+    a.run("third", [sys.executable, "-c", "pass"])
+    state = json.loads((out / "steps.json").read_text())
+    assert set(state) == {"first", "second", "third"} and state["second"]["seconds"] >= 0
+    # a skipped step keeps the command that ran, not the one asked for now
+    done = tmp_path / "done"
+    done.write_text("")
+    a.run("first", [sys.executable, "-c", "print(1)"], done=done)
+    assert json.loads((out / "steps.json").read_text())["first"]["command"].endswith("-c pass")
