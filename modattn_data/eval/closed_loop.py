@@ -125,7 +125,7 @@ class EvalConfig:
     # Cap on control steps per episode (default: per task, 200-320 steps = 10-16 s).
     max_steps: int | None = None
     # Anti-aliasing samples per pixel (0, 2, 4, 8); use what the training data was recorded with
-    # (`render.samples` in the dataset's meta/modattn_recording.json).
+    # (`render.samples` of the recording metadata in the dataset's meta/info.json, see docs/data_contract.md).
     render_samples: int = 0
     # Action execution, overriding the checkpoint's (for policies with these options, e.g. ModAttn, ACT):
     # actions of each predicted chunk played before predicting again, and ACT's temporal ensembling
