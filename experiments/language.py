@@ -15,7 +15,7 @@ Conditions (same policy, robot, `--seed`):
   experiments/data/object_synonyms.tsv): the same episodes, layouts and sentences, the target named
   by a synonym instead of the template's name.
 
-``--scale cpu`` (sized for about 20 minutes on 2 cores, at ~10 s an episode): 15 episodes per task for
+``--scale cpu`` (sized for about 20 minutes on 2 cores with ``--workers 2``): 15 episodes per task for
 ``templates`` and ``synonyms`` and the free-form file once (45 + 45 + 30 episodes); ``--scale
 paper``: 30 per task and the file 3 times (90 + 90 + 90). ``--episodes-per-task`` /
 ``--file-repeats`` override the scale's numbers and ``--max-steps`` caps each episode (for a quick
@@ -73,6 +73,8 @@ class LanguageConfig:
     # Anti-aliasing samples per pixel: what the training data was recorded with.
     render_samples: int = 0
     device: str = "cpu"
+    # Processes each evaluation plays episodes with (`modattn-data eval --workers`).
+    workers: int = 2
     instructions_file: str = str(DATA / "free_form_instructions.tsv")
     synonyms: str = str(DATA / "object_synonyms.tsv")
     # Where language.md / language.json go.
@@ -85,6 +87,8 @@ class LanguageConfig:
             raise ConfigError("--policy is required: a checkpoint folder (…/checkpoints/last/pretrained_model)")
         if self.scale not in SCALES:
             raise ConfigError(f"--scale must be one of {', '.join(SCALES)}, got {self.scale!r}")
+        if self.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
         for name in ("episodes_per_task", "file_repeats", "max_steps"):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -105,7 +109,7 @@ class LanguageConfig:
 def commands(cfg: LanguageConfig, out: Path) -> dict[str, list[str]]:
     """{condition: the `modattn-data eval` command line}."""
     common = ["--policy", str(cfg.policy), "--robot", cfg.robot, "--seed", str(cfg.seed), "--device", cfg.device,
-              "--render-samples", str(cfg.render_samples), "--quiet"]
+              "--render-samples", str(cfg.render_samples), "--workers", str(cfg.workers), "--resume", "--quiet"]
     if cfg.max_steps is not None:
         common += ["--max-steps", str(cfg.max_steps)]
     per_task = ["--episodes-per-task", str(cfg.per_task), "--instructions", "eval"]

@@ -11,6 +11,12 @@ max-pool, 4 stages of 2 blocks, 64-128-256-512 channels, at 224 px; for GPUs) or
 ``--policy.preset=small`` (5x5/16/s2 stem, 3 stages of 1 block, 16-32-64 channels, at 128 px; trains
 on 2 CPU cores). Any architecture field left at ``None`` takes the preset's value; a field set on the
 command line wins. The resolved values are what `save_pretrained` writes.
+
+Transfer to another robot: ``--policy.path=CKPT`` with that robot's dataset. When the dataset's
+``observation.state`` has another size than the checkpoint's, the state encoder (``PROPRIO``) is
+re-created for it and every other tensor is loaded; ``--policy.reinit_modules=["PROPRIO"]``
+re-initialises it also when the size is the same (``reinit_modules``: ``VISION``, ``PROPRIO``,
+``HEAD``, see `REINIT_GROUPS`). Nothing is frozen: the whole network is fine-tuned.
 """
 
 from __future__ import annotations
@@ -22,6 +28,13 @@ from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 from .configuration_modattn import _DECAY_SPAN, SCHEDULERS, TEXT_ENCODERS
+
+# Parts of the network that `reinit_modules` names, and the state_dict prefixes of each.
+REINIT_GROUPS: dict[str, tuple[str, ...]] = {
+    "VISION": ("net.vision.",),  # the FiLM-ResNet, FiLM layers included
+    "PROPRIO": ("net.proprio.",),  # the observation.state MLP
+    "HEAD": ("net.head.",),  # the MLP to the action chunk
+}
 
 PRESETS: dict[str, dict] = {
     # ResNet-18 layout (He et al. 2016) as BC-Z uses it: 7x7/64/s2 stem, 3x3/s2 max-pool, four stages
@@ -106,6 +119,13 @@ class BCZConfig(PreTrainedConfig):
     text_encoder_path: str | None = None
     freeze_text_encoder: bool = True
 
+    # Transfer (--policy.path=CKPT on another robot's dataset): parts of the network (REINIT_GROUPS:
+    # VISION, PROPRIO, HEAD) that keep their fresh initialisation instead of the checkpoint's tensors.
+    # Applied once, when the checkpoint is loaded, and then cleared from the config, so the fine-tuned
+    # checkpoint (evaluation, `lerobot-train --resume`) loads the weights it was trained to. The state
+    # encoder is re-created anyway when observation.state changes size.
+    reinit_modules: list[str] = field(default_factory=list)
+
     # Training preset (as ModAttn's: Adam(W), lr 1e-4, constant or cosine schedule).
     optimizer_lr: float = 1e-4
     optimizer_weight_decay: float = 1e-4
@@ -155,6 +175,9 @@ class BCZConfig(PreTrainedConfig):
             raise ValueError(f"augment_colour must be in [0, 1); got {self.augment_colour}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1); got {self.dropout}")
+        bad = [n for n in self.reinit_modules if n not in REINIT_GROUPS]
+        if bad:
+            raise ValueError(f"reinit_modules: unknown module(s) {bad}; valid: {sorted(REINIT_GROUPS)}")
 
     def validate_action_execution(self) -> None:
         """n_action_steps and temporal ensembling (checked again when a policy is built, since an

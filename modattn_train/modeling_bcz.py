@@ -24,6 +24,14 @@ Language enters only through the FiLM layers. Loss: L1 between the predicted and
 normalised action chunk ``action`` (B, chunk_size, A), steps past the episode end
 (``action_is_pad`` (B, chunk_size)) skipped — the regression loss of ModAttn's controller. ``label.*``
 features (ModAttn's supervision) are never read, so the policy trains on datasets with or without them.
+
+Transfer (``lerobot-train --policy.path=CKPT`` on another robot's dataset), as ModAttn's: when the
+dataset's ``observation.state`` size P' differs from the checkpoint's P, the config's state feature
+becomes (P',) and the proprioception MLP is built for it — its first layer (or, without
+``proprio_hidden``, the head's) keeps its fresh initialisation, being the only tensors whose shape
+changed; every other tensor is loaded. ``reinit_modules`` (`configuration_bcz.REINIT_GROUPS`) keeps
+named parts fresh also when the shapes match; it is applied when the checkpoint is loaded and then
+cleared from the config, so the fine-tuned checkpoint loads as it was trained.
 """
 
 from __future__ import annotations
@@ -33,12 +41,13 @@ from collections import deque
 
 import torch
 import torch.nn.functional as F  # noqa: N812
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
 from .augment import colour_jitter, crop_images, pixel_units, sample_views
-from .configuration_bcz import BCZConfig
+from .configuration_bcz import REINIT_GROUPS, BCZConfig
 from .losses import masked_mean
 from .network import _norm, mlp
 from .text_encoder import SentenceEncoder
@@ -124,6 +133,7 @@ class BCZPolicy(PreTrainedPolicy):
 
     def __init__(self, config: BCZConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
         super().__init__(config)
+        self._fill_state_from_dataset(config, dataset_meta)
         config.validate_features()
         config.validate_action_execution()
         self.config = config
@@ -148,6 +158,52 @@ class BCZPolicy(PreTrainedPolicy):
 
             self._ensembler = ACTTemporalEnsembler(config.temporal_ensemble_coeff, config.chunk_size)
         self.reset()
+
+    # -- transfer ---------------------------------------------------------------------------------
+    @staticmethod
+    def _fill_state_from_dataset(config: BCZConfig, meta) -> None:
+        """Re-create the state encoder's input size when the dataset's robot has another
+        observation.state size than the checkpoint the config comes from (transfer)."""
+        config._transferred_from_state_dim = None
+        st = meta.features.get(OBS_STATE) if meta is not None else None
+        if st is None or not config.input_features or OBS_STATE not in config.input_features:
+            return
+        old = config.input_features[OBS_STATE].shape[0]
+        if old != st["shape"][0]:
+            logger.info("transfer: the dataset's robot has %d state dims, the checkpoint's %d; "
+                        "re-creating the proprioception encoder (PROPRIO)", st["shape"][0], old)
+            config.input_features[OBS_STATE] = PolicyFeature(type=FeatureType.STATE, shape=tuple(st["shape"]))
+            config._transferred_from_state_dim = old
+
+    @staticmethod
+    def _group_prefixes(name: str) -> list[str]:
+        """state_dict prefixes of a `reinit_modules` name (VISION, PROPRIO, HEAD)."""
+        return list(REINIT_GROUPS[name])
+
+    @classmethod
+    def _load_as_safetensor(cls, model: "BCZPolicy", model_file: str, map_location: str, strict: bool):
+        """Load weights, keeping fresh the tensors whose shape changed (PROPRIO on transfer) and those
+        of `reinit_modules`, which is then cleared (it applies to this one load)."""
+        from safetensors.torch import load_file
+
+        state = load_file(model_file, device="cpu")
+        own = model.state_dict()
+        reinit = [p for n in model.config.reinit_modules for p in model._group_prefixes(n)]
+        dropped = [k for k in state
+                   if (k in own and own[k].shape != state[k].shape) or any(k.startswith(p) for p in reinit)]
+        for k in dropped:
+            state.pop(k)
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        missing = [k for k in missing if k not in dropped]
+        if missing or unexpected:
+            logger.warning("checkpoint keys missing: %s; unexpected: %s", missing, unexpected)
+        if dropped:
+            logger.info("kept fresh weights for %d tensors: %s", len(dropped), sorted({k.rsplit('.', 2)[0] for k in dropped}))
+        if model.config.reinit_modules:
+            logger.info("re-initialised %s; reinit_modules cleared, so the fine-tuned checkpoint loads as trained",
+                        ", ".join(model.config.reinit_modules))
+            model.config.reinit_modules = []
+        return model
 
     # -- LeRobot API ------------------------------------------------------------------------------
     def get_optim_params(self) -> list:

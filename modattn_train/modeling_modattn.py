@@ -291,6 +291,11 @@ class ModAttnPolicy(PreTrainedPolicy):
         if model.config._transferred_from_state_dim is not None or model.config.reinit_modules:
             model.curriculum.reset()
             logger.info("transfer: curriculum restarts at stage 0 (%s)", model.curriculum.stages[0])
+        if model.config.reinit_modules:
+            # An instruction for the load that starts a fine-tune: cleared, so that the fine-tuned
+            # checkpoint (evaluation, lerobot-train --resume) loads the tensors it was trained to.
+            logger.info("re-initialised %s; reinit_modules cleared", ", ".join(model.config.reinit_modules))
+            model.config.reinit_modules = []
         model._apply_freeze()
         return model
 

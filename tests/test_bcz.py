@@ -1,5 +1,6 @@
 """BC-Z baseline (`--policy.type=bcz`): shapes, action queue, FiLM conditioning, config errors,
-LeRobot's factories, datasets without label.*, and a real `lerobot-train` run whose checkpoint loads
+LeRobot's factories, datasets without label.*, transfer to another joint count and
+`reinit_modules`, and a real `lerobot-train` run whose checkpoint loads
 with `modattn_data.eval.closed_loop.load_policy`, round-trips through save/from_pretrained and
 rolls out in the simulated scene (`modattn-data eval`, `lerobot-eval`).
 
@@ -157,6 +158,7 @@ def test_trains_on_a_dataset_without_labels(ds, tmp_path):
     ({"scheduler": "step"}, r"unknown scheduler 'step'"),
     ({"augment_shift": 0.6}, r"augment_shift must be in \[0, 0.5\)"),
     ({"n_obs_steps": 2}, r"current observation only"),
+    ({"reinit_modules": ["LANG"]}, r"reinit_modules: unknown module\(s\) \['LANG'\]; valid: \['HEAD', 'PROPRIO', 'VISION'\]"),
 ])
 def test_bad_config_values(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -169,6 +171,72 @@ def test_presets_fill_unset_fields_and_the_command_line_wins():
     assert paper.image_size == 224 and paper.stage_channels == [64, 128, 256, 512] and paper.stage_blocks == [2] * 4
     small = BCZConfig(stage_channels=[8, 16, 16])
     assert small.image_size == 128 and small.stage_channels == [8, 16, 16]
+
+
+# -- transfer: --policy.path onto another robot's dataset -----------------------------------------
+@pytest.fixture(scope="module")
+def ds7(tmp_path_factory):
+    """Another robot: 6 joints + gripper (state 7; `ds` has 8)."""
+    root = tmp_path_factory.mktemp("bcz_syn7") / "ds"
+    make_synthetic_dataset(root, episodes=2, frames=6, image_size=PX, state_dim=7, seed=1)
+    return _load(root)
+
+
+def _from_checkpoint(path, ds, overrides=()):
+    """What `lerobot-train --policy.path=<path> [--policy.X=...]` builds on `ds`."""
+    cfg = BCZConfig.from_pretrained(path, cli_overrides=list(overrides))
+    cfg.device = "cpu"
+    cfg.pretrained_path = path
+    return make_policy(cfg, ds_meta=ds.meta)
+
+
+def test_transfer_recreates_the_state_encoder_for_another_joint_count(ds, ds7, tmp_path):
+    source, _, _ = _policy(ds)
+    source.save_pretrained(tmp_path / "a")
+    moved = _from_checkpoint(tmp_path / "a", ds7)
+    assert source.config.robot_state_feature.shape == (8,) and moved.config.robot_state_feature.shape == (7,)
+    assert moved.config._transferred_from_state_dim == 8
+    assert source.net.proprio[0].in_features == 8 and moved.net.proprio[0].in_features == 7
+    sd_a, sd_b = source.state_dict(), moved.state_dict()
+    assert sd_a.keys() == sd_b.keys()
+    changed = {k for k in sd_a if sd_a[k].shape != sd_b[k].shape}
+    assert changed == {"net.proprio.0.weight"}  # the state's first layer: the only new shape
+    for k in sd_a:
+        if k not in changed:
+            assert torch.equal(sd_a[k], sd_b[k]), f"{k} was not loaded from the checkpoint"
+    # trains and acts on the new robot's batches (normalised with its own stats)
+    pre, post = make_pre_post_processors(moved.config, dataset_stats=ds7.meta.stats)
+    batch = pre(_batch(ds7, 2))
+    moved.train()
+    loss, _ = moved.forward(batch)
+    loss.backward()
+    assert all(p.grad is not None for p in moved.get_optim_params())  # nothing is frozen
+    assert post(moved.predict_action_chunk(batch)).shape == (2, CHUNK, 7)
+
+
+def test_reinit_modules_with_the_same_joint_count_and_reload_as_trained(ds, tmp_path):
+    source, _, _ = _policy(ds)
+    source.save_pretrained(tmp_path / "a")
+    moved = _from_checkpoint(tmp_path / "a", ds, ['--reinit_modules=["PROPRIO"]'])
+    assert moved.config._transferred_from_state_dim is None
+    sd_a, sd_b = source.state_dict(), moved.state_dict()
+    for k in sd_a:
+        if k.startswith("net.proprio."):
+            assert sd_a[k].shape == sd_b[k].shape
+            if k.endswith("weight"):
+                assert not torch.equal(sd_a[k], sd_b[k]), f"{k} kept the checkpoint's values"
+        else:
+            assert torch.equal(sd_a[k], sd_b[k]), k
+    # applied once: the fine-tuned checkpoint records no reinit_modules and reloads with what it learned
+    assert moved.config.reinit_modules == []
+    with torch.no_grad():
+        for p in moved.net.proprio.parameters():
+            p.add_(0.5)  # stands for the fine-tuning
+    moved.save_pretrained(tmp_path / "b")
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["reinit_modules"] == []
+    again = BCZPolicy.from_pretrained(tmp_path / "b")
+    sd_b, sd_c = moved.state_dict(), again.state_dict()
+    assert all(torch.equal(sd_b[k], sd_c[k]) for k in sd_b)
 
 
 # -- lerobot-train through the installed entry point ---------------------------------------------

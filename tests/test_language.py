@@ -228,7 +228,7 @@ def test_language_experiment_commands(tmp_path, capsys):
     printed = capsys.readouterr().out.splitlines()
     assert [p.split(":")[0] for p in printed] == ["templates", "free_form", "synonyms"]
     for p in printed:
-        assert " eval --policy ckpt --robot panda --seed 0" in p and "--max-steps 3" in p
+        assert " eval --policy ckpt --robot panda --seed 0" in p and "--max-steps 3" in p and "--workers 2 --resume" in p
     templates, free_form, synonyms = printed
     assert "--episodes-per-task 1 --instructions eval" in templates and "--synonyms" not in templates
     assert f"--instructions-file {DATA / 'free_form_instructions.tsv'} --instructions-file-repeats 1" in free_form
