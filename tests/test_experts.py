@@ -126,6 +126,37 @@ def test_recovers_when_the_target_moves_after_the_approach(env, task, target, se
     assert monitor.success, monitor.last
 
 
+def test_off_centre_low_goes_on_to_the_grasp_point(env):
+    """A grip site brought down 3 cm off the target's axis across the closing axis (the target still
+    between the open pads), as a policy leaves it: the expert corrects on the way down (``centre``)
+    instead of rising back to the pre-grasp point, and picks the target."""
+    expert, monitor = _start(env, "pick", "cube", seed=3)
+    _run(env, expert, monitor, until=lambda e: e.phase == "descend")
+    s = expert.read_state()
+    side = np.array([-np.sin(s.ee_yaw), np.cos(s.ee_yaw)])
+    side = side if expert.clearance((s.obj[:2] + 0.05 * side)[None]) > expert.clearance((s.obj[:2] - 0.05 * side)[None]) else -side
+    low = np.array([*(s.obj[:2] + 0.03 * side), expert.grasp_z(s) + 0.02])
+    for _ in range(40):  # drive it there, gripper open
+        env.step(expert.to_controller(np.concatenate([low, expert.goal()[3:6], [-1.0]])))
+        monitor.update(env)
+    s = expert.read_state()
+    assert abs(float((s.obj[:2] - s.ee[:2]) @ side)) > 0.025 and not s.touched
+    assert expert.pads_clear(s, expert.best_grasp_yaw(expert.finger_reach, s))
+    assert expert.decide(s)[0] == "centre"
+    start_z, n_phases = s.ee[2], len(expert.plan.info["phases"])
+    top_z = start_z
+    while not expert.done() and expert.phase not in ("lift", "hold"):
+        env.step(expert.to_controller(expert.goal()))
+        monitor.update(env)
+        top_z = max(top_z, _ee(env)[2])
+    later = [p for _, p in expert.plan.info["phases"][n_phases:]]
+    assert "rise" not in later and "lower" not in later, later
+    assert top_z < start_z + 0.005
+    _run(env, expert, monitor)
+    assert not expert.failed
+    assert monitor.success, monitor.last
+
+
 def test_goal_depends_on_state_not_time(env):
     """The same simulator state gives the same goal: asked twice, asked again after the episode
     went on and the state was restored, and asked of a fresh expert."""

@@ -36,6 +36,11 @@ have stopped closing or the target is already off the table.
   (5 cm over the grasp point) and as near the target's axis as the open fingers allow (half the
   pad gap beyond the target's width less 5 mm, clipped to 1.2–3 cm): down to the grasp point at
   10 cm/s, the horizontal goal following the target.
+* ``centre`` — open, at most 1 cm above the pre-grasp point, up to 4 cm off the target's axis and
+  0.3 rad off the grasp yaw, but with the target between the open pads along the closing axis
+  (8 mm to spare, at the fingers' yaw and at the grasp yaw): straight to the grasp point at 10 cm/s,
+  correcting on the way down. A grip site a policy brought down slightly off-centre is not sent
+  back up: near the target the expert's goal is the grasp point.
 * approach, otherwise (gripper open) — ``rise`` (farther than 4 cm from the pre-grasp point, 5 cm
   once below the transit height, and below it: straight up to `TRANSIT_HEIGHT`); ``above`` (over
   the target at the transit height); ``lower`` (within 1 cm, within 4 cm once below the transit
@@ -109,8 +114,13 @@ MAX_REACH = 0.85  # m, horizontal distance from the base beyond which the expert
 MAX_TILT = np.deg2rad(25)
 
 
+CENTRE_MAX_XY = 0.04  # m: off-centre grip site (below the pre-grasp point) that goes on down, correcting
+CENTRE_MAX_YAW = 0.3  # rad: ... with the finger yaw this far off the grasp yaw
+PAD_MARGIN = 0.008  # m: room between a pad's centre and the target for that correction (pad half-thickness + slack)
+
+
 _APPROACH_PHASES = {"rise", "above", "align", "lower", "reopen"}
-_LATER_PHASES = {"descend", "close", "lift", "hold", "push", "rotate", "place", "release", "back off"}
+_LATER_PHASES = {"descend", "centre", "close", "lift", "hold", "push", "rotate", "place", "release", "back off"}
 
 
 @dataclass
@@ -509,8 +519,23 @@ class PickExpert(ScriptedExpert):
         tol = float(np.clip(0.5 * (s.gap - width) - 0.005, 0.012, 0.03))
         if is_open and yaw_err < 0.12 and s.ee[2] <= pre_z + 0.01 and e_xy <= tol:
             return "descend", grasp, 0.1, yaw, OPEN
+        if is_open and s.ee[2] <= pre_z + 0.01 and yaw_err < CENTRE_MAX_YAW and e_xy <= CENTRE_MAX_XY and self.pads_clear(s, yaw):
+            # Low and off-centre, the target between the open pads: straight to the grasp point,
+            # correcting on the way down, instead of rising back to the pre-grasp point.
+            return "centre", grasp, 0.1, yaw, OPEN
         above_z = max(g_z + 0.12, self.table_z + TRANSIT_HEIGHT)
         return self.approach(s, np.array([s.obj[0], s.obj[1], pre_z]), above_z, yaw, OPEN)
+
+    def pads_clear(self, s: State, yaw: float) -> bool:
+        """The target lies between the open finger pads along the closing axis, with `PAD_MARGIN`
+        to spare at the fingers' yaw and at the grasp yaw: moving straight to the grasp point (which
+        only shortens that offset) cannot bring a pad onto the target."""
+        offset = s.obj[:2] - s.ee[:2]
+        for y in (s.ee_yaw, yaw):
+            along = abs(float(offset @ np.array([np.cos(y), np.sin(y)])))
+            if along + 0.5 * self.object_width(y, s) > 0.5 * s.gap - PAD_MARGIN:
+                return False
+        return True
 
     def held(self, s: State) -> bool:
         """Grasped, or closed on the target's width and touching it (one pad's contact may flicker)."""
