@@ -79,7 +79,6 @@ import re
 import shlex
 import statistics
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -87,21 +86,20 @@ ROOT = Path(__file__).resolve().parents[1]
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
 
+from experiments.common import (  # noqa: E402
+    MODULES, TASKS, TRAIN_ENV, ScaledConfig, StepLog, check_at_least, check_results, dataset_info, eval_cmd, git_commit,
+    machine, resume_train_cmd, shown, shown_steps, tracking_off,
+)
 from modattn_data.cli import echo, run_command  # noqa: E402
 from modattn_data.config import parse_config  # noqa: E402
 from modattn_data.errors import ConfigError  # noqa: E402
-from modattn_data.runner import Step, bin_path  # noqa: E402
+from modattn_data.runner import bin_path  # noqa: E402
 
 logger = logging.getLogger("modattn.experiments.compare")
 
 STEPS = ("data", "train", "eval", "report")
-TASKS = ("pick", "push", "putdown")
 TASK_TITLES = {"pick": "pick", "push": "push", "putdown": "put down"}
-MODULES = ("TAR3D_cm", "EE3D_cm", "DISP_cm")
 REPO_ID = "modattn/panda_all"
-# One torch thread per process for lerobot-train (the trainer and its data workers share the cores);
-# nothing is downloaded.
-TRAIN_ENV = {"OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
 PAPER_TEX = ROOT.parent / "shared" / "paper" / "modattn-corl2022.tex"
 PAPER_LABEL = "tab:simulation"
 TARGET_OVERALL, TARGET_TASK = 0.60, 0.40
@@ -136,18 +134,13 @@ SCALES: dict[str, dict] = {
 
 
 @dataclass
-class CompareConfig:
-    """Train and evaluate BC-Z, ModAttn and its ablations on one dataset; see the module docstring."""
+class CompareConfig(ScaledConfig):
+    """Train and evaluate BC-Z, ModAttn and its ablations on one dataset; see the module docstring.
+    The report goes to --results (comparison.md, comparison.json); --step: all, data, train, eval or
+    report. --episodes: the recording made without --data; --camera-size and --robot: with --data,
+    the dataset's."""
 
     out: str = "runs/compare"
-    # Where comparison.md / comparison.json go.
-    results: str = str(ROOT / "docs" / "results")
-    # cpu (small presets, 2 CPU cores) or paper (the paper's presets, 224 px, a GPU).
-    scale: str = "cpu"
-    # all, or one of data, train, eval, report.
-    step: str = "all"
-    # Print every command and stop.
-    dry_run: bool = False
     # An existing labelled dataset (e.g. runs/cpu_scale/data/panda_all_labeled); empty: record and
     # label one into <out>/data.
     data: str = ""
@@ -156,40 +149,16 @@ class CompareConfig:
     variants: list[str] | None = None
     # Training seeds (default: the scale's); seed S is also the evaluation's --seed.
     seeds: list[int] | None = None
-    # The rest override the scale's numbers (None: the scale's).
-    steps: int | None = None
-    batch_size: int | None = None
-    num_workers: int | None = None
-    save_freq: int | None = None
-    curriculum_max_steps: int | None = None
-    # Camera size of the recording = the policies' image size (with --data: the dataset's).
-    camera_size: int | None = None
-    # Demonstrations recorded when there is no --data.
-    episodes: int | None = None
-    eval_episodes_per_task: int | None = None
-    # Cap on control steps per evaluation episode (default: the task's).
-    max_steps: int | None = None
-    device: str | None = None
     # The robot (with --data: the dataset's; else panda).
     robot: str | None = None
-    noise: str = "dart"
     # Seed of the recording made without --data.
     data_seed: int = 0
-    # Processes of `modattn-data record` and `modattn-data eval`.
-    workers: int = 2
-    eval_workers: int = 2
-    lr: float = 1e-3
-    augment_shift: float = 0.04
-    n_action_steps: int = 5
     # The paper's LaTeX source, whose comparison table the report quotes.
     paper: str = str(PAPER_TEX)
 
     def resolve(self) -> CompareConfig:
         """A copy with every option checked and every None filled (from the scale or the dataset)."""
-        if self.scale not in SCALES:
-            raise ConfigError(f"--scale must be one of {', '.join(SCALES)}, got {self.scale!r}")
-        if self.step not in ("all", *STEPS):
-            raise ConfigError(f"--step must be all or one of {', '.join(STEPS)}, got {self.step!r}")
+        self.check_scale_and_step(STEPS, SCALES)
         variants = list(VARIANTS) if self.variants is None else list(self.variants)
         unknown = [v for v in variants if v not in VARIANTS]
         if unknown:
@@ -212,15 +181,10 @@ class CompareConfig:
         filled = {k: scale[k] if getattr(self, k) is None else getattr(self, k)
                   for k in ("steps", "batch_size", "num_workers", "save_freq", "curriculum_max_steps",
                             "episodes", "eval_episodes_per_task", "device")}
-        for name in ("steps", "batch_size", "save_freq", "curriculum_max_steps", "episodes", "eval_episodes_per_task"):
-            if filled[name] < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {filled[name]}")
-        for name, value in (("num_workers", filled["num_workers"]), ("max_steps", self.max_steps)):
-            if value is not None and value < (0 if name == "num_workers" else 1):
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= {0 if name == 'num_workers' else 1}, got {value}")
-        for name in ("workers", "eval_workers"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        check_at_least({k: filled[k] for k in ("steps", "batch_size", "save_freq", "curriculum_max_steps", "episodes",
+                                               "eval_episodes_per_task")}, 1)
+        check_at_least({"num_workers": filled["num_workers"]}, 0)
+        check_at_least({k: getattr(self, k) for k in ("max_steps", "workers", "eval_workers")}, 1)
         if not self.lr > 0:
             raise ConfigError(f"--lr must be > 0, got {self.lr}")
         if self.data:
@@ -256,11 +220,6 @@ class CompareConfig:
         return robot, size
 
 
-def dataset_info(root: Path) -> dict | None:
-    path = root / "meta" / "info.json"
-    return json.loads(path.read_text()) if path.exists() else None
-
-
 def render_samples(info: dict | None) -> int:
     """The anti-aliasing the dataset was rendered with (what its policies are evaluated with)."""
     from modattn_data.contract import feature_meta
@@ -279,9 +238,12 @@ class Comparison:
         self.mdata = bin_path("modattn-data")
         self.raw = self.out / "data" / f"{cfg.robot}_all"
         self.labeled = Path(cfg.data).resolve() if cfg.data else self.out / "data" / f"{cfg.robot}_all_labeled"
-        self.state_file = self.out / "steps.json"
-        self.state = json.loads(self.state_file.read_text()) if self.state_file.exists() else {}
-        self._runner: Step | None = None
+        self.log = StepLog(self.out)
+
+    @property
+    def state(self) -> dict:
+        """steps.json: what each step ran."""
+        return self.log.state
 
     # -- paths --------------------------------------------------------------------------------------
     def train_dir(self, variant: str, seed: int) -> Path:
@@ -321,7 +283,7 @@ class Comparison:
         cmd = [bin_path("lerobot-train"), f"--policy.type={v.policy_type}", f"--policy.preset={preset}",
                f"--policy.image_size={c.camera_size}", *v.flags,
                f"--dataset.repo_id={c.repo_id}", f"--dataset.root={self.labeled}", "--dataset.video_backend=pyav",
-               f"--policy.device={c.device}", "--policy.push_to_hub=false", _tracking_off(),
+               f"--policy.device={c.device}", "--policy.push_to_hub=false", tracking_off(),
                "--policy.scheduler=cosine", f"--policy.optimizer_lr={c.lr}",
                f"--policy.augment_shift={c.augment_shift}", f"--policy.n_action_steps={c.n_action_steps}",
                f"--steps={c.steps}", f"--batch_size={c.batch_size}", f"--num_workers={c.num_workers}",
@@ -333,28 +295,14 @@ class Comparison:
 
     def resume_cmd(self, variant: str, seed: int) -> list[str] | None:
         """lerobot-train --resume when the training's output folder holds a checkpoint, else None."""
-        config = self.train_dir(variant, seed) / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-        if not config.exists():
-            return None
-        done = json.loads(config.read_text()).get("steps")
-        if done is not None and done != self.cfg.steps:
-            raise ConfigError(f"{self.train_dir(variant, seed)} holds a training of {done} steps, not {self.cfg.steps}: "
-                              f"pass --steps {done}, or another --out")
-        return [bin_path("lerobot-train"), f"--config_path={config}", "--resume=true"]
+        return resume_train_cmd(self.train_dir(variant, seed), self.cfg.steps, bin_path("lerobot-train"))
 
     def eval_cmd(self, variant: str, seed: int) -> list[str]:
         c = self.cfg
-        out = self.eval_dir(variant, seed)
-        cmd = [self.mdata, "eval", "--policy", str(self.checkpoint(variant, seed)), "--robot", c.robot,
-               "--episodes-per-task", str(c.eval_episodes_per_task), "--seed", str(seed), "--instructions", "eval",
-               "--workers", str(c.eval_workers), "--device", c.device,
-               "--render-samples", str(render_samples(dataset_info(self.labeled)))]
-        if c.max_steps is not None:
-            cmd += ["--max-steps", str(c.max_steps)]
-        cmd += ["--out", str(out), "--quiet"]
-        if (out / "episodes" / "plan.json").exists() and not (out / "results.json").exists():
-            cmd.append("--resume")  # an interrupted evaluation: keep its finished episodes
-        return cmd
+        return eval_cmd(self.mdata, self.checkpoint(variant, seed), c.robot, episodes_per_task=c.eval_episodes_per_task,
+                        seed=seed, workers=c.eval_workers, device=c.device, out=self.eval_dir(variant, seed),
+                        max_steps=c.max_steps,
+                        extra=("--render-samples", str(render_samples(dataset_info(self.labeled)))))
 
     def plan(self, step: str) -> list[tuple[str, str, list[str], Path, dict | None]]:
         """(step kind, name, command, result path, env) of every command `step` runs, in order."""
@@ -388,8 +336,6 @@ class Comparison:
     def run(self) -> list[Path]:
         """Run the steps of cfg.step; the report's files when it wrote them."""
         c = self.cfg
-        self.out.mkdir(parents=True, exist_ok=True)
-        self._runner = Step(self.out)
         if c.data and c.step in ("all", "data"):
             logger.info("[data] using the labelled dataset %s", self.labeled)
         for kind, name, _, done, env in self.plan(c.step):
@@ -400,11 +346,11 @@ class Comparison:
                 if not done.exists() and not (self.checkpoint(variant, seed) / "config.json").exists():
                     raise ConfigError(f"no checkpoint at {self.checkpoint(variant, seed)}: run --step train first")
                 if done.exists():
-                    check_results(done, self.expected(seed))
+                    check_results(done, self.expected(seed), "comparison")
             # the command is recomputed now: an earlier step may have made what it resumes from
             cmd = self._command(kind, name)
             full = self.train_cmd(*self._parse_name(name)) if kind == "train" else [a for a in cmd if a != "--resume"]
-            self._run(name, cmd, done, env, full)
+            self.log.run(name, cmd, done, env, full)
         if c.step in ("all", "report"):
             md, js = write_report(self, Path(c.results))
             return [md, js]
@@ -423,55 +369,10 @@ class Comparison:
         variant, seed = rest.rsplit("_seed", 1)
         return variant, int(seed)
 
-    def _run(self, name: str, cmd: list[str], done: Path, env: dict | None, full: list[str]) -> None:
-        """Run a step; steps.json keeps its full command line (a `--resume` of it is noted beside it),
-        wall time and commit. A skipped step keeps what was recorded when it ran."""
-        runner = self._runner
-        runner.run(name, cmd, done, env)
-        if self.state_file.exists():  # another call of this script may have recorded its steps meanwhile
-            self.state = {**json.loads(self.state_file.read_text()), **{k: v for k, v in self.state.items() if k == name}}
-        entry = self.state.setdefault(name, {})
-        if runner.times[name] == 0 and "command" in entry:
-            return
-        entry["command"] = shlex.join(full)
-        if env:
-            entry["env"] = dict(env)
-        if runner.times[name] > 0:
-            from experiments.cpu_scale import git_commit
-
-            if cmd != full:  # continued: its time adds to the time of the runs before
-                entry.setdefault("resumed", []).append(shlex.join(cmd))
-                entry["seconds"] = round(entry.get("seconds", 0) + runner.times[name], 1)
-            else:
-                entry.pop("resumed", None)
-                entry["seconds"] = round(runner.times[name], 1)
-            entry["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
-            entry["commit"] = git_commit()
-        self.state_file.write_text(json.dumps(self.state, indent=2) + "\n")
-
     def expected(self, seed: int) -> dict:
         """What a results.json of this comparison's evaluation with `seed` says about itself."""
         return {"seed": seed, "episodes_per_task": self.cfg.eval_episodes_per_task, "max_steps": self.cfg.max_steps,
                 "instructions": "eval"}
-
-
-def _tracking_off() -> str:
-    from modattn_data.lerobot_compat import tracking_off
-
-    return tracking_off()
-
-
-def check_results(path: Path, expected: dict) -> dict:
-    """The summary of a results.json, refused when it is of another evaluation than `expected`."""
-    summary = json.loads(path.read_text())["summary"]
-    diff = [f"{k} {summary.get(k)!r} (expected {v!r})" for k, v in expected.items() if summary.get(k) != v]
-    if diff:
-        raise ConfigError(f"{path} is of another evaluation: {', '.join(diff)}; delete its folder to evaluate again, "
-                          "or pass the options it was made with")
-    missing = [t for t in TASKS if t not in summary.get("tasks", {})]
-    if missing:
-        raise ConfigError(f"{path} has no episodes of {', '.join(missing)}: the comparison evaluates all three tasks")
-    return summary
 
 
 # ------------------------------------------------------------------------------------------------
@@ -552,8 +453,6 @@ def paper_table(path: Path) -> dict | None:
 
 def collect(cmp: Comparison) -> dict:
     """Every figure of the comparison, from the results files; ConfigError when one is missing."""
-    from experiments.cpu_scale import git_commit, machine, shown
-
     c = cmp.cfg
     missing = []
     for seed in c.seeds:
@@ -574,7 +473,8 @@ def collect(cmp: Comparison) -> dict:
                             "options runs what is missing)")
     variants = {}
     for variant in c.variants:
-        summaries = {seed: check_results(cmp.results_file(variant, seed), cmp.expected(seed)) for seed in c.seeds}
+        summaries = {seed: check_results(cmp.results_file(variant, seed), cmp.expected(seed), "comparison")
+                     for seed in c.seeds}
         v = VARIANTS[variant]
         row = {"title": v.title, "policy_type": v.policy_type, "flags": list(v.flags), **summarise_variant(summaries)}
         for seed in c.seeds:
@@ -583,12 +483,7 @@ def collect(cmp: Comparison) -> dict:
         variants[variant] = row
     info = dataset_info(cmp.labeled) or {}
     wanted = {"record", "label"} | {cmp.name(kind, v, s) for kind in ("train", "eval") for v in c.variants for s in c.seeds}
-    steps = {}
-    for name, entry in cmp.state.items():
-        if name not in wanted:
-            continue
-        env = " ".join(f"{k}={v}" for k, v in entry.get("env", {}).items())
-        steps[name] = {**entry, "shown": (env + " " if env else "") + shown(entry.get("command", ""))}
+    steps = shown_steps(cmp.state, wanted)
     resolved = {k: v for k, v in dataclasses.asdict(c).items() if k not in ("dry_run", "step", "results")}
     return {
         "config": resolved,

@@ -41,28 +41,25 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import platform
 import shutil
-import subprocess
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from modattn_data.cli import echo, run_command
-from modattn_data.config import parse_config
-from modattn_data.errors import ConfigError
-from modattn_data.lerobot_compat import tracking_off
-from modattn_data.runner import Step, bin_path
+ROOT = Path(__file__).resolve().parents[1]
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+
+from experiments.common import TRAIN_ENV, StepLog, git_commit, machine, resume_train_cmd, shown, tracking_off  # noqa: E402
+from modattn_data.cli import echo, run_command  # noqa: E402
+from modattn_data.config import parse_config  # noqa: E402
+from modattn_data.errors import ConfigError  # noqa: E402
+from modattn_data.runner import bin_path  # noqa: E402
 
 logger = logging.getLogger("modattn.experiments.cpu_scale")
 
 STEPS = ("record", "label", "train", "heldout", "dagger", "eval", "report", "ship")
 REPO_ID = "modattn/panda_all"
-ROOT = Path(__file__).resolve().parents[1]
-# One torch thread per process for lerobot-train: the trainer and its data workers share the 2 cores.
-TRAIN_ENV = {"OMP_NUM_THREADS": "1"}
 ENSEMBLE_COEFF = 0.01  # ACT's temporal ensembling weight exp(-coeff * i) (ACT's default)
 
 
@@ -127,29 +124,28 @@ class Experiment:
         self.cfg = cfg
         self.out = Path(cfg.out).resolve()
         self.out.mkdir(parents=True, exist_ok=True)
-        self.runner = Step(self.out)
+        self.log = StepLog(self.out)
         self.mdata = bin_path("modattn-data")
         self.data = self.out / "data" / f"{cfg.robot}_all"
         self.labeled = self.out / "data" / f"{cfg.robot}_all_labeled"
         self.heldout = self.out / "data" / f"{cfg.robot}_heldout"
         self.heldout_labeled = self.out / "data" / f"{cfg.robot}_heldout_labeled"
-        self.state_file = self.out / "steps.json"
-        self.state = json.loads(self.state_file.read_text()) if self.state_file.exists() else {}
 
     # -- bookkeeping ----------------------------------------------------------------------------
-    def run(self, name: str, cmd: list[str], done: Path | None = None, env: dict | None = None) -> None:
-        self.runner.run(name, cmd, done, env)
-        if self.state_file.exists():  # another call of this script may have recorded steps meanwhile
-            self.state = {**json.loads(self.state_file.read_text()), **{k: v for k, v in self.state.items()
-                                                                        if k == name}}
-        entry = self.state.setdefault(name, {})
-        if self.runner.times[name] > 0 or "command" not in entry:  # a skipped step keeps the command that ran
-            entry["command"] = " ".join(self.runner.commands[name])
-        if self.runner.times[name] > 0:  # ran now (a skipped step keeps the time it took when it ran)
-            entry["seconds"] = round(self.runner.times[name], 1)
-            entry["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
-            entry["commit"] = git_commit()
-        self.state_file.write_text(json.dumps(self.state, indent=2) + "\n")
+    @property
+    def state(self) -> dict:
+        """steps.json: what each step ran (`experiments.common.StepLog`)."""
+        return self.log.state
+
+    def run(self, name: str, cmd: list[str], done: Path | None = None, env: dict | None = None,
+            full: list[str] | None = None) -> None:
+        self.log.run(name, cmd, done, env, full)
+
+    def train(self, name: str, root: Path, out_dir: Path, steps: int, init: Path | None = None) -> None:
+        """lerobot-train into `out_dir`, or its --resume where an interrupted one left a checkpoint."""
+        full = self.train_cmd(root, out_dir, steps, init)
+        self.run(name, resume_train_cmd(out_dir, steps, bin_path("lerobot-train")) or full,
+                 done=self._done_training(out_dir, steps), env=TRAIN_ENV, full=full)
 
     def train_dir(self, stage: str = "base") -> Path:
         return self.out / "train" / stage
@@ -160,10 +156,7 @@ class Experiment:
         return self.train_dir(stage) / "checkpoints" / "last" / "pretrained_model"
 
     def train_cmd(self, root: Path, out_dir: Path, steps: int, init: Path | None = None) -> list[str]:
-        """lerobot-train, or its --resume when `out_dir` holds a checkpoint."""
-        last = out_dir / "checkpoints" / "last" / "pretrained_model"
-        if (last / "train_config.json").exists():
-            return [bin_path("lerobot-train"), f"--config_path={last / 'train_config.json'}", "--resume=true"]
+        """The lerobot-train command of a training from scratch (`init` None) or from `init`."""
         cmd = [bin_path("lerobot-train")]
         cmd += [f"--policy.path={init}"] if init is not None else ["--policy.type=modattn", "--policy.preset=small",
                                                                    f"--policy.image_size={self.cfg.camera_size}"]
@@ -199,10 +192,8 @@ class Experiment:
         self.run("label", [self.mdata, "label", "--root", str(self.data), "--out", str(self.labeled), "--preview", "4"],
                  done=self.labeled / "meta" / "info.json")
 
-    def train(self) -> None:
-        out_dir = self.train_dir("base")
-        self.run("train", self.train_cmd(self.labeled, out_dir, self.cfg.steps),
-                 done=self._done_training(out_dir, self.cfg.steps), env=TRAIN_ENV)
+    def train_step(self) -> None:
+        self.train("train", self.labeled, self.train_dir("base"), self.cfg.steps)
 
     def heldout_step(self) -> None:
         c = self.cfg
@@ -259,8 +250,7 @@ class Experiment:
             self.run(f"dagger_{k}_label", [self.mdata, "label", "--root", str(merged), "--out", str(lab)],
                      done=lab / "meta" / "info.json")
             out_dir = self.train_dir(f"dagger_{k}")
-            self.run(f"dagger_{k}_train", self.train_cmd(lab, out_dir, c.dagger_steps, init=init),
-                     done=self._done_training(out_dir, c.dagger_steps), env=TRAIN_ENV)
+            self.train(f"dagger_{k}_train", lab, out_dir, c.dagger_steps, init=init)
             init, root = out_dir / "checkpoints" / "last" / "pretrained_model", merged
 
     def eval_runs(self, every_ensemble: bool = False) -> list[tuple[str, str, Path, list[str]]]:
@@ -292,7 +282,7 @@ class Experiment:
                             "--out", str(out), "--quiet"],
                      done=out / "results.json")
             self.state[name]["results"] = str(out / "results.json")
-            self.state_file.write_text(json.dumps(self.state, indent=2) + "\n")
+            self.log.save()
 
     def report(self) -> None:
         md, js = write_report(self, Path(self.cfg.results))
@@ -362,11 +352,6 @@ def collect(exp: Experiment) -> dict:
         "closed_vs_offline_TAR3D": (closed.get("TAR3D_cm") / off_cm["TAR3D"]) if closed.get("TAR3D_cm") and off_cm.get("TAR3D") else None,
         "offline_cm": off_cm,
     }
-
-
-def shown(cmd: str) -> str:
-    """A step's command as a user in the repository types it: paths relative to it, no venv prefix."""
-    return cmd.replace(str(Path(sys.executable).parent) + "/", "").replace(str(ROOT) + "/", "")
 
 
 def _pct(x: float | None) -> str:
@@ -484,21 +469,6 @@ def write_checkpoint_readme(exp: Experiment, dst: Path) -> None:
     (dst / "README.md").write_text("\n".join(lines))
 
 
-def machine() -> str:
-    return f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
-
-
-def git_commit() -> str | None:
-    try:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return commit + ("+uncommitted changes" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(CpuScaleConfig, argv, prog="python experiments/cpu_scale.py")
     cfg.validate()
@@ -508,10 +478,9 @@ def main(argv: list[str] | None = None) -> int:
     for name in steps:
         if name == "dagger" and cfg.dagger_rounds == 0:
             continue
-        getattr(exp, "heldout_step" if name == "heldout" else name)()
+        getattr(exp, f"{name}_step" if name in ("heldout", "train") else name)()
     return 0
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(ROOT))
     sys.exit(run_command("python experiments/cpu_scale.py", main))

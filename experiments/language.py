@@ -124,7 +124,7 @@ def commands(cfg: LanguageConfig, out: Path) -> dict[str, list[str]]:
 
 
 def collect(cfg: LanguageConfig, cmds: dict[str, list[str]], out: Path) -> dict:
-    from experiments.cpu_scale import git_commit, machine
+    from experiments.common import git_commit, machine
 
     conditions = {}
     for c in CONDITIONS:

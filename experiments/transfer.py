@@ -98,7 +98,6 @@ import json
 import logging
 import shlex
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -106,24 +105,23 @@ ROOT = Path(__file__).resolve().parents[1]
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
 
+from experiments.common import (  # noqa: E402
+    MODULES, TASKS, TRAIN_ENV, ScaledConfig, StepLog, check_at_least, check_results, dataset_info, eval_cmd, git_commit,
+    json_list, machine, resume_train_cmd, shown, shown_steps, tracking_off,
+)
 from modattn_data.cli import echo, run_command  # noqa: E402
 from modattn_data.config import parse_config  # noqa: E402
 from modattn_data.errors import ConfigError  # noqa: E402
-from modattn_data.runner import Step, bin_path  # noqa: E402
+from modattn_data.runner import bin_path  # noqa: E402
 
 logger = logging.getLogger("modattn.experiments.transfer")
 
 STEPS = ("record", "label", "source", "finetune", "scratch", "eval", "report")
-TASKS = ("pick", "push", "putdown")
-MODULES = ("TAR3D_cm", "EE3D_cm", "DISP_cm")
 # The modules a ModAttn fine-tune freezes, following the paper.
 FROZEN = ("LANG", "TAR2D", "TAR3D")
 # The joint encoder's name for reinit_modules (ModAttn: configuration_modattn.ENCODER_GROUPS; BC-Z:
 # configuration_bcz.REINIT_GROUPS).
 PROPRIO = "PROPRIO"
-# One torch thread per process for lerobot-train (the trainer and its data workers share the cores);
-# nothing is downloaded.
-TRAIN_ENV = {"OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
 LIST_OPTIONS = ("targets", "demos", "methods")
 
 # Rates measured on 2 CPU cores at the cpu scale, for --dry-run's estimate.
@@ -161,18 +159,13 @@ SCALED = tuple(SCALES["cpu"])
 
 
 @dataclass
-class TransferConfig:
-    """Train on one robot, fine-tune onto others with few demonstrations; see the module docstring."""
+class TransferConfig(ScaledConfig):
+    """Train on one robot, fine-tune onto others with few demonstrations; see the module docstring.
+    The report goes to --results (transfer.md, transfer.json, transfer.png); --step: all, record,
+    label, source, finetune, scratch, eval or report; --dry-run also prints the time estimate.
+    --steps and --episodes: the source trainings and the source recording."""
 
     out: str = "runs/transfer"
-    # Where transfer.md / transfer.json / transfer.png go.
-    results: str = str(ROOT / "docs" / "results")
-    # cpu (small presets, 2 CPU cores, about 8 hours) or paper (the paper's presets, 224 px, a GPU).
-    scale: str = "cpu"
-    # all, or one of record, label, source, finetune, scratch, eval, report.
-    step: str = "all"
-    # Print every command and the time estimate, and stop.
-    dry_run: bool = False
     # The robot the source policies are trained on.
     source: str = "kinova3"
     # Robots to transfer to (default: the scale's): ur5e, panda, ... (space- or comma-separated).
@@ -185,42 +178,21 @@ class TransferConfig:
     keep_proprio: bool = False
     # Evaluate the source policies on the source robot too (the reference of the figure).
     eval_source: bool = True
-    # The rest override the scale's numbers (None: the scale's).
-    steps: int | None = None  # source trainings
+    # Override the scale's numbers (None: the scale's).
     finetune_steps: int | None = None
     scratch_steps: int | None = None  # default: the scale's (= the source's)
-    batch_size: int | None = None
-    num_workers: int | None = None
-    save_freq: int | None = None
-    curriculum_max_steps: int | None = None
-    camera_size: int | None = None
-    episodes: int | None = None  # source demonstrations
     target_episodes: int | None = None  # per target robot (cpu default: the largest --demos)
-    eval_episodes_per_task: int | None = None
-    # Cap on control steps per evaluation episode (default: the task's).
-    max_steps: int | None = None
-    device: str | None = None
-    noise: str = "dart"
     seed: int = 0  # the source recording's
     target_seed: int = 1  # the target recordings'
     train_seed: int = 0  # lerobot-train --seed
     eval_seed: int = 0
-    # Processes of `modattn-data record` and `modattn-data eval`.
-    workers: int = 2
-    eval_workers: int = 2
-    lr: float = 1e-3
     finetune_lr: float | None = None  # default: --lr
-    augment_shift: float = 0.04
-    n_action_steps: int = 5
 
     def resolve(self) -> TransferConfig:
         """A copy with every option checked and every None filled from the scale."""
         from modattn_data.sim.robots import supported_robot
 
-        if self.scale not in SCALES:
-            raise ConfigError(f"--scale must be one of {', '.join(SCALES)}, got {self.scale!r}")
-        if self.step not in ("all", *STEPS):
-            raise ConfigError(f"--step must be all or one of {', '.join(STEPS)}, got {self.step!r}")
+        self.check_scale_and_step(STEPS, SCALES)
         scale = SCALES[self.scale]
         filled = {k: scale[k] if getattr(self, k) is None else getattr(self, k) for k in SCALED if k != "preset"}
         source = supported_robot(self.source).name
@@ -250,16 +222,11 @@ class TransferConfig:
         if demos[-1] > filled["target_episodes"]:
             raise ConfigError(f"--demos {demos[-1]} is more than the {filled['target_episodes']} demonstrations recorded "
                               f"per target robot (--target-episodes): pass --target-episodes {demos[-1]} or smaller --demos")
-        for name in ("steps", "finetune_steps", "scratch_steps", "batch_size", "save_freq", "curriculum_max_steps",
-                     "camera_size", "episodes", "target_episodes", "eval_episodes_per_task"):
-            if filled[name] < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {filled[name]}")
-        if filled["num_workers"] < 0:
-            raise ConfigError(f"--num-workers must be >= 0, got {filled['num_workers']}")
-        for name in ("workers", "eval_workers", "max_steps"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+        check_at_least({k: filled[k] for k in ("steps", "finetune_steps", "scratch_steps", "batch_size", "save_freq",
+                                               "curriculum_max_steps", "camera_size", "episodes", "target_episodes",
+                                               "eval_episodes_per_task")}, 1)
+        check_at_least({"num_workers": filled["num_workers"]}, 0)
+        check_at_least({k: getattr(self, k) for k in ("workers", "eval_workers", "max_steps")}, 1)
         for name in ("lr", "finetune_lr"):
             value = getattr(self, name)
             if value is not None and not value > 0:
@@ -278,21 +245,6 @@ class Job:
     method: str | None = None  # finetune / scratch / eval: a METHODS key, or "source_<type>"
     demos: int | None = None
     env: dict | None = None
-
-
-def _json_list(names) -> str:
-    return "[" + ",".join(f'"{n}"' for n in names) + "]"
-
-
-def _tracking_off() -> str:
-    from modattn_data.lerobot_compat import tracking_off
-
-    return tracking_off()
-
-
-def dataset_info(root: Path) -> dict | None:
-    path = root / "meta" / "info.json"
-    return json.loads(path.read_text()) if path.exists() else None
 
 
 def recorded_episodes(root: Path) -> int:
@@ -321,9 +273,12 @@ class Transfer:
         self.argv = list(argv) if argv is not None else None
         self.out = Path(cfg.out).resolve()
         self.mdata = bin_path("modattn-data")
-        self.state_file = self.out / "steps.json"
-        self.state = json.loads(self.state_file.read_text()) if self.state_file.exists() else {}
-        self._runner: Step | None = None
+        self.log = StepLog(self.out)
+
+    @property
+    def state(self) -> dict:
+        """steps.json: what each step ran."""
+        return self.log.state
 
     # -- paths ----------------------------------------------------------------------------------------
     def role(self, robot: str) -> str:
@@ -400,15 +355,15 @@ class Transfer:
         else:
             cmd.append(f"--policy.path={self.checkpoint(c.source, f'source_{init}')}")
             if policy_type == "modattn":
-                cmd.append(f"--policy.freeze_modules={_json_list(FROZEN)}")
+                cmd.append(f"--policy.freeze_modules={json_list(FROZEN)}")
             if not c.keep_proprio:
-                cmd.append(f"--policy.reinit_modules={_json_list([PROPRIO])}")
+                cmd.append(f"--policy.reinit_modules={json_list([PROPRIO])}")
         cmd += [f"--dataset.repo_id={self.repo_id(robot)}", f"--dataset.root={self.labeled(robot)}"]
         if demos is not None:
             cmd.append(f"--dataset.episodes=[{','.join(str(i) for i in range(demos))}]")
         lr = c.lr if init is None else c.finetune_lr
         cmd += ["--dataset.video_backend=pyav", f"--policy.device={c.device}", "--policy.push_to_hub=false",
-                _tracking_off(), "--policy.scheduler=cosine", f"--policy.optimizer_lr={lr}"]
+                tracking_off(), "--policy.scheduler=cosine", f"--policy.optimizer_lr={lr}"]
         if policy_type == "modattn":
             cmd.append(f"--policy.curriculum_max_steps={c.curriculum_max_steps}")
         job = method if demos is None else f"{robot}_{method}_k{demos}"
@@ -419,28 +374,13 @@ class Transfer:
 
     def resume_cmd(self, robot: str, method: str, demos: int | None = None) -> list[str] | None:
         """lerobot-train --resume when the training's output folder holds a checkpoint, else None."""
-        out_dir = self.train_dir(robot, method, demos)
-        config = out_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-        if not config.exists():
-            return None
-        done = json.loads(config.read_text()).get("steps")
-        if done is not None and done != self.steps_of(method):
-            raise ConfigError(f"{out_dir} holds a training of {done} steps, not {self.steps_of(method)}: pass the "
-                              "steps it was started with, or another --out")
-        return [bin_path("lerobot-train"), f"--config_path={config}", "--resume=true"]
+        return resume_train_cmd(self.train_dir(robot, method, demos), self.steps_of(method), bin_path("lerobot-train"))
 
     def eval_cmd(self, robot: str, method: str, demos: int | None = None) -> list[str]:
         c = self.cfg
-        out = self.eval_dir(robot, method, demos)
-        cmd = [self.mdata, "eval", "--policy", str(self.checkpoint(robot, method, demos)),
-               "--robot", robot, "--episodes-per-task", str(c.eval_episodes_per_task), "--seed", str(c.eval_seed),
-               "--instructions", "eval", "--workers", str(c.eval_workers), "--device", c.device]
-        if c.max_steps is not None:
-            cmd += ["--max-steps", str(c.max_steps)]
-        cmd += ["--out", str(out), "--quiet"]
-        if (out / "episodes" / "plan.json").exists() and not (out / "results.json").exists():
-            cmd.append("--resume")  # an interrupted evaluation: keep its finished episodes
-        return cmd
+        return eval_cmd(self.mdata, self.checkpoint(robot, method, demos), robot,
+                        episodes_per_task=c.eval_episodes_per_task, seed=c.eval_seed, workers=c.eval_workers,
+                        device=c.device, out=self.eval_dir(robot, method, demos), max_steps=c.max_steps)
 
     def command(self, job: Job) -> list[str]:
         """The command of `job` as of now (a resume where there is something to resume)."""
@@ -520,13 +460,16 @@ class Transfer:
     def run(self) -> list[Path]:
         """Run the jobs of cfg.step; the report's files when it wrote them."""
         c = self.cfg
-        self.out.mkdir(parents=True, exist_ok=True)
-        self._runner = Step(self.out)
         for job in self.plan(c.step):
             self._check_inputs(job)
-            training = job.kind in ("source", "finetune", "scratch")
             # the command is made now: an earlier job may have made what it resumes from
-            self._run(job, self.command(job), self.train_cmd(job.robot, job.method, job.demos) if training else None)
+            cmd = self.command(job)
+            if job.kind in ("source", "finetune", "scratch"):
+                full = self.train_cmd(job.robot, job.method, job.demos)
+            else:  # a recording or an evaluation that continues is the same command with --resume
+                full = [a for a in cmd if a != "--resume"]
+            done = None if (job.kind == "record" and not self.is_done(job)) else job.done
+            self.log.run(job.name, cmd, done, job.env, full)
         if c.step in ("all", "report"):
             return list(write_report(collect(self), Path(c.results)))
         return []
@@ -537,7 +480,7 @@ class Transfer:
             self._check_label(job.robot)
         elif job.kind == "eval":
             if job.done.exists():
-                check_results(job.done, self.expected(job.robot))
+                check_results(job.done, self.expected(job.robot), "transfer")
             elif not (self.checkpoint(job.robot, job.method, job.demos) / "config.json").exists():
                 raise ConfigError(f"no checkpoint at {self.checkpoint(job.robot, job.method, job.demos)}: "
                                   f"run --step {self._trained_by(job)} first")
@@ -575,43 +518,11 @@ class Transfer:
             if not (src / "config.json").exists():
                 raise ConfigError(f"no source checkpoint at {src}: run --step source first")
 
-    def _run(self, job: Job, cmd: list[str], full: list[str] | None) -> None:
-        runner = self._runner
-        done = None if (job.kind == "record" and not self.is_done(job)) else job.done
-        runner.run(job.name, cmd, done, job.env)
-        entry = self.state.setdefault(job.name, {})
-        # the full command line is what is recorded; a `--resume` of it is noted beside it
-        entry["command"] = shlex.join(full or cmd)
-        if job.env:
-            entry["env"] = dict(job.env)
-        if runner.times[job.name] > 0:  # ran now (a skipped step keeps what it recorded when it ran)
-            from experiments.cpu_scale import git_commit
-
-            if full is not None and cmd != full:
-                entry.setdefault("resumed", []).append(shlex.join(cmd))
-            entry["seconds"] = round(entry.get("seconds", 0) + runner.times[job.name], 1)
-            entry["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
-            entry["commit"] = git_commit()
-        self.state_file.write_text(json.dumps(self.state, indent=2) + "\n")
-
     def expected(self, robot: str) -> dict:
         """What a results.json of this run's evaluation on `robot` says about itself."""
         c = self.cfg
         return {"robot": robot, "seed": c.eval_seed, "episodes_per_task": c.eval_episodes_per_task,
                 "max_steps": c.max_steps, "instructions": "eval"}
-
-
-def check_results(path: Path, expected: dict) -> dict:
-    """The summary of a results.json, refused when it is of another evaluation than `expected`."""
-    summary = json.loads(path.read_text())["summary"]
-    diff = [f"{k} {summary.get(k)!r} (expected {v!r})" for k, v in expected.items() if summary.get(k) != v]
-    if diff:
-        raise ConfigError(f"{path} is of another evaluation: {', '.join(diff)}; delete its folder to evaluate again, "
-                          "or pass the options it was made with")
-    missing = [t for t in TASKS if t not in summary.get("tasks", {})]
-    if missing:
-        raise ConfigError(f"{path} has no episodes of {', '.join(missing)}: the transfer evaluates all three tasks")
-    return summary
 
 
 # ------------------------------------------------------------------------------------------------
@@ -629,8 +540,6 @@ def point(summary: dict) -> dict:
 
 def collect(tr: Transfer) -> dict:
     """Every figure of the run, from the results files; ConfigError naming the missing ones."""
-    from experiments.cpu_scale import git_commit, machine, shown
-
     c = tr.cfg
     wanted = [(c.source, f"source_{t}", None) for t in tr.source_types()] if c.eval_source else []
     wanted += [(r, m, k) for r in c.targets for k in c.demos for m in c.methods]
@@ -653,7 +562,7 @@ def collect(tr: Transfer) -> dict:
     source = {}
     for robot, method, k in wanted:
         if k is None:
-            s = check_results(tr.results_file(robot, method), tr.expected(robot))
+            s = check_results(tr.results_file(robot, method), tr.expected(robot), "transfer")
             t = method.removeprefix("source_")
             source[t] = {"title": SOURCE_TITLES[t], "robot": robot, **point(s),
                          "results": str(tr.results_file(robot, method)), "checkpoint": str(tr.checkpoint(robot, method))}
@@ -661,7 +570,7 @@ def collect(tr: Transfer) -> dict:
     for robot, method, k in wanted:
         if k is None:
             continue
-        s = check_results(tr.results_file(robot, method, k), tr.expected(robot))
+        s = check_results(tr.results_file(robot, method, k), tr.expected(robot), "transfer")
         points.append({"method": method, "title": METHODS[method].title, "robot": robot, "demos": k, **point(s),
                        "results": str(tr.results_file(robot, method, k)),
                        "checkpoint": str(tr.checkpoint(robot, method, k))})
@@ -671,13 +580,7 @@ def collect(tr: Transfer) -> dict:
         recordings[robot] = {"role": tr.role(robot), "root": str(tr.raw(robot)), "episodes": info.get("total_episodes"),
                              "frames": info.get("total_frames"), "state_size": state_size(robot),
                              "seed": c.seed if robot == c.source else c.target_seed}
-    names = {job.name for job in tr.plan("all")}
-    steps = {}
-    for name, entry in tr.state.items():
-        if name not in names:
-            continue
-        env = " ".join(f"{a}={b}" for a, b in entry.get("env", {}).items())
-        steps[name] = {**entry, "shown": (env + " " if env else "") + shown(entry.get("command", ""))}
+    steps = shown_steps(tr.state, {job.name for job in tr.plan("all")})
     resolved = {k: v for k, v in dataclasses.asdict(c).items() if k not in ("dry_run", "step", "results")}
     return {
         "config": resolved,

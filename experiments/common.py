@@ -1,0 +1,231 @@
+"""What the experiment scripts (cpu_scale, compare, transfer) share.
+
+* the figures they report: `TASKS`, `MODULES`;
+* the options of compare.py and transfer.py that mean the same in both: `ScaledConfig`;
+* the pieces of their commands: `TRAIN_ENV` (the environment of every `lerobot-train`),
+  `tracking_off()`, `json_list()`, `resume_train_cmd()` (`lerobot-train --resume` of an interrupted
+  training), `eval_cmd()` (`modattn-data eval`, resumed where an interrupted one left episodes);
+* their steps and the record of what ran: `StepLog` runs each step (`modattn_data.runner.Step`) and
+  keeps ``<out>/steps.json`` — per step its full command line, environment, wall time, end time and
+  commit, a continued step's `--resume` command beside it;
+* what their reports read and print: `dataset_info()`, `check_results()` (a results.json, refused
+  when it is of another evaluation), `shown_steps()`, `shown()`, `machine()`, `git_commit()`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from modattn_data.errors import ConfigError
+from modattn_data.runner import Step
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = ("pick", "push", "putdown")
+MODULES = ("TAR3D_cm", "EE3D_cm", "DISP_cm")
+# One torch thread per process for lerobot-train (the trainer and its data workers share the cores);
+# nothing is downloaded.
+TRAIN_ENV = {"OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+
+
+@dataclass
+class ScaledConfig:
+    """Options of an experiment with a `--scale` (compare.py, transfer.py): each script's config
+    adds its own; a None is filled from the scale's numbers by the script."""
+
+    # Where the report's files go.
+    results: str = str(ROOT / "docs" / "results")
+    # cpu (small presets, 2 CPU cores) or paper (the paper's presets, 224 px, a GPU).
+    scale: str = "cpu"
+    # all, or one of the script's steps (its docstring lists them).
+    step: str = "all"
+    # Print every command and stop.
+    dry_run: bool = False
+    # The rest override the scale's numbers (None: the scale's). Training steps:
+    steps: int | None = None
+    batch_size: int | None = None
+    num_workers: int | None = None
+    save_freq: int | None = None
+    curriculum_max_steps: int | None = None
+    # Camera size of the recordings = the policies' image size.
+    camera_size: int | None = None
+    # Demonstrations recorded.
+    episodes: int | None = None
+    eval_episodes_per_task: int | None = None
+    # Cap on control steps per evaluation episode (default: the task's).
+    max_steps: int | None = None
+    device: str | None = None
+    # `modattn-data record --noise` of the recordings.
+    noise: str = "dart"
+    # Processes of `modattn-data record` and `modattn-data eval`.
+    workers: int = 2
+    eval_workers: int = 2
+    lr: float = 1e-3
+    # Label-consistent random shift of the training images (fraction of the side).
+    augment_shift: float = 0.04
+    # Actions of each predicted chunk played before predicting again.
+    n_action_steps: int = 5
+
+    def check_scale_and_step(self, steps: tuple[str, ...], scales) -> None:
+        if self.scale not in scales:
+            raise ConfigError(f"--scale must be one of {', '.join(scales)}, got {self.scale!r}")
+        if self.step not in ("all", *steps):
+            raise ConfigError(f"--step must be all or one of {', '.join(steps)}, got {self.step!r}")
+
+
+def check_at_least(values: dict, minimum: float) -> None:
+    """ConfigError naming the first option of `values` ({name: value}; None is left out) below `minimum`."""
+    for name, value in values.items():
+        if value is not None and value < minimum:
+            raise ConfigError(f"--{name.replace('_', '-')} must be >= {minimum}, got {value}")
+
+
+# -- commands -------------------------------------------------------------------------------------
+def tracking_off() -> str:
+    """lerobot-train's option that turns experiment tracking off (its name differs across LeRobot versions)."""
+    from modattn_data.lerobot_compat import tracking_off as flag
+
+    return flag()
+
+
+def json_list(names) -> str:
+    """A list option of lerobot-train (draccus), e.g. ``["LANG","TAR2D"]``."""
+    return "[" + ",".join(f'"{n}"' for n in names) + "]"
+
+
+def resume_train_cmd(out_dir: Path, steps: int, lerobot_train: str) -> list[str] | None:
+    """``lerobot-train --config_path=… --resume=true`` when `out_dir` holds a checkpoint, else None;
+    ConfigError when that training was started for another number of steps."""
+    config = out_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    if not config.exists():
+        return None
+    done = json.loads(config.read_text()).get("steps")
+    if done is not None and done != steps:
+        raise ConfigError(f"{out_dir} holds a training of {done} steps, not {steps}: pass the number of steps it "
+                          f"was started with ({done}), or another --out")
+    return [lerobot_train, f"--config_path={config}", "--resume=true"]
+
+
+def eval_cmd(mdata: str, policy: Path, robot: str, *, episodes_per_task: int, seed: int, workers: int, device: str,
+             out: Path, max_steps: int | None = None, extra: tuple[str, ...] = ()) -> list[str]:
+    """``modattn-data eval`` of `policy` on `robot` (held-out phrasings) into `out`; with ``--resume``
+    where an interrupted evaluation left its finished episodes there."""
+    cmd = [mdata, "eval", "--policy", str(policy), "--robot", robot, "--episodes-per-task", str(episodes_per_task),
+           "--seed", str(seed), "--instructions", "eval", "--workers", str(workers), "--device", device, *extra]
+    if max_steps is not None:
+        cmd += ["--max-steps", str(max_steps)]
+    cmd += ["--out", str(out), "--quiet"]
+    if (out / "episodes" / "plan.json").exists() and not (out / "results.json").exists():
+        cmd.append("--resume")
+    return cmd
+
+
+# -- the record of a run ---------------------------------------------------------------------------
+class StepLog:
+    """``<out>/steps.json``: what each step of a run ran. A step that was skipped (its result
+    existed) keeps what was recorded when it ran; one that continued an interrupted run (its
+    command differs from the full one) has that command under ``resumed`` and the time of all its
+    runs; another call of the script writing the same file meanwhile keeps its entries."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.file = out / "steps.json"
+        self.state: dict = json.loads(self.file.read_text()) if self.file.exists() else {}
+        self._runner: Step | None = None
+
+    def run(self, name: str, cmd: list[str], done: Path | None = None, env: dict | None = None,
+            full: list[str] | None = None) -> None:
+        """Run step `name` (`modattn_data.runner.Step`: skipped when `done` exists, its output in
+        ``<out>/logs/<name>.log``) and record it."""
+        if self._runner is None:
+            self.out.mkdir(parents=True, exist_ok=True)
+            self._runner = Step(self.out)
+        self._runner.run(name, cmd, done, env)
+        self.record(name, self._runner.times[name], cmd, full, env)
+
+    def save(self) -> None:
+        self.file.write_text(json.dumps(self.state, indent=2) + "\n")
+
+    def record(self, name: str, seconds: float, cmd: list[str], full: list[str] | None = None,
+               env: dict | None = None) -> None:
+        """Note step `name`: `cmd` ran for `seconds` (0: skipped); `full`, when given, is the command
+        it continues (the one a fresh run would have run)."""
+        if self.file.exists():
+            self.state = {**json.loads(self.file.read_text()), **{k: v for k, v in self.state.items() if k == name}}
+        entry = self.state.setdefault(name, {})
+        if seconds <= 0 and "command" in entry:
+            return
+        full = full or cmd
+        entry["command"] = shlex.join(full)
+        if env:
+            entry["env"] = dict(env)
+        if seconds > 0:
+            if cmd != full:
+                entry.setdefault("resumed", []).append(shlex.join(cmd))
+                entry["seconds"] = round(entry.get("seconds", 0) + seconds, 1)
+            else:
+                entry.pop("resumed", None)
+                entry["seconds"] = round(seconds, 1)
+            entry["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
+            entry["commit"] = git_commit()
+        self.save()
+
+
+def shown_steps(state: dict, names) -> dict:
+    """The entries of `names` in a steps.json, each with ``shown``: its environment and command as a
+    reader of the report would type them (paths in the repository relative to it)."""
+    steps = {}
+    for name, entry in state.items():
+        if name in names:
+            env = " ".join(f"{k}={v}" for k, v in entry.get("env", {}).items())
+            steps[name] = {**entry, "shown": (env + " " if env else "") + shown(entry.get("command", ""))}
+    return steps
+
+
+# -- what the reports read ---------------------------------------------------------------------------
+def dataset_info(root: Path) -> dict | None:
+    """A LeRobot dataset's meta/info.json, or None where there is none."""
+    path = root / "meta" / "info.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def check_results(path: Path, expected: dict, experiment: str) -> dict:
+    """The summary of a results.json, refused when it is of another evaluation than `expected`
+    (e.g. other episodes per task) or lacks one of the three tasks."""
+    summary = json.loads(path.read_text())["summary"]
+    diff = [f"{k} {summary.get(k)!r} (expected {v!r})" for k, v in expected.items() if summary.get(k) != v]
+    if diff:
+        raise ConfigError(f"{path} is of another evaluation: {', '.join(diff)}; delete its folder to evaluate again, "
+                          "or pass the options it was made with")
+    missing = [t for t in TASKS if t not in summary.get("tasks", {})]
+    if missing:
+        raise ConfigError(f"{path} has no episodes of {', '.join(missing)}: the {experiment} evaluates all three tasks")
+    return summary
+
+
+def shown(cmd: str) -> str:
+    """A command line as a user in the repository types it: paths relative to it, no venv prefix."""
+    return cmd.replace(str(Path(sys.executable).parent) + "/", "").replace(str(ROOT) + "/", "")
+
+
+def machine() -> str:
+    return f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
+
+
+def git_commit() -> str | None:
+    """The repository's commit, with "+uncommitted changes" when tracked files differ from it."""
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return commit + ("+uncommitted changes" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return None
