@@ -157,6 +157,36 @@ def test_off_centre_low_goes_on_to_the_grasp_point(env):
     assert monitor.success, monitor.last
 
 
+def test_a_pad_over_the_edge_slides_off_it_in_place(env):
+    """Brought down 2.5 cm off the target's axis along the closing axis (the nearer pad over the
+    target's edge): the expert slides onto the axis at that height (``shift``), then goes down, never
+    rising, and picks the target."""
+    expert, monitor = _start(env, "pick", "cube", seed=3)
+    _run(env, expert, monitor, until=lambda e: e.phase == "descend")
+    s = expert.read_state()
+    axis = np.array([np.cos(s.ee_yaw), np.sin(s.ee_yaw)])
+    axis = axis if expert.clearance((s.obj[:2] + 0.06 * axis)[None]) > expert.clearance((s.obj[:2] - 0.06 * axis)[None]) else -axis
+    low = np.array([*(s.obj[:2] + 0.025 * axis), expert.grasp_z(s) + 0.03])
+    for _ in range(40):
+        env.step(expert.to_controller(np.concatenate([low, expert.goal()[3:6], [-1.0]])))
+        monitor.update(env)
+    s = expert.read_state()
+    assert expert.pad_room(s, s.ee_yaw) < 0, "the nearer pad should be over the target's edge"
+    assert expert.decide(s)[0] == "shift"
+    start_z, n_phases = s.ee[2], len(expert.plan.info["phases"])
+    top_z = start_z
+    while not expert.done() and expert.phase not in ("lift", "hold"):
+        env.step(expert.to_controller(expert.goal()))
+        monitor.update(env)
+        top_z = max(top_z, _ee(env)[2])
+    later = [p for _, p in expert.plan.info["phases"][n_phases:]]
+    assert "rise" not in later and "lower" not in later, later
+    assert top_z < start_z + 0.005
+    _run(env, expert, monitor)
+    assert not expert.failed
+    assert monitor.success, monitor.last
+
+
 def test_goal_depends_on_state_not_time(env):
     """The same simulator state gives the same goal: asked twice, asked again after the episode
     went on and the state was restored, and asked of a fresh expert."""

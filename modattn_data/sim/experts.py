@@ -14,8 +14,10 @@ position moved towards the target by at most ``v * LEAD_TIME`` (and the yaw by a
 ``YAW_LEAD``): the OSC (kp 600, critically damped) then moves the arm at about v, and once the
 target is within that lead the goal *is* the target. The recorded goals are as smooth as the arm's
 own path — never a jump to a distant target. The gripper always points straight down; its yaw is
-chosen so that the fingers close across the target's narrow side (boxes, the loaf) with the most
-room to the neighbouring objects, the one of ``yaw + k*pi`` nearest the arm's home yaw.
+chosen so that the fingers close across the target's narrow side (boxes, the loaf; any yaw for the
+round ones) with room to the neighbouring objects (`SAFE_CLEARANCE`): of those yaws the one the
+fingers reach with the smallest turn (the most room when none has enough), and of ``yaw + k*pi``
+the one nearest the arm's home yaw.
 
 Phases and their transitions: conditions on the state, checked in this order at every step (the
 phase names are what `phase` and `plan.info["phases"]` report).
@@ -41,6 +43,9 @@ have stopped closing or the target is already off the table.
   (8 mm to spare, at the fingers' yaw and at the grasp yaw): straight to the grasp point at 10 cm/s,
   correcting on the way down. A grip site a policy brought down slightly off-centre is not sent
   back up: near the target the expert's goal is the grasp point.
+* ``shift`` — as for ``centre``, but a pad over the target's edge (at the fingers' yaw): slide along
+  the closing axis onto the target's axis at the current height and yaw (the nearer pad moves away
+  from the target, the farther one stops half the pad gap from its axis), then ``centre``.
 * approach, otherwise (gripper open) — ``rise`` (farther than 4 cm from the pre-grasp point, 5 cm
   once below the transit height, and below it: straight up to `TRANSIT_HEIGHT`); ``above`` (over
   the target at the transit height); ``lower`` (within 1 cm, within 4 cm once below the transit
@@ -112,6 +117,9 @@ DONE_HOLD = 5  # steps the task condition must hold before done()
 MAX_STEPS = {"pick": 300, "push": 320, "putdown": 450}
 MAX_REACH = 0.85  # m, horizontal distance from the base beyond which the expert gives up
 MAX_TILT = np.deg2rad(25)
+# m: room between the open fingers' path and the neighbouring objects that makes a grasp yaw
+# acceptable; of the acceptable ones the expert takes the one the fingers reach with the smallest turn.
+SAFE_CLEARANCE = 0.02
 
 
 CENTRE_MAX_XY = 0.04  # m: off-centre grip site (below the pre-grasp point) that goes on down, correcting
@@ -120,7 +128,7 @@ PAD_MARGIN = 0.008  # m: room between a pad's centre and the target for that cor
 
 
 _APPROACH_PHASES = {"rise", "above", "align", "lower", "reopen"}
-_LATER_PHASES = {"descend", "centre", "close", "lift", "hold", "push", "rotate", "place", "release", "back off"}
+_LATER_PHASES = {"descend", "centre", "shift", "close", "lift", "hold", "push", "rotate", "place", "release", "back off"}
 
 
 @dataclass
@@ -342,20 +350,28 @@ class ScriptedExpert:
         return best
 
     def best_grasp_yaw(self, finger_reach: float, s: State | None = None) -> float:
-        """The grasp yaw with the most room to the neighbours (ties: the smaller wrist turn, then
-        the one the fingers already have), near the home yaw."""
+        """The grasp yaw, near the home yaw. Given the state: of the yaws whose fingers keep
+        `SAFE_CLEARANCE` from the neighbours, the one the fingers reach with the smallest turn;
+        otherwise (and without a state) the one with the most room to the neighbours (ties: the
+        smaller wrist turn from the base's x axis, then the one the fingers already have)."""
         c = (s.obj if s is not None else self.object_pos(self.target))[:2]
         cands = self.grasp_yaw_candidates(s.obj_yaw if s is not None else None)
-        scores = []
+        room, scores = [], []
         for yaw in cands:
             f = np.array([np.cos(yaw), np.sin(yaw)])
             pts = np.stack([c + f * k for k in np.linspace(-finger_reach, finger_reach, 9) if abs(k) > 0.02])
-            score = min(self.clearance(pts), 0.08) - 0.01 * abs(yaw)
+            room.append(min(self.clearance(pts), 0.08))
+            score = room[-1] - 0.01 * abs(yaw)
             if s is not None:
                 # Hysteresis: keep the yaw the fingers already have when it is nearly as good.
                 score += 0.004 * (abs(wrap_angle(2 * (s.ee_yaw - yaw))) < 0.2)
             scores.append(score)
-        return self.near_home(float(cands[int(np.argmax(scores))]))
+        best = int(np.argmax(scores))
+        if s is not None:
+            safe = [i for i, r in enumerate(room) if r >= SAFE_CLEARANCE]
+            if safe:  # the fingers are symmetric under a half turn: the turn is taken modulo pi
+                best = min(safe, key=lambda i: (abs(wrap_angle(2 * (s.ee_yaw - cands[i]))), -scores[i]))
+        return self.near_home(float(cands[best]))
 
     @property
     def finger_reach(self) -> float:
@@ -519,23 +535,31 @@ class PickExpert(ScriptedExpert):
         tol = float(np.clip(0.5 * (s.gap - width) - 0.005, 0.012, 0.03))
         if is_open and yaw_err < 0.12 and s.ee[2] <= pre_z + 0.01 and e_xy <= tol:
             return "descend", grasp, 0.1, yaw, OPEN
-        if is_open and s.ee[2] <= pre_z + 0.01 and yaw_err < CENTRE_MAX_YAW and e_xy <= CENTRE_MAX_XY and self.pads_clear(s, yaw):
-            # Low and off-centre, the target between the open pads: straight to the grasp point,
-            # correcting on the way down, instead of rising back to the pre-grasp point.
-            return "centre", grasp, 0.1, yaw, OPEN
+        if is_open and s.ee[2] <= pre_z + 0.01 and yaw_err < CENTRE_MAX_YAW and e_xy <= CENTRE_MAX_XY:
+            # Low and off-centre: corrected in place, not by rising back to the pre-grasp point.
+            if self.pads_clear(s, yaw):  # the target between the open pads: straight to the grasp point
+                return "centre", grasp, 0.1, yaw, OPEN
+            if self.pad_room(s, s.ee_yaw) < 0:
+                # A pad over the target's edge: slide along the closing axis onto the target's axis
+                # (at this height and yaw; the near pad moves away from the target, the far one stops
+                # half the pad gap from its axis), then ``centre``.
+                f = np.array([np.cos(s.ee_yaw), np.sin(s.ee_yaw)])
+                xy = s.ee[:2] + float((s.obj[:2] - s.ee[:2]) @ f) * f
+                return "shift", np.array([xy[0], xy[1], s.ee[2]]), 0.1, s.ee_yaw, OPEN
         above_z = max(g_z + 0.12, self.table_z + TRANSIT_HEIGHT)
         return self.approach(s, np.array([s.obj[0], s.obj[1], pre_z]), above_z, yaw, OPEN)
+
+    def pad_room(self, s: State, yaw: float) -> float:
+        """Room (m) between the nearer open pad and the target along a closing axis at `yaw`, less
+        `PAD_MARGIN`: negative where that pad is over the target's edge."""
+        along = abs(float((s.obj[:2] - s.ee[:2]) @ np.array([np.cos(yaw), np.sin(yaw)])))
+        return 0.5 * s.gap - PAD_MARGIN - along - 0.5 * self.object_width(yaw, s)
 
     def pads_clear(self, s: State, yaw: float) -> bool:
         """The target lies between the open finger pads along the closing axis, with `PAD_MARGIN`
         to spare at the fingers' yaw and at the grasp yaw: moving straight to the grasp point (which
         only shortens that offset) cannot bring a pad onto the target."""
-        offset = s.obj[:2] - s.ee[:2]
-        for y in (s.ee_yaw, yaw):
-            along = abs(float(offset @ np.array([np.cos(y), np.sin(y)])))
-            if along + 0.5 * self.object_width(y, s) > 0.5 * s.gap - PAD_MARGIN:
-                return False
-        return True
+        return self.pad_room(s, s.ee_yaw) >= 0 and self.pad_room(s, yaw) >= 0
 
     def held(self, s: State) -> bool:
         """Grasped, or closed on the target's width and touching it (one pad's contact may flicker)."""
