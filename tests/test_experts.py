@@ -187,6 +187,19 @@ def test_a_pad_over_the_edge_slides_off_it_in_place(env):
     assert monitor.success, monitor.last
 
 
+def test_grasp_yaw_is_the_nearest_safe_one(env):
+    """A can (any yaw grasps it) with room around it: the grasp yaw is the one the fingers already
+    have, whatever it is (modulo the half turn the fingers are symmetric under)."""
+    expert, _ = _start(env, "pick", "pepsi", seed=4)
+    s = expert.read_state()
+    for turn in (0.0, 0.25, -0.5):
+        s.ee_yaw = expert.home_yaw + turn
+        cands = expert.grasp_yaw_candidates(s.obj_yaw)
+        nearest = min(abs(np.angle(np.exp(2j * (s.ee_yaw - c)))) / 2 for c in cands)
+        yaw = expert.best_grasp_yaw(expert.finger_reach, s)
+        assert abs(np.angle(np.exp(2j * (yaw - s.ee_yaw)))) / 2 <= nearest + 1e-6
+
+
 def test_goal_depends_on_state_not_time(env):
     """The same simulator state gives the same goal: asked twice, asked again after the episode
     went on and the state was restored, and asked of a fresh expert."""
