@@ -33,7 +33,7 @@ Steps:
             ensembling; and the held-out module errors of each DAgger stage;
 * report  — `docs/results/cpu_scale.md` and `.json`: commands, commit, machine, step times and
             every figure;
-* ship    — copies the final `pretrained_model` to `--ship-to` (default `checkpoints/panda_small`)
+* ship    — copies the final `pretrained_model` (or `--ship-stage`'s) to `--ship-to` (default `checkpoints/panda_small`)
             with a README naming the command and data that trained it.
 """
 
@@ -104,6 +104,9 @@ class CpuScaleConfig:
     ship_ensemble: bool = False
     # Where `ship` puts the final checkpoint (the repository's checkpoints/panda_small by default).
     ship_to: str = str(ROOT / "checkpoints" / "panda_small")
+    # The stage `ship` copies (base, dagger_1, ...); empty: the last one. A later DAgger round is not
+    # always better: ship the stage that evaluated best.
+    ship_stage: str = ""
     # Where `report` writes cpu_scale.md / cpu_scale.json.
     results: str = str(ROOT / "docs" / "results")
 
@@ -117,6 +120,18 @@ class CpuScaleConfig:
             raise ConfigError(f"--dagger-rounds must be >= 0, got {self.dagger_rounds}")
         if not 0.0 <= self.dagger_beta <= 1.0:
             raise ConfigError(f"--dagger-beta must be in [0, 1], got {self.dagger_beta}")
+        stages = self.stages()
+        if self.ship_stage and self.ship_stage not in stages:
+            raise ConfigError(f"--ship-stage must be one of {', '.join(stages)} (with --dagger-rounds {self.dagger_rounds}), "
+                              f"got {self.ship_stage!r}")
+
+    def stages(self) -> list[str]:
+        """The recipe's checkpoints in order: base, dagger_1, ..., dagger_<rounds>."""
+        return ["base", *(f"dagger_{k}" for k in range(1, self.dagger_rounds + 1))]
+
+    @property
+    def shipped_stage(self) -> str:
+        return self.ship_stage or self.stages()[-1]
 
 
 class Experiment:
@@ -149,11 +164,6 @@ class Experiment:
 
     def train_dir(self, stage: str = "base") -> Path:
         return self.out / "train" / stage
-
-    def final_checkpoint(self) -> Path:
-        rounds = self.cfg.dagger_rounds
-        stage = f"dagger_{rounds}" if rounds else "base"
-        return self.train_dir(stage) / "checkpoints" / "last" / "pretrained_model"
 
     def train_cmd(self, root: Path, out_dir: Path, steps: int, init: Path | None = None) -> list[str]:
         """The lerobot-train command of a training from scratch (`init` None) or from `init`."""
@@ -259,7 +269,7 @@ class Experiment:
         temporal ensembling (a prediction every step, ENSEMBLE_COEFF); `every_ensemble`: the
         ensembling runs of every stage (the report shows those that were run)."""
         c = self.cfg
-        stages = ["base", *(f"dagger_{k}" for k in range(1, c.dagger_rounds + 1))]
+        stages = c.stages()
         runs = []
         for st in stages:
             runs.append(("eval" if st == "base" else f"eval_{st}", st, self.out / "eval" / ("final" if st == "base" else st), []))
@@ -289,9 +299,9 @@ class Experiment:
         echo(f"wrote {md} and {js}")
 
     def ship(self) -> None:
-        src = self.final_checkpoint()
+        src = self.train_dir(self.cfg.shipped_stage) / "checkpoints" / "last" / "pretrained_model"
         if not (src / "config.json").exists():
-            raise ConfigError(f"no final checkpoint at {src}; run the train (and dagger) steps first")
+            raise ConfigError(f"no checkpoint of {self.cfg.shipped_stage} at {src}; run the train (and dagger) steps first")
         dst = Path(self.cfg.ship_to)
         if dst.exists():
             shutil.rmtree(dst)
@@ -317,12 +327,14 @@ def collect(exp: Experiment) -> dict:
     info = _read_json(exp.data / "meta" / "info.json") or {}
     runs = exp.eval_runs(every_ensemble=True)
     # The final stage's evaluation: as trained, else with temporal ensembling (--eval-chunks false);
-    # `shipped`: the one of the action execution `ship` writes into the checkpoint.
-    last = f"dagger_{exp.cfg.dagger_rounds}" if exp.cfg.dagger_rounds else "base"
-    finals = {("ensemble" in name): _read_json(out / "results.json") for name, label, out, _ in runs
-              if label.split(",")[0] == last}
+    # `shipped`: the shipped stage's, with the action execution `ship` writes into the checkpoint.
+    def of_stage(stage: str) -> dict:
+        return {("ensemble" in name): _read_json(out / "results.json") for name, label, out, _ in runs
+                if label.split(",")[0] == stage}
+
+    finals = of_stage(exp.cfg.stages()[-1])
     ev = finals.get(False) or finals.get(True)
-    shipped = finals.get(bool(exp.cfg.ship_ensemble))
+    shipped = of_stage(exp.cfg.shipped_stage).get(bool(exp.cfg.ship_ensemble))
     stages = []
     for name, label, out, extra in runs:
         res = _read_json(out / "results.json")
@@ -346,6 +358,7 @@ def collect(exp: Experiment) -> dict:
         "recording": {"episodes": info.get("total_episodes"), "frames": info.get("total_frames"),
                       "camera_size": exp.cfg.camera_size, "noise": exp.cfg.noise},
         "eval": summary,
+        "shipped_stage": exp.cfg.shipped_stage,
         "shipped_eval": shipped["summary"] if shipped else None,
         "eval_stages": stages,
         "offline_heldout": offline,
@@ -409,6 +422,10 @@ def write_report(exp: Experiment, results_dir: Path) -> tuple[Path, Path]:
                          f"{_pct(st['success_ci95'][0])}–{_pct(st['success_ci95'][1])} | " + " | ".join(per)
                          + f" | {cm(st.get('TAR3D_cm'))} |")
         lines += ["", "Commands: the eval rows of the steps table."]
+    sh = data["shipped_eval"]
+    lines += ["", f"Shipped by the `ship` step: the {data['shipped_stage']} checkpoint"
+              + (" with temporal ensembling in its config.json" if c.ship_ensemble else "")
+              + (f", {sh['successes']}/{sh['episodes']} ({_pct(sh['success_rate'])}) above" if sh else "") + "."]
     off = data["offline_cm"]
     if off:
         lines += ["", f"## Module errors: closed loop against held-out recorded frames ({c.heldout_episodes} new episodes)", "",
@@ -442,7 +459,7 @@ def write_checkpoint_readme(exp: Experiment, dst: Path) -> None:
         "    " + shown(exp.state.get("train", {}).get("command", "n/a")),
         "",
     ]
-    for k in range(1, c.dagger_rounds + 1):
+    for k in range(1, c.stages().index(c.shipped_stage) + 1):  # the rounds up to the shipped stage
         names = [f"dagger_{k}_record", "upgrade" if k == 1 else None, f"dagger_{k}_merge", f"dagger_{k}_label",
                  f"dagger_{k}_train"]
         cmds = [shown(exp.state[n]["command"]) for n in names if n and "command" in exp.state.get(n, {})]

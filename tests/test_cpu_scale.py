@@ -9,7 +9,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import pytest  # noqa: E402
+
 from experiments.cpu_scale import CpuScaleConfig, Experiment, write_report  # noqa: E402
+from modattn_data.errors import ConfigError  # noqa: E402
 from modattn_data.eval.closed_loop import summarise  # noqa: E402
 
 
@@ -67,3 +70,20 @@ def test_steps_of_another_call_are_kept(tmp_path):
     done.write_text("")
     a.run("first", [sys.executable, "-c", "print(1)"], done=done)
     assert json.loads((out / "steps.json").read_text())["first"]["command"].endswith("-c pass")
+
+
+def test_ship_stage(tmp_path):
+    """--ship-stage ships an earlier stage than the last (one that evaluated better); the report says
+    which, with its figure; a stage the recipe does not have is refused."""
+    with pytest.raises(ConfigError, match="--ship-stage must be one of base, dagger_1"):
+        CpuScaleConfig(out=str(tmp_path / "run"), dagger_rounds=1, ship_stage="dagger_2").validate()
+    cfg = CpuScaleConfig(out=str(tmp_path / "run"), dagger_rounds=1, ship_stage="base", results=str(tmp_path / "res"))
+    cfg.validate()
+    exp = Experiment(cfg)
+    _results(exp.out / "eval" / "final", {"pick": 3, "push": 2, "putdown": 1}, False)
+    _results(exp.out / "eval" / "dagger_1", {"pick": 2, "push": 2, "putdown": 0}, False)
+    md, js = write_report(exp, Path(cfg.results))
+    data = json.loads(js.read_text())
+    assert data["shipped_stage"] == "base" and data["shipped_eval"]["successes"] == 6
+    assert data["eval"]["successes"] == 4  # the last stage's
+    assert "Shipped by the `ship` step: the base checkpoint, 6/12 (50.0%) above." in md.read_text()
