@@ -10,7 +10,10 @@ held-out phrasings). At every step the reactive expert is asked for its goal in 
 base frame, cm) at the policy's first closing command (gripper > 0), the expert's gripper command
 in that state (does it agree that it is time to close?), the distance between the policy's and the
 expert's goal positions over the steps the grip site is within 5 cm of the target, and the episode's
-success and failure category. Writes `<out>.json` and `<out>.md` with the command, commit and machine.
+success and failure category. With `--task putdown`, also the wrist turn each commands per step in
+the states where the expert is turning the target (phase ``rotate``): how far the policy's yaw goal
+is from the current finger yaw, against the expert's. Writes `<out>.json` and `<out>.md` with the
+command, commit and machine.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import numpy as np
 
 from modattn_data.eval.closed_loop import load_policy, policy_goal, policy_inputs
 from modattn_data.eval.rollout import Rollout, draw_eval_episode
-from modattn_data.sim.experts import make_expert
+from modattn_data.sim.experts import make_expert, rpy_to_rotation, wrap_angle
 from modattn_data.sim.scene import make_env
 
 NEAR = 0.05  # m: grip site to target centre, the steps whose goals are compared
@@ -45,10 +48,13 @@ def measure(policy_path: str, robot: str, task: str, episodes: int, seed: int, o
             rollout.reset(ep)
             policy.reset()
             expert = make_expert(task, env, ep.target, np.random.default_rng(ep.layout_seed))
-            close, near, phases = None, [], {}
+            close, near, phases, turns = None, [], {}, []
             while not rollout.done:
                 want = expert.goal()
                 goal, _ = policy_goal(rollout, policy, pre, post, cams, ep.instruction)
+                if expert.phase == "rotate":
+                    ee_yaw = expert.read_state().ee_yaw
+                    turns.append([abs(wrap_angle(finger_yaw(expert, g) - ee_yaw)) for g in (goal, want)])
                 ee, tgt = rollout.ground_truth()
                 if close is None and goal[6] > 0:
                     close = {"step": rollout.steps, "offset_cm": (100 * (ee - tgt)).round(2).tolist(),
@@ -59,10 +65,18 @@ def measure(policy_path: str, robot: str, task: str, episodes: int, seed: int, o
                 rollout.step(goal)
             rows.append({"index": i, "target": ep.target, "success": rollout.success, "failure": rollout.failure,
                          "first_close": close, "near_steps": len(near), "expert_phases_near": phases,
+                         "rotate_steps": len(turns),
+                         "rotate_turn_rad": np.mean(turns, axis=0).round(3).tolist() if turns else None,
                          "goal_gap_near_cm": round(100 * float(np.mean(near)), 2) if near else None})
     finally:
         env.close()
     return rows
+
+
+def finger_yaw(expert, goal: np.ndarray) -> float:
+    """The finger-axis yaw (base frame) of a goal [x, y, z, roll, pitch, yaw, gripper]."""
+    f = rpy_to_rotation(np.asarray(goal[3:6], dtype=np.float64)) @ expert.finger_axis_site
+    return float(np.arctan2(f[1], f[0]))
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -81,6 +95,11 @@ def summarise(rows: list[dict]) -> dict:
         "offset_at_close_cm_mean": off.mean(0).round(2).tolist() if len(off) else None,
         "goal_gap_near_cm_mean": round(float(np.mean(gaps)), 2) if gaps else None,
         "expert_phases_near": dict(sorted(phases.items(), key=lambda kv: -kv[1])),
+        "rotate_steps": sum(r["rotate_steps"] for r in rows),
+        # mean |yaw goal - finger yaw| (rad) over the rotate steps: [policy, expert]
+        "rotate_turn_rad": (np.average([r["rotate_turn_rad"] for r in rows if r["rotate_turn_rad"]], axis=0,
+                                       weights=[r["rotate_steps"] for r in rows if r["rotate_turn_rad"]]).round(3).tolist()
+                            if any(r["rotate_turn_rad"] for r in rows) else None),
     }
 
 
@@ -92,7 +111,10 @@ def markdown(args, rows: list[dict], s: dict, meta: dict) -> str:
              f"site from the target at the first close (x, y, z cm): {s['offset_at_close_cm_mean_abs']}; mean offset: "
              f"{s['offset_at_close_cm_mean']}. Mean distance between the policy's and the expert's goal within "
              f"{100 * NEAR:.0f} cm of the target: {s['goal_gap_near_cm_mean']} cm. The expert's phase in those steps "
-             f"(steps): {', '.join(f'{k} {v}' for k, v in s['expert_phases_near'].items())}.", "",
+             f"(steps): {', '.join(f'{k} {v}' for k, v in s['expert_phases_near'].items())}."
+             + (f" In the {s['rotate_steps']} steps where the expert turns the target (rotate), the policy's yaw goal is "
+                f"{s['rotate_turn_rad'][0]:.3f} rad from the fingers' yaw on average, the expert's {s['rotate_turn_rad'][1]:.3f} rad."
+                if s["rotate_turn_rad"] else ""), "",
              "| episode | target | success | failure | first close: step | offset x, y, z (cm) | expert gripper | expert phase | goal gap near (cm) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:

@@ -200,6 +200,20 @@ def test_grasp_yaw_is_the_nearest_safe_one(env):
         assert abs(np.angle(np.exp(2j * (yaw - s.ee_yaw)))) / 2 <= nearest + 1e-6
 
 
+@pytest.mark.parametrize("target,seed", [("milk", 2), ("bread", 9)])
+def test_putdown_always_turns_counter_clockwise(env, target, seed):
+    """The sense of the put-down's turn does not depend on the start pose (which a policy no longer
+    sees once the target is lifted): counter-clockwise, a quarter turn, and the task succeeds."""
+    expert, monitor = _start(env, "putdown", target, seed)
+    lo, hi = expert.turnable
+    start = expert.start_obj_yaw
+    _run(env, expert, monitor)
+    assert not expert.failed and monitor.success, (expert.failure, monitor.last)
+    turned = float(np.angle(np.exp(1j * (expert.object_yaw(target) - start))))
+    assert 0.9 < turned < 2.2, turned  # counter-clockwise, about a quarter turn
+    assert lo <= expert.near_home(expert.plan.info["grasp_yaw"]) <= hi
+
+
 def test_goal_depends_on_state_not_time(env):
     """The same simulator state gives the same goal: asked twice, asked again after the episode
     went on and the state was restored, and asked of a fresh expert."""

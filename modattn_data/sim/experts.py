@@ -65,8 +65,10 @@ layout when the expert starts, for the most clearance; the push line follows the
 * approach, otherwise — ``rise`` / ``above`` / ``align`` / ``lower`` as above, to the point behind
   the target at push height (behind it, sideways corrections happen at push height).
 
-Put-down (``PutDownExpert``; the target yaw is its start yaw ± a quarter turn, whichever leaves the
-wrist nearer home; the target goes back down on its start spot).
+Put-down (``PutDownExpert``; the target yaw is its start yaw plus a quarter turn, counter-clockwise
+in every episode — a sense that depended on the start pose would be one a policy cannot see once the
+target is lifted; the grasp yaw is one from which the wrist has that quarter turn within its range
+(`turnable`); the target goes back down on its start spot).
 
 * held: ``release`` (turned to within 0.1 rad and its bottom within 1 cm of the table: open);
   firm: ``lift`` (less than 5 cm up with turning left: straight up), ``rotate`` (towards the
@@ -117,6 +119,7 @@ DONE_HOLD = 5  # steps the task condition must hold before done()
 MAX_STEPS = {"pick": 300, "push": 320, "putdown": 450}
 MAX_REACH = 0.85  # m, horizontal distance from the base beyond which the expert gives up
 MAX_TILT = np.deg2rad(25)
+WRIST_MARGIN = 0.2  # rad: the put-down's turn stays this far inside the last arm joint's range
 # m: room between the open fingers' path and the neighbouring objects that makes a grasp yaw
 # acceptable; of the acceptable ones the expert takes the one the fingers reach with the smallest turn.
 SAFE_CLEARANCE = 0.02
@@ -594,14 +597,54 @@ class PutDownExpert(PickExpert):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.lifted = False
+        self.turnable = self._turnable_yaws()
+
+    def _turnable_yaws(self) -> tuple[float, float]:
+        """The finger yaws (low, high; unwrapped about the home yaw) from which the wrist can turn a
+        quarter turn counter-clockwise within the last arm joint's range, `WRIST_MARGIN` to spare:
+        from that range and the finger yaw's rate in that joint, on a scratch copy of the model's
+        data at the robot's initial joint positions."""
+        env, robot = self.env, self.env.robots[0]
+        model = env.sim.model._model
+        idx = list(robot._ref_joint_pos_indexes)
+        jid = env.sim.model.joint_name2id(robot.robot_joints[-1])
+        if not model.jnt_limited[jid]:
+            return -np.inf, np.inf
+        data = mujoco.MjData(model)
+        data.qpos[:] = env.sim.data.qpos
+        data.qpos[idx] = robot.init_qpos
+        sid = robot.eef_site_id["right"]
+        base_rot = env.base_pose[:3, :3]
+
+        def finger_yaw(q: float) -> float:
+            data.qpos[idx[-1]] = q
+            mujoco.mj_kinematics(model, data)
+            f = base_rot.T @ data.site_xmat[sid].reshape(3, 3) @ self.finger_axis_site
+            return float(np.arctan2(f[1], f[0]))
+
+        q0 = float(robot.init_qpos[-1])
+        rate = wrap_angle(finger_yaw(q0 + 0.1) - finger_yaw(q0)) / 0.1  # about +-1: the finger yaw follows the joint
+        lo, hi = (float(v) for v in model.jnt_range[jid])
+        # finger yaw at joint position q: home_yaw + rate * (q - q0)
+        ends = sorted(self.home_yaw + rate * (q - q0) for q in (lo + WRIST_MARGIN, hi - WRIST_MARGIN))
+        return ends[0], ends[1] - self.turn
+
+    def near_home(self, yaw: float) -> float:
+        """Of ``yaw + k*pi`` (the fingers are symmetric under a half turn), the one in `turnable`,
+        the nearest a quarter turn's half short of home (so that the turn ends about as far past the
+        home yaw as it started before it); where none is in it, the one nearest it."""
+        lo, hi = self.turnable
+        aim = float(np.clip(self.home_yaw - self.turn / 2, lo, hi))
+        options = yaw + np.pi * np.arange(-3, 4)
+        inside = options[(options >= lo) & (options <= hi)]
+        pool = inside if inside.size else options[[int(np.argmin(np.maximum(lo - options, options - hi)))]]
+        return float(pool[int(np.argmin(np.abs(pool - aim)))])
 
     def turn_left(self, s: State) -> float:
-        """Object yaw still to turn (signed), towards the start yaw ± a quarter turn: the one that
-        leaves the wrist nearer its home yaw (constant while the grasp holds)."""
-        options = [self.start_obj_yaw + self.turn, self.start_obj_yaw - self.turn]
-        deltas = [wrap_angle(o - s.obj_yaw) for o in options]
-        costs = [abs(s.ee_yaw + dl - self.home_yaw) for dl in deltas]
-        return float(deltas[int(np.argmin(costs))])
+        """Object yaw still to turn, towards the start yaw plus a quarter turn: always counter-
+        clockwise, so that the sense of the turn is the same in every state a policy can see (a
+        sense chosen per episode, from the start pose it no longer sees, is not)."""
+        return wrap_angle(self.start_obj_yaw + self.turn - s.obj_yaw)
 
     def turned(self, s: State) -> float:
         return abs(wrap_angle(s.obj_yaw - self.start_obj_yaw))
