@@ -126,6 +126,22 @@ def test_recovers_when_the_target_moves_after_the_approach(env, task, target, se
     assert monitor.success, monitor.last
 
 
+def _picks_without_rising(env, expert, monitor, start_z: float) -> None:
+    """From here the expert grasps without going back up (no ``rise`` or ``lower`` phase, the grip
+    site never above `start_z` + 5 mm), then lifts the target: the pick succeeds."""
+    n_phases, top_z = len(expert.plan.info["phases"]), start_z
+    while not expert.done() and expert.phase not in ("lift", "hold"):
+        env.step(expert.to_controller(expert.goal()))
+        monitor.update(env)
+        top_z = max(top_z, _ee(env)[2])
+    later = [p for _, p in expert.plan.info["phases"][n_phases:]]
+    assert "rise" not in later and "lower" not in later, later
+    assert top_z < start_z + 0.005
+    _run(env, expert, monitor)
+    assert not expert.failed
+    assert monitor.success, monitor.last
+
+
 def test_off_centre_low_goes_on_to_the_grasp_point(env):
     """A grip site brought down 3 cm off the target's axis across the closing axis (the target still
     between the open pads), as a policy leaves it: the expert corrects on the way down (``centre``)
@@ -143,18 +159,7 @@ def test_off_centre_low_goes_on_to_the_grasp_point(env):
     assert abs(float((s.obj[:2] - s.ee[:2]) @ side)) > 0.025 and not s.touched
     assert expert.pads_clear(s, expert.best_grasp_yaw(expert.finger_reach, s))
     assert expert.decide(s)[0] == "centre"
-    start_z, n_phases = s.ee[2], len(expert.plan.info["phases"])
-    top_z = start_z
-    while not expert.done() and expert.phase not in ("lift", "hold"):
-        env.step(expert.to_controller(expert.goal()))
-        monitor.update(env)
-        top_z = max(top_z, _ee(env)[2])
-    later = [p for _, p in expert.plan.info["phases"][n_phases:]]
-    assert "rise" not in later and "lower" not in later, later
-    assert top_z < start_z + 0.005
-    _run(env, expert, monitor)
-    assert not expert.failed
-    assert monitor.success, monitor.last
+    _picks_without_rising(env, expert, monitor, s.ee[2])
 
 
 def test_a_pad_over_the_edge_slides_off_it_in_place(env):
@@ -173,18 +178,7 @@ def test_a_pad_over_the_edge_slides_off_it_in_place(env):
     s = expert.read_state()
     assert expert.pad_room(s, s.ee_yaw) < 0, "the nearer pad should be over the target's edge"
     assert expert.decide(s)[0] == "shift"
-    start_z, n_phases = s.ee[2], len(expert.plan.info["phases"])
-    top_z = start_z
-    while not expert.done() and expert.phase not in ("lift", "hold"):
-        env.step(expert.to_controller(expert.goal()))
-        monitor.update(env)
-        top_z = max(top_z, _ee(env)[2])
-    later = [p for _, p in expert.plan.info["phases"][n_phases:]]
-    assert "rise" not in later and "lower" not in later, later
-    assert top_z < start_z + 0.005
-    _run(env, expert, monitor)
-    assert not expert.failed
-    assert monitor.success, monitor.last
+    _picks_without_rising(env, expert, monitor, s.ee[2])
 
 
 def test_grasp_yaw_is_the_nearest_safe_one(env):
