@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import shlex
 import subprocess
 import sys
@@ -211,8 +212,15 @@ def check_results(path: Path, expected: dict, experiment: str) -> dict:
 
 
 def shown(cmd: str) -> str:
-    """A command line as a user in the repository types it: paths relative to it, no venv prefix."""
-    return cmd.replace(str(Path(sys.executable).parent) + "/", "").replace(str(ROOT) + "/", "")
+    """A command line as a user in the repository types it: paths relative to it, no venv prefix; a
+    long ``--dataset.episodes`` list shortened (the JSON next to the report keeps the whole command)."""
+    cmd = cmd.replace(str(Path(sys.executable).parent) + "/", "").replace(str(ROOT) + "/", "")
+
+    def short(m: re.Match) -> str:
+        eps = m.group(1).split(",")
+        return m.group(0) if len(eps) <= 8 else f"--dataset.episodes=[{','.join(eps[:3])},…,{eps[-1]}] ({len(eps)} episodes)"
+
+    return re.sub(r"--dataset\.episodes=\[([0-9, ]+)\]", short, cmd)
 
 
 def machine() -> str:

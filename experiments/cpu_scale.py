@@ -26,7 +26,11 @@ Steps:
             reactive expert labels every frame, the episodes are merged into the recordings so far
             (`lerobot-edit-dataset --operation.type=merge`; a recording of an earlier `record` is first
             copied into the current format by `modattn-data upgrade`), labelled, and training
-            continues from the checkpoint for `--dagger-steps` steps;
+            continues from the checkpoint for `--dagger-steps` steps. When a task's expert changed,
+            `--refresh-task T --refresh-round K` replaces T's earlier episodes: round K also records
+            `--refresh-episodes` new demonstrations of T (with `--noise`), and from round K on
+            training leaves out the episodes of T recorded before round K (`lerobot-train
+            --dataset.episodes`): their labels are the old expert's;
 * eval    — `modattn-data eval --workers --resume` of each stage's checkpoint (base, dagger_1, ...),
             `--eval-episodes-per-task` per task, new layouts, held-out phrasings, the same episodes
             for every stage; with `--eval-ensemble` also the final checkpoint with temporal
@@ -50,10 +54,12 @@ ROOT = Path(__file__).resolve().parents[1]
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
 
-from experiments.common import TRAIN_ENV, StepLog, git_commit, machine, resume_train_cmd, shown, tracking_off  # noqa: E402
+from experiments.common import TRAIN_ENV, StepLog, check_at_least, dataset_info, git_commit, machine, resume_train_cmd, shown, tracking_off  # noqa: E402
 from modattn_data.cli import echo, run_command  # noqa: E402
 from modattn_data.config import parse_config  # noqa: E402
+from modattn_data.contract import TASK_NAMES  # noqa: E402
 from modattn_data.errors import ConfigError  # noqa: E402
+from modattn_data.record.episodes import episodes_of_tasks  # noqa: E402
 from modattn_data.runner import bin_path  # noqa: E402
 
 logger = logging.getLogger("modattn.experiments.cpu_scale")
@@ -93,6 +99,12 @@ class CpuScaleConfig:
     dagger_episodes: int = 90
     dagger_beta: float = 0.5
     dagger_steps: int = 2000
+    # A task whose earlier episodes are replaced at DAgger round --refresh-round (its expert changed,
+    # so their action labels are stale): that round records --refresh-episodes new demonstrations
+    # of it, and training from then on leaves out its episodes recorded before that round.
+    refresh_task: str = ""
+    refresh_round: int = 0
+    refresh_episodes: int = 200
     eval_episodes_per_task: int = 30
     # Also evaluate the final checkpoint with ACT's temporal ensembling (n_action_steps 1).
     eval_ensemble: bool = False
@@ -120,6 +132,13 @@ class CpuScaleConfig:
             raise ConfigError(f"--dagger-rounds must be >= 0, got {self.dagger_rounds}")
         if not 0.0 <= self.dagger_beta <= 1.0:
             raise ConfigError(f"--dagger-beta must be in [0, 1], got {self.dagger_beta}")
+        if self.refresh_task:
+            if self.refresh_task not in TASK_NAMES:
+                raise ConfigError(f"--refresh-task must be one of {', '.join(TASK_NAMES)}, got {self.refresh_task!r}")
+            if not 1 <= self.refresh_round <= self.dagger_rounds:
+                raise ConfigError(f"--refresh-round must be a DAgger round, 1..{self.dagger_rounds} "
+                                  f"(--dagger-rounds {self.dagger_rounds}), got {self.refresh_round}")
+            check_at_least({"refresh_episodes": self.refresh_episodes}, 1)
         stages = self.stages()
         if self.ship_stage and self.ship_stage not in stages:
             raise ConfigError(f"--ship-stage must be one of {', '.join(stages)} (with --dagger-rounds {self.dagger_rounds}), "
@@ -145,6 +164,7 @@ class Experiment:
         self.labeled = self.out / "data" / f"{cfg.robot}_all_labeled"
         self.heldout = self.out / "data" / f"{cfg.robot}_heldout"
         self.heldout_labeled = self.out / "data" / f"{cfg.robot}_heldout_labeled"
+        self.upgraded = self.data.with_name(self.data.name + "_upgraded")
 
     # -- bookkeeping ----------------------------------------------------------------------------
     @property
@@ -156,17 +176,20 @@ class Experiment:
             full: list[str] | None = None) -> None:
         self.log.run(name, cmd, done, env, full)
 
-    def train(self, name: str, root: Path, out_dir: Path, steps: int, init: Path | None = None) -> None:
+    def train(self, name: str, root: Path, out_dir: Path, steps: int, init: Path | None = None,
+              episodes: list[int] | None = None) -> None:
         """lerobot-train into `out_dir`, or its --resume where an interrupted one left a checkpoint."""
-        full = self.train_cmd(root, out_dir, steps, init)
+        full = self.train_cmd(root, out_dir, steps, init, episodes)
         self.run(name, resume_train_cmd(out_dir, steps, bin_path("lerobot-train")) or full,
                  done=self._done_training(out_dir, steps), env=TRAIN_ENV, full=full)
 
     def train_dir(self, stage: str = "base") -> Path:
         return self.out / "train" / stage
 
-    def train_cmd(self, root: Path, out_dir: Path, steps: int, init: Path | None = None) -> list[str]:
-        """The lerobot-train command of a training from scratch (`init` None) or from `init`."""
+    def train_cmd(self, root: Path, out_dir: Path, steps: int, init: Path | None = None,
+                  episodes: list[int] | None = None) -> list[str]:
+        """The lerobot-train command of a training from scratch (`init` None) or from `init`, on the
+        `episodes` of `root` (None: all)."""
         cmd = [bin_path("lerobot-train")]
         cmd += [f"--policy.path={init}"] if init is not None else ["--policy.type=modattn", "--policy.preset=small",
                                                                    f"--policy.image_size={self.cfg.camera_size}"]
@@ -176,6 +199,8 @@ class Experiment:
                 f"--steps={steps}", f"--batch_size={self.cfg.batch_size}", f"--num_workers={self.cfg.num_workers}",
                 f"--save_freq={min(self.cfg.save_freq, steps)}", f"--log_freq={max(1, min(200, steps // 20))}",
                 f"--seed={self.cfg.seed}", f"--output_dir={out_dir}", f"--job_name=cpu_scale_{out_dir.name}"]
+        if episodes is not None:
+            cmd.append("--dataset.episodes=[" + ",".join(map(str, episodes)) + "]")
         if init is None:
             cmd += ["--policy.curriculum_max_steps=300", f"--policy.augment_shift={self.cfg.augment_shift}",
                     f"--policy.n_action_steps={self.cfg.n_action_steps}"]
@@ -238,10 +263,9 @@ class Experiment:
         root = self.data  # the recordings so far (unlabelled); merged, then labelled, each round
         if needs_upgrade(json.loads((root / "meta" / "info.json").read_text())["features"]):
             # recorded by an earlier `record` (no sim.driver): upgraded so that it merges with DAgger data
-            upgraded = root.with_name(root.name + "_upgraded")
-            self.run("upgrade", [self.mdata, "upgrade", "--root", str(root), "--out", str(upgraded)],
-                     done=upgraded / "meta" / "info.json")
-            root = upgraded
+            self.run("upgrade", [self.mdata, "upgrade", "--root", str(root), "--out", str(self.upgraded)],
+                     done=self.upgraded / "meta" / "info.json")
+            root = self.upgraded
         for k in range(1, c.dagger_rounds + 1):
             raw = self.out / "data" / f"dagger_{k}"
             merged = self.out / "data" / f"train_round_{k}"
@@ -252,16 +276,51 @@ class Experiment:
                                             "--workers", str(c.workers), "--seed", str(100 + k), "--policy", str(init),
                                             "--beta", str(c.dagger_beta), "--quiet"],
                      done=raw / "meta" / "info.json")
+            parts = [root, raw]
+            if c.refresh_task and k == c.refresh_round:
+                fresh = self.refresh_data(k)
+                cmd = [self.mdata, "record", "--robot", c.robot, "--task", c.refresh_task,
+                       "--episodes", str(c.refresh_episodes), "--root", str(fresh), "--repo-id", REPO_ID,
+                       "--camera-size", str(c.camera_size), "--workers", str(c.workers), "--seed", str(200 + k),
+                       "--noise", c.noise, "--quiet"]
+                resume = fresh.exists() or Path(str(fresh) + ".shards").exists()
+                self.run(f"dagger_{k}_refresh_record", cmd + ["--resume"] if resume else cmd,
+                         done=fresh / "meta" / "info.json", full=cmd)
+                parts.append(fresh)
             self.run(f"dagger_{k}_merge", [bin_path("lerobot-edit-dataset"), f"--new_repo_id={REPO_ID}",
                                            f"--new_root={merged}", "--operation.type=merge",
-                                           f"--operation.repo_ids=[{REPO_ID}, {REPO_ID}]",
-                                           f"--operation.roots=[{root}, {raw}]"],
+                                           f"--operation.repo_ids=[{', '.join([REPO_ID] * len(parts))}]",
+                                           f"--operation.roots=[{', '.join(map(str, parts))}]"],
                      done=merged / "meta" / "info.json")
             self.run(f"dagger_{k}_label", [self.mdata, "label", "--root", str(merged), "--out", str(lab)],
                      done=lab / "meta" / "info.json")
             out_dir = self.train_dir(f"dagger_{k}")
-            self.train(f"dagger_{k}_train", lab, out_dir, c.dagger_steps, init=init)
+            self.train(f"dagger_{k}_train", lab, out_dir, c.dagger_steps, init=init, episodes=self.train_episodes(k))
             init, root = out_dir / "checkpoints" / "last" / "pretrained_model", merged
+
+    def round_data(self, k: int) -> Path:
+        """The recordings (unlabelled) after DAgger round `k`; 0: the first recording (upgraded where
+        it had to be for merging)."""
+        if k == 0:
+            return self.upgraded if (self.upgraded / "meta" / "info.json").exists() else self.data
+        return self.out / "data" / f"train_round_{k}"
+
+    def refresh_data(self, k: int) -> Path:
+        return self.out / "data" / f"refresh_{k}"
+
+    def stale_episodes(self) -> list[int]:
+        """The episodes of --refresh-task recorded before round --refresh-round (the same indices in
+        every later round's merge, which appends)."""
+        c = self.cfg
+        return episodes_of_tasks(self.round_data(c.refresh_round - 1), [c.refresh_task])
+
+    def train_episodes(self, k: int) -> list[int] | None:
+        """The episodes round `k` trains on: None (all) before --refresh-round, else all but the stale ones."""
+        c = self.cfg
+        if not c.refresh_task or k < c.refresh_round:
+            return None
+        stale = set(self.stale_episodes())
+        return [i for i in range(dataset_info(self.round_data(k))["total_episodes"]) if i not in stale]
 
     def eval_runs(self, every_ensemble: bool = False) -> list[tuple[str, str, Path, list[str]]]:
         """(step name, label, output folder, extra eval options) of the evaluations: the checkpoint of
@@ -364,7 +423,29 @@ def collect(exp: Experiment) -> dict:
         "offline_heldout": offline,
         "closed_vs_offline_TAR3D": (closed.get("TAR3D_cm") / off_cm["TAR3D"]) if closed.get("TAR3D_cm") and off_cm.get("TAR3D") else None,
         "offline_cm": off_cm,
+        "refresh": refresh_facts(exp),
     }
+
+
+def refresh_facts(exp: Experiment) -> dict | None:
+    """What --refresh-task replaced: the task, the round, the stale episodes left out from then on,
+    the new demonstrations recorded."""
+    c = exp.cfg
+    if not c.refresh_task or dataset_info(exp.round_data(c.refresh_round - 1)) is None:
+        return None
+    fresh = dataset_info(exp.refresh_data(c.refresh_round))
+    return {"task": c.refresh_task, "round": c.refresh_round, "stale_episodes_left_out": len(exp.stale_episodes()),
+            "new_demonstrations": fresh["total_episodes"] if fresh else None}
+
+
+def refresh_lines(refresh: dict | None) -> list[str]:
+    """The report's sentence on --refresh-task (none without it)."""
+    if not refresh:
+        return []
+    return [f"Round {refresh['round']} replaced the {refresh['stale_episodes_left_out']} {refresh['task']} episodes recorded "
+            f"before it (labelled by an earlier expert) with {refresh['new_demonstrations']} new demonstrations "
+            f"(`--refresh-task {refresh['task']} --refresh-round {refresh['round']}`); from that round on training leaves "
+            "the old ones out (`--dataset.episodes`)."]
 
 
 def _pct(x: float | None) -> str:
@@ -385,6 +466,7 @@ def write_report(exp: Experiment, results_dir: Path) -> tuple[Path, Path]:
         f"Recording: {data['recording']['episodes']} episodes, {data['recording']['frames']} frames at "
         f"{c.camera_size} px, `--noise {c.noise}`, seed {c.seed}. Training: ModAttn small preset, {c.steps} steps of "
         f"batch {c.batch_size}, cosine schedule from lr {c.lr}. DAgger rounds: {c.dagger_rounds}.",
+        *refresh_lines(data.get("refresh")),
         "",
         "## Steps",
         "",
@@ -460,12 +542,14 @@ def write_checkpoint_readme(exp: Experiment, dst: Path) -> None:
         "",
     ]
     for k in range(1, c.stages().index(c.shipped_stage) + 1):  # the rounds up to the shipped stage
-        names = [f"dagger_{k}_record", "upgrade" if k == 1 else None, f"dagger_{k}_merge", f"dagger_{k}_label",
-                 f"dagger_{k}_train"]
+        names = [f"dagger_{k}_record", "upgrade" if k == 1 else None, f"dagger_{k}_refresh_record",
+                 f"dagger_{k}_merge", f"dagger_{k}_label", f"dagger_{k}_train"]
         cmds = [shown(exp.state[n]["command"]) for n in names if n and "command" in exp.state.get(n, {})]
+        refresh = data.get("refresh")
         lines += [f"DAgger round {k} (commit {step_commit(f'dagger_{k}_record')}): the previous checkpoint drove "
                   f"{c.dagger_episodes} episodes with the expert labelling every frame (beta {c.dagger_beta}); "
                   "they were merged into the recordings so far, labelled, and training went on:", "",
+                  *(refresh_lines(refresh) + [""] if refresh and k == refresh["round"] else []),
                   *("    " + cmd for cmd in cmds), ""]
     if c.ship_ensemble:
         lines += [f"Its config.json plays the actions with ACT's temporal ensembling (`n_action_steps` 1, "

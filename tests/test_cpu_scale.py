@@ -87,3 +87,46 @@ def test_ship_stage(tmp_path):
     assert data["shipped_stage"] == "base" and data["shipped_eval"]["successes"] == 6
     assert data["eval"]["successes"] == 4  # the last stage's
     assert "Shipped by the `ship` step: the base checkpoint, 6/12 (50.0%) above." in md.read_text()
+
+
+def _dataset(root: Path, tasks: list[int]) -> None:
+    """A dataset folder with one frame per episode of the given task indices (data + info.json)."""
+    import pandas as pd
+
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    (root / "meta").mkdir()
+    pd.DataFrame({"episode_index": range(len(tasks)), "sim.task_index": [[t] for t in tasks]}).to_parquet(
+        root / "data" / "chunk-000" / "file-000.parquet")
+    (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": len(tasks), "total_frames": len(tasks)}))
+
+
+def test_refresh_leaves_out_the_stale_episodes_of_the_task(tmp_path):
+    """--refresh-task putdown --refresh-round 2: the put-down episodes recorded before round 2 are
+    left out of round 2's and later rounds' training (the merges append, so their indices stay);
+    round 1 trains on everything; the report says what was replaced."""
+    for bad, match in [({"refresh_task": "place"}, "--refresh-task must be one of pick, push, putdown"),
+                       ({"refresh_task": "putdown", "refresh_round": 3}, "--refresh-round must be a DAgger round, 1..2"),
+                       ({"refresh_task": "putdown", "refresh_round": 1, "refresh_episodes": 0}, "--refresh-episodes must be >= 1")]:
+        with pytest.raises(ConfigError, match=match):
+            CpuScaleConfig(out=str(tmp_path / "run"), dagger_rounds=2, **bad).validate()
+    cfg = CpuScaleConfig(out=str(tmp_path / "run"), dagger_rounds=3, refresh_task="putdown", refresh_round=2,
+                         results=str(tmp_path / "res"))
+    cfg.validate()
+    exp = Experiment(cfg)
+    data = exp.out / "data"
+    _dataset(data / "panda_all", [0, 1, 2, 0, 1, 2])
+    _dataset(data / "train_round_1", [0, 1, 2, 0, 1, 2, 2, 0])  # + round 1's DAgger episodes
+    _dataset(data / "refresh_2", [2, 2, 2])
+    _dataset(data / "train_round_2", [0, 1, 2, 0, 1, 2, 2, 0, 1, 2, 2, 2, 2])  # + DAgger 2 + refresh
+    _dataset(data / "train_round_3", [0, 1, 2, 0, 1, 2, 2, 0, 1, 2, 2, 2, 2, 0, 1])
+    assert exp.train_episodes(1) is None
+    assert exp.stale_episodes() == [2, 5, 6]
+    assert exp.train_episodes(2) == [0, 1, 3, 4, 7, 8, 9, 10, 11, 12]
+    assert exp.train_episodes(3) == [0, 1, 3, 4, *range(7, 15)]
+    cmd = exp.train_cmd(data / "train_round_2_labeled", exp.train_dir("dagger_2"), 10, init=exp.train_dir("dagger_1"),
+                        episodes=exp.train_episodes(2))
+    assert cmd[-1] == "--dataset.episodes=[0,1,3,4,7,8,9,10,11,12]"
+    md, js = write_report(exp, Path(cfg.results))
+    assert json.loads(js.read_text())["refresh"] == {"task": "putdown", "round": 2, "stale_episodes_left_out": 3,
+                                                     "new_demonstrations": 3}
+    assert "Round 2 replaced the 3 putdown episodes recorded before it" in md.read_text()
