@@ -1,7 +1,8 @@
 """The paper's comparison table at our scale: BC-Z, ModAttn and ModAttn's two ablations, trained and
 evaluated on the same labelled dataset, each with several training seeds.
 
-    python experiments/compare.py --data runs/cpu_scale/data/panda_all_labeled     # every step, cpu scale
+    python experiments/compare.py --out runs/compare                                # every step, cpu scale (records its data)
+    python experiments/compare.py --data runs/X/data/panda_all_labeled              # on an existing labelled recording
     python experiments/compare.py --data D_labeled --dry-run                        # print the commands
     python experiments/compare.py --step train --variants bcz modattn --seeds 0     # one step, a subset
     python experiments/compare.py --scale paper --out runs/compare_paper            # GPU, records its own data
