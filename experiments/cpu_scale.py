@@ -207,6 +207,12 @@ class Experiment:
         return cmd
 
     @staticmethod
+    def _started(root: Path) -> bool:
+        """Whether a `modattn-data record` into `root` was started (its dataset or its shards exist):
+        then it is continued with --resume."""
+        return root.exists() or Path(str(root) + ".shards").exists()
+
+    @staticmethod
     def _done_training(out_dir: Path, steps: int) -> Path:
         return out_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "config.json"
 
@@ -216,7 +222,7 @@ class Experiment:
         cmd = [self.mdata, "record", "--robot", c.robot, "--task", "all", "--episodes", str(c.episodes),
                "--root", str(self.data), "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
                "--workers", str(c.workers), "--seed", str(c.seed), "--noise", c.noise, "--quiet"]
-        if self.data.exists() or Path(str(self.data) + ".shards").exists():
+        if self._started(self.data):
             cmd.append("--resume")
         done = self.data / "meta" / "info.json"
         if done.exists() and json.loads(done.read_text())["total_episodes"] < c.episodes:
@@ -283,8 +289,7 @@ class Experiment:
                        "--episodes", str(c.refresh_episodes), "--root", str(fresh), "--repo-id", REPO_ID,
                        "--camera-size", str(c.camera_size), "--workers", str(c.workers), "--seed", str(200 + k),
                        "--noise", c.noise, "--quiet"]
-                resume = fresh.exists() or Path(str(fresh) + ".shards").exists()
-                self.run(f"dagger_{k}_refresh_record", cmd + ["--resume"] if resume else cmd,
+                self.run(f"dagger_{k}_refresh_record", cmd + ["--resume"] if self._started(fresh) else cmd,
                          done=fresh / "meta" / "info.json", full=cmd)
                 parts.append(fresh)
             self.run(f"dagger_{k}_merge", [bin_path("lerobot-edit-dataset"), f"--new_repo_id={REPO_ID}",
