@@ -24,8 +24,9 @@ Steps:
             closed-loop TAR3D is compared with;
 * dagger  — `--dagger-rounds` rounds: the latest checkpoint drives (`record --policy --beta`), the
             reactive expert labels every frame, the episodes are merged into the recordings so far
-            (`lerobot-edit-dataset --operation.type=merge`; a recording of an earlier `record` is first
-            copied into the current format by `modattn-data upgrade`), labelled, and training
+            (`lerobot-edit-dataset --operation.type=merge`; a recording of an earlier `record` — the
+            recordings so far included — is first copied into the current data contract by
+            `modattn-data upgrade`), labelled, and training
             continues from the checkpoint for `--dagger-steps` steps. When a task's expert changed,
             `--refresh-task T --refresh-round K` replaces T's earlier episodes: round K also records
             `--refresh-episodes` new demonstrations of T (with `--noise`), and from round K on
@@ -60,6 +61,7 @@ from modattn_data.config import parse_config  # noqa: E402
 from modattn_data.contract import TASK_NAMES  # noqa: E402
 from modattn_data.errors import ConfigError  # noqa: E402
 from modattn_data.record.episodes import episodes_of_tasks  # noqa: E402
+from modattn_data.record.upgrade import needs_upgrade  # noqa: E402
 from modattn_data.runner import bin_path  # noqa: E402
 
 logger = logging.getLogger("modattn.experiments.cpu_scale")
@@ -262,16 +264,9 @@ class Experiment:
                  done=result)
 
     def dagger(self) -> None:
-        from modattn_data.record.upgrade import needs_upgrade
-
         c = self.cfg
         init = self.train_dir("base") / "checkpoints" / "last" / "pretrained_model"
-        root = self.data  # the recordings so far (unlabelled); merged, then labelled, each round
-        if needs_upgrade(json.loads((root / "meta" / "info.json").read_text())["features"]):
-            # recorded by an earlier `record` (no sim.driver): upgraded so that it merges with DAgger data
-            self.run("upgrade", [self.mdata, "upgrade", "--root", str(root), "--out", str(self.upgraded)],
-                     done=self.upgraded / "meta" / "info.json")
-            root = self.upgraded
+        root = self.round_data(0)  # the recordings so far (unlabelled); merged, then labelled, each round
         for k in range(1, c.dagger_rounds + 1):
             raw = self.out / "data" / f"dagger_{k}"
             merged = self.out / "data" / f"train_round_{k}"
@@ -292,6 +287,8 @@ class Experiment:
                 self.run(f"dagger_{k}_refresh_record", cmd + ["--resume"] if self._started(fresh) else cmd,
                          done=fresh / "meta" / "info.json", full=cmd)
                 parts.append(fresh)
+            if not (merged / "meta" / "info.json").exists():
+                parts = [self.current(part, k) for part in parts]
             self.run(f"dagger_{k}_merge", [bin_path("lerobot-edit-dataset"), f"--new_repo_id={REPO_ID}",
                                            f"--new_root={merged}", "--operation.type=merge",
                                            f"--operation.repo_ids=[{', '.join([REPO_ID] * len(parts))}]",
@@ -302,6 +299,17 @@ class Experiment:
             out_dir = self.train_dir(f"dagger_{k}")
             self.train(f"dagger_{k}_train", lab, out_dir, c.dagger_steps, init=init, episodes=self.train_episodes(k))
             init, root = out_dir / "checkpoints" / "last" / "pretrained_model", merged
+
+    def current(self, root: Path, k: int) -> Path:
+        """`root`, or its copy in the current data contract (`modattn-data upgrade`, step
+        `dagger_<k>_upgrade_<name>`; `upgrade` for the first recording) where an earlier `record`
+        wrote it: only recordings of one contract merge."""
+        if not needs_upgrade(json.loads((root / "meta" / "info.json").read_text())["features"]):
+            return root
+        out = self.upgraded if root == self.data else root.with_name(root.name + "_upgraded")
+        self.run("upgrade" if root == self.data else f"dagger_{k}_upgrade_{root.name}",
+                 [self.mdata, "upgrade", "--root", str(root), "--out", str(out)], done=out / "meta" / "info.json")
+        return out
 
     def round_data(self, k: int) -> Path:
         """The recordings (unlabelled) after DAgger round `k`; 0: the first recording (upgraded where
@@ -547,7 +555,8 @@ def write_checkpoint_readme(exp: Experiment, dst: Path) -> None:
         "",
     ]
     for k in range(1, c.stages().index(c.shipped_stage) + 1):  # the rounds up to the shipped stage
-        names = [f"dagger_{k}_record", "upgrade" if k == 1 else None, f"dagger_{k}_refresh_record",
+        upgrades = sorted(n for n in exp.state if n.startswith(f"dagger_{k}_upgrade_"))
+        names = [f"dagger_{k}_record", f"dagger_{k}_refresh_record", "upgrade" if k == 1 else None, *upgrades,
                  f"dagger_{k}_merge", f"dagger_{k}_label", f"dagger_{k}_train"]
         cmds = [shown(exp.state[n]["command"]) for n in names if n and "command" in exp.state.get(n, {})]
         refresh = data.get("refresh")

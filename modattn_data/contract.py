@@ -29,8 +29,10 @@ IMAGE_PREFIX_KEY = "observation.images."
 STATE = "observation.state"
 ACTION = "action"
 # The action: an absolute grip-site goal in the robot base frame; roll/pitch/yaw are extrinsic xyz
-# Euler angles in radians; gripper -1 open, +1 closed.
+# Euler angles in radians, the yaw continuous: in [low, low + 2pi), the recording metadata's
+# ACTION_YAW_RANGE (within pi of the arm's home yaw); gripper -1 open, +1 closed.
 ACTION_NAMES: tuple[str, ...] = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
+ACTION_YAW_RANGE = "action_yaw_range"  # key of the recording metadata: [low, high) of the action's yaw, rad
 GRIPPER_STATE_NAME = "gripper"  # last entry of observation.state: opening, normalised 0 closed .. 1 open
 SIM_EE_POS = "sim.ee_pos"
 SIM_OBJECT_POS = "sim.object_pos"

@@ -66,6 +66,7 @@ from modattn_data.cli import echo
 from modattn_data.config import parse_config
 from modattn_data.contract import (
     ACTION_NAMES,
+    ACTION_YAW_RANGE,
     CAMERA_SIZE_BOUNDS,
     CONTROL_FREQ,
     DRIVER_EXPERT,
@@ -93,6 +94,7 @@ from modattn_data.record.video_codecs import (
     quiet_ffmpeg_log,
     rgb_encoder,
 )
+from modattn_data.sim.experts import action_yaw_range, yaw_range_meta
 from modattn_data.sim.instructions import generate
 from modattn_data.sim.noise import NoiseSpec
 from modattn_data.sim.options import check_scene_options
@@ -106,8 +108,11 @@ PROGRESS_POLL_S = 0.5
 ENCODER_QUEUE_FRAMES = 10_000  # frames an episode may queue for the video encoder (8 min at 20 Hz)
 ENDINGS = ("done", "step_cap", "no_sound_action")  # how an episode ended (see `dagger.run_dagger_episode`)
 EPISODE_COUNTS_FILE = "meta/modattn_episode.json"  # an episode dataset's counts, while it waits in its shard
-ACTION_DEFINITION = ("absolute grip-site goal [x, y, z, roll, pitch, yaw (extrinsic xyz, rad), gripper "
-                     "(-1 open, +1 closed)] in the robot base frame")
+ACTION_DEFINITION = ("absolute grip-site goal [x, y, z, roll, pitch, yaw (extrinsic xyz, rad; yaw in "
+                     f"{ACTION_YAW_RANGE}), gripper (-1 open, +1 closed)] in the robot base frame")
+# The definition before the yaw was made continuous (an Euler yaw in (-pi, pi]): `upgrade` re-wraps it.
+WRAPPED_YAW_ACTION_DEFINITION = ("absolute grip-site goal [x, y, z, roll, pitch, yaw (extrinsic xyz, rad), "
+                                 "gripper (-1 open, +1 closed)] in the robot base frame")
 FRAME_DEFINITION = "robot base (robot0_base body), metres"
 
 
@@ -371,6 +376,7 @@ class EpisodeRecorder:
             "fps": int(env.control_freq),
             "objects": list(OBJECT_NAMES),
             "action": ACTION_DEFINITION,
+            ACTION_YAW_RANGE: yaw_range_meta(action_yaw_range(env)),
             "frame": FRAME_DEFINITION,
         }
 

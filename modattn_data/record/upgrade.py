@@ -9,7 +9,12 @@ Two things changed in the contract since the first recordings:
   upgrade writes `DRIVER_EXPERT` and 1 on every frame;
 * the run parameters (seed, tasks, instruction split, noise) moved from the feature info to
   `meta/modattn_runs.json` (`contract.RUNS_FILE`), so that recordings with different seeds, noise or
-  drivers have equal features and merge with `lerobot-edit-dataset --operation.type=merge`.
+  drivers have equal features and merge with `lerobot-edit-dataset --operation.type=merge`;
+* the action's yaw was an Euler yaw in (-pi, pi], which jumps by 2pi where the fingers turn through
+  +-pi (about a quarter of the put-down demonstrations do). It is now continuous: in the arm's
+  `action_yaw_range` (within pi of its home yaw), stored in the recording metadata
+  (`contract.ACTION_YAW_RANGE`). The upgrade re-wraps the yaw into that range — the same rotation,
+  so the arm's motion is unchanged — and recomputes the action statistics (per episode and overall).
 
 The frames are copied with LeRobot's `dataset_tools.add_features` (the videos are copied, not
 re-encoded); then the run parameters move from the feature info to the runs file.
@@ -27,6 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from modattn_data.contract import (
+    ACTION,
+    ACTION_NAMES,
+    ACTION_YAW_RANGE,
     DRIVER_EXPERT,
     RUNS_FILE,
     SIM_DRIVER,
@@ -35,7 +43,7 @@ from modattn_data.contract import (
     with_feature_meta,
 )
 from modattn_data.errors import ConfigError
-from modattn_data.record.recorder import LEGACY_RUN_KEYS
+from modattn_data.record.recorder import ACTION_DEFINITION, LEGACY_RUN_KEYS, WRAPPED_YAW_ACTION_DEFINITION
 
 logger = logging.getLogger(__name__)
 
@@ -72,7 +80,57 @@ def needs_upgrade(features: dict) -> list[str]:
     legacy = [k for k in LEGACY_RUN_KEYS if k in recording]
     if legacy:
         missing.append(f"run parameters ({', '.join(legacy)}) in the feature info instead of {RUNS_FILE}")
+    if wrapped_yaw(recording):
+        missing.append(f"a continuous action yaw (it wraps at +-pi; re-wrapped into {ACTION_YAW_RANGE})")
     return missing
+
+
+def wrapped_yaw(recording: dict) -> bool:
+    """Whether a recording's action yaw is the Euler yaw in (-pi, pi] of `record` before the yaw was
+    made continuous."""
+    return recording.get("action") == WRAPPED_YAW_ACTION_DEFINITION and ACTION_YAW_RANGE not in recording
+
+
+def rewrap_action_yaw(root: Path, low: float) -> None:
+    """Re-wrap the action yaw of the dataset at `root` (in place) into [low, low + 2pi), then
+    recompute the action's statistics: per episode (meta/episodes) and overall (meta/stats.json)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
+
+    col = ACTION_NAMES.index("yaw")
+    feature = {ACTION: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)}}
+    per_episode: dict[int, dict] = {}
+    for path in sorted((root / "data").glob("*/*.parquet")):
+        table = pq.read_table(path)
+        i = table.schema.get_field_index(ACTION)
+        field = table.schema.field(i)
+        actions = np.stack(table.column(ACTION).to_numpy(zero_copy_only=False)).astype(np.float32)
+        actions[:, col] = np.mod(actions[:, col] - low, 2 * np.pi) + low
+        flat = pa.array(actions.reshape(-1), type=field.type.value_type)
+        table = table.set_column(i, field, pa.FixedSizeListArray.from_arrays(flat, actions.shape[1])
+                                 if pa.types.is_fixed_size_list(field.type) else
+                                 pa.ListArray.from_arrays(np.arange(0, actions.size + 1, actions.shape[1], dtype=np.int32), flat))
+        pq.write_table(table, path, compression="snappy")
+        episodes = table.column("episode_index").to_numpy()
+        for e in np.unique(episodes):
+            per_episode[int(e)] = compute_episode_stats({ACTION: actions[episodes == e]}, feature)[ACTION]
+    for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        table = pq.read_table(path)
+        rows = table.column("episode_index").to_pylist()
+        for stat in per_episode[rows[0]]:
+            name = f"stats/{ACTION}/{stat}"
+            j = table.schema.get_field_index(name)
+            if j < 0:
+                continue
+            values = [np.asarray(per_episode[r][stat]).reshape(-1).tolist() for r in rows]
+            table = table.set_column(j, table.schema.field(j), pa.array(values, type=table.schema.field(j).type))
+        pq.write_table(table, path, compression="snappy")
+    stats_file = root / "meta" / "stats.json"
+    stats = json.loads(stats_file.read_text()) if stats_file.is_file() else {}
+    total = aggregate_stats([{ACTION: per_episode[e]} for e in sorted(per_episode)])[ACTION]
+    stats[ACTION] = {k: np.asarray(v).tolist() for k, v in total.items()}
+    stats_file.write_text(json.dumps(stats, indent=4) + "\n")
 
 
 def upgrade_recording(root: str | Path, out: str | Path, overwrite: bool = False) -> Path:
@@ -114,6 +172,12 @@ def upgrade_recording(root: str | Path, out: str | Path, overwrite: bool = False
     new_info = json.loads(info_file.read_text())
     params = {k: recording.get(k) for k in LEGACY_RUN_KEYS}
     current = {k: v for k, v in recording.items() if k not in LEGACY_RUN_KEYS}
+    if wrapped_yaw(recording):
+        from modattn_data.sim.experts import robot_action_yaw_range, yaw_range_meta
+
+        yaw_range = yaw_range_meta(robot_action_yaw_range(recording["robot"]))
+        rewrap_action_yaw(tmp, yaw_range[0])
+        current.update({"action": ACTION_DEFINITION, ACTION_YAW_RANGE: yaw_range})
     new_info["features"] = with_feature_meta(new_info["features"], recording=current)
     info_file.write_text(json.dumps(new_info, indent=4) + "\n")
     runs_file = root / RUNS_FILE

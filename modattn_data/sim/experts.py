@@ -5,6 +5,8 @@ scene (the target's pose, the grip site's pose and speed, the finger-pad gap, co
 decides which phase the task is in from conditions on that state alone, and emits the next absolute
 grip-site goal `[x, y, z, roll, pitch, yaw, gripper]` in the robot base frame (gripper -1 open …
 +1 closed) — what robosuite's OSC controller receives and what the recorder stores as `action`.
+The roll lies in [0, 2pi) and the yaw in `action_yaw_range(env)` (within pi of the home yaw), so
+that neither jumps by 2pi along a demonstration.
 Nothing is replayed: from any state the arm can be in (including one a policy led it to) the
 expert gives the right next goal, and when the target moved or slipped the targets move with it
 (the grasp yaw is re-chosen from the target's current pose and its neighbours at every step).
@@ -169,11 +171,82 @@ def down_rotation(yaw: float, finger_axis_site: np.ndarray) -> np.ndarray:
     return world_basis @ site_basis.T
 
 
-def rotation_to_rpy(rot: np.ndarray) -> np.ndarray:
-    """Extrinsic x-y-z (roll, pitch, yaw) with roll in [0, 2pi): no wrap for a down-pointing gripper."""
+def rotation_to_rpy(rot: np.ndarray, yaw_low: float = -np.pi) -> np.ndarray:
+    """Extrinsic x-y-z (roll, pitch, yaw) with roll in [0, 2pi) and yaw in [yaw_low, yaw_low + 2pi):
+    no wrap for a down-pointing gripper, nor, with `yaw_low` the low end of the arm's
+    `action_yaw_range`, along any turn of the wrist about its home yaw."""
     rpy = Rotation.from_matrix(rot).as_euler("xyz")
     rpy[0] = np.mod(rpy[0], 2 * np.pi)
+    rpy[2] = np.mod(rpy[2] - yaw_low, 2 * np.pi) + yaw_low
     return rpy
+
+
+def home_geometry(env: ModAttnTableEnv) -> tuple[np.ndarray, float, float]:
+    """Closing axis of the fingers in the grip-site frame, the open pad gap and the home finger yaw
+    (base frame), from the robot's initial joint positions (a scratch copy of the model's data, so
+    that the result is the same whatever state the arm is in)."""
+    robot = env.robots[0]
+    gripper = robot.gripper["right"]
+    m = env.sim.model
+    model = m._model
+    pad_geoms = [m.geom_name2id(gripper.important_geoms[k][0]) for k in ("left_fingerpad", "right_fingerpad")]
+    data = mujoco.MjData(model)
+    data.qpos[:] = env.sim.data.qpos
+    data.qpos[robot._ref_joint_pos_indexes] = robot.init_qpos
+    # The fingers fully open: each finger joint at the limit nearer its initial position, or
+    # all at the other limits, whichever leaves the pads further apart.
+    jids = [m.joint_name2id(n) for n in gripper.joints]
+    lo, hi = m.jnt_range[jids, 0], m.jnt_range[jids, 1]
+    init = np.array(gripper.init_qpos)
+    near = np.where(np.abs(init - hi) < np.abs(init - lo), hi, lo)
+    best = None
+    for q in (near, lo + hi - near):
+        data.qpos[robot._ref_gripper_joint_pos_indexes["right"]] = q
+        mujoco.mj_kinematics(model, data)
+        pads = data.geom_xpos[pad_geoms[0]].copy(), data.geom_xpos[pad_geoms[1]].copy()
+        if best is None or np.linalg.norm(pads[0] - pads[1]) > np.linalg.norm(best[0] - best[1]):
+            best = pads
+    left, right = best
+    sid = robot.eef_site_id["right"]
+    site_mat = data.site_xmat[sid].reshape(3, 3)
+    axis = site_mat.T @ (left - right)
+    axis[2] = 0.0
+    axis /= np.linalg.norm(axis)
+    base_rot = env.base_pose[:3, :3]
+    f = base_rot.T @ site_mat @ axis
+    return axis, float(np.linalg.norm(left - right)), float(np.arctan2(f[1], f[0]))
+
+
+def action_yaw_range(env: ModAttnTableEnv) -> tuple[float, float]:
+    """[low, high) of the action's yaw for this arm: within pi of the yaw of the down-pointing grip
+    site at the home finger yaw. An Euler yaw in (-pi, pi] jumps by 2pi where the fingers turn
+    through +-pi (a put-down's quarter turn often does); centred on the home yaw it is continuous
+    along every turn the wrist's range allows, so that a policy regresses one number per pose."""
+    axis, _, home_yaw = home_geometry(env)
+    low = _yaw_low(axis, home_yaw)
+    return low, low + 2 * np.pi
+
+
+def robot_action_yaw_range(robot: str) -> tuple[float, float]:
+    """`action_yaw_range` of a robot given by its short name (a scene built without rendering)."""
+    from modattn_data.sim.scene import make_env
+
+    env = make_env(robot, cameras=(), use_camera_obs=False, has_offscreen_renderer=False)
+    try:
+        env.reset()
+        return action_yaw_range(env)
+    finally:
+        env.close()
+
+
+def yaw_range_meta(low_high: tuple[float, float]) -> list[float]:
+    """The recording metadata's `contract.ACTION_YAW_RANGE`: [low, high), rounded to 1e-6 rad so that
+    every recording of one arm writes the same numbers."""
+    return [round(float(v), 6) for v in low_high]
+
+
+def _yaw_low(finger_axis_site: np.ndarray, home_yaw: float) -> float:
+    return float(Rotation.from_matrix(down_rotation(home_yaw, finger_axis_site)).as_euler("xyz")[2]) - np.pi
 
 
 def rpy_to_rotation(rpy: np.ndarray) -> np.ndarray:
@@ -225,7 +298,8 @@ class ScriptedExpert:
             under[b] = a == root
         self._gripper_geoms = {g for g in range(m.ngeom) if under[m.geom_bodyid[g]]}
         self._target_geoms = {m.geom_name2id(n) for n in env.objects[target].contact_geoms}
-        self.finger_axis_site, self.open_gap, self.home_yaw = self._home_geometry()
+        self.finger_axis_site, self.open_gap, self.home_yaw = home_geometry(env)
+        self.yaw_low = _yaw_low(self.finger_axis_site, self.home_yaw)  # goals' yaw: in `action_yaw_range(env)`
         self._open_half_width = 0.5 * self.open_gap
         self.start_obj = self.object_pos(target).copy()
         self.start_obj_yaw = self.object_yaw(target)
@@ -236,39 +310,6 @@ class ScriptedExpert:
         self.plan = Plan({"reactive": True, "phases": [], "replans": 0})
 
     # -- geometry that does not depend on the episode's state ---------------------------------------
-    def _home_geometry(self) -> tuple[np.ndarray, float, float]:
-        """Closing axis of the fingers in the grip-site frame, the open pad gap and the home yaw,
-        from the robot's initial joint positions (a scratch copy of the model's data, so that the
-        result is the same whatever state the arm is in when the expert is made)."""
-        env, robot = self.env, self.env.robots[0]
-        model = env.sim.model._model
-        data = mujoco.MjData(model)
-        data.qpos[:] = env.sim.data.qpos
-        data.qpos[robot._ref_joint_pos_indexes] = robot.init_qpos
-        # The fingers fully open: each finger joint at the limit nearer its initial position, or
-        # all at the other limits, whichever leaves the pads further apart.
-        m = env.sim.model
-        jids = [m.joint_name2id(n) for n in self._gripper.joints]
-        lo, hi = m.jnt_range[jids, 0], m.jnt_range[jids, 1]
-        init = np.array(self._gripper.init_qpos)
-        near = np.where(np.abs(init - hi) < np.abs(init - lo), hi, lo)
-        best = None
-        for q in (near, lo + hi - near):
-            data.qpos[robot._ref_gripper_joint_pos_indexes["right"]] = q
-            mujoco.mj_kinematics(model, data)
-            pads = data.geom_xpos[self._pad_geoms[0]].copy(), data.geom_xpos[self._pad_geoms[1]].copy()
-            if best is None or np.linalg.norm(pads[0] - pads[1]) > np.linalg.norm(best[0] - best[1]):
-                best = pads
-        left, right = best
-        sid = robot.eef_site_id["right"]
-        site_mat = data.site_xmat[sid].reshape(3, 3)
-        axis = site_mat.T @ (left - right)
-        axis[2] = 0.0
-        axis /= np.linalg.norm(axis)
-        base_rot = env.base_pose[:3, :3]
-        f = base_rot.T @ site_mat @ axis
-        return axis, float(np.linalg.norm(left - right)), float(np.arctan2(f[1], f[0]))
-
     # -- scene queries (base frame) ----------------------------------------------------------------
     def object_pos(self, name: str) -> np.ndarray:
         return self.env.world_to_base(self.env.object_pos_world()[OBJECT_NAMES.index(name)])
@@ -458,7 +499,7 @@ class ScriptedExpert:
             self.phase = phase
         pos = _toward(s.ee, np.asarray(target, float), speed * LEAD_TIME)
         yaw_goal = s.ee_yaw + float(np.clip(wrap_angle(yaw - s.ee_yaw), -YAW_LEAD, YAW_LEAD))
-        rpy = rotation_to_rpy(self.goal_rotation(yaw_goal, s))
+        rpy = rotation_to_rpy(self.goal_rotation(yaw_goal, s), self.yaw_low)
         return np.concatenate([pos, rpy, [grip]]).astype(np.float32)
 
     def goal_rotation(self, yaw_goal: float, s: State) -> np.ndarray:
@@ -475,7 +516,7 @@ class ScriptedExpert:
         """Controller action that keeps the arm where it is, gripper open."""
         pos = self.env.world_to_base(self.env.grip_site_pos_world())
         rot = self.env.base_pose[:3, :3].T @ self.env.grip_site_mat_world()
-        return self.to_controller(np.concatenate([pos, rotation_to_rpy(rot), [OPEN]]))
+        return self.to_controller(np.concatenate([pos, rotation_to_rpy(rot, self.yaw_low), [OPEN]]))
 
     @staticmethod
     def to_controller(goal: np.ndarray) -> np.ndarray:
