@@ -130,3 +130,35 @@ def test_refresh_leaves_out_the_stale_episodes_of_the_task(tmp_path):
     assert json.loads(js.read_text())["refresh"] == {"task": "putdown", "round": 2, "stale_episodes_left_out": 3,
                                                      "new_demonstrations": 3}
     assert "Round 2 replaced the 3 putdown episodes recorded before it" in md.read_text()
+
+
+def test_merge_inputs_of_an_earlier_contract_are_upgraded_first(tmp_path, monkeypatch):
+    """Before a merge, a recording of an earlier `record` (here: its action yaw wraps at +-pi) is
+    copied into the current contract by `modattn-data upgrade` — the first recording under the step
+    `upgrade`, a later one under `dagger_<k>_upgrade_<name>` — and the merge takes the copy; a current
+    recording is taken as it is."""
+    from modattn_data.contract import ACTION_YAW_RANGE, SIM_DRIVER, SIM_EPISODE_SUCCESS, with_feature_meta
+    from modattn_data.record.recorder import ACTION_DEFINITION, WRAPPED_YAW_ACTION_DEFINITION
+
+    exp = Experiment(CpuScaleConfig(out=str(tmp_path / "run"), dagger_rounds=2))
+    data = exp.out / "data"
+    calls = []
+    monkeypatch.setattr(exp, "run", lambda name, cmd, done=None, **kw: calls.append((name, cmd[1:], done)))
+
+    def recording(root: Path, action: str, **extra) -> Path:
+        _dataset(root, [0, 1])
+        plain = {k: {"dtype": "int64", "shape": [1]} for k in (SIM_DRIVER, SIM_EPISODE_SUCCESS)}
+        features = with_feature_meta({"observation.state": {"dtype": "float32", "shape": [8]}, **plain},
+                                     recording={"robot": "panda", "action": action, **extra})
+        (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": 2, "features": features}))
+        return root
+
+    old = recording(data / "train_round_1", WRAPPED_YAW_ACTION_DEFINITION)
+    new = recording(data / "dagger_2", ACTION_DEFINITION, **{ACTION_YAW_RANGE: [-1.57, 4.71]})
+    first = recording(data / "panda_all", WRAPPED_YAW_ACTION_DEFINITION)
+    assert exp.current(new, 2) == new and calls == []
+    assert exp.current(old, 2) == data / "train_round_1_upgraded"
+    assert exp.current(first, 1) == exp.upgraded
+    assert [c[0] for c in calls] == ["dagger_2_upgrade_train_round_1", "upgrade"]
+    assert calls[0][1] == ["upgrade", "--root", str(old), "--out", str(data / "train_round_1_upgraded")]
+    assert calls[0][2] == data / "train_round_1_upgraded" / "meta" / "info.json"

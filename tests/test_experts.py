@@ -8,7 +8,7 @@ import pytest
 
 from modattn_data.errors import ConfigError
 from modattn_data.sim.episode import SETTLE_STEPS, reset_episode
-from modattn_data.sim.experts import make_expert
+from modattn_data.sim.experts import YAW_LEAD, action_yaw_range, make_expert, rotation_to_rpy, rpy_to_rotation
 from modattn_data.sim.robots import ROBOTS, robot_info
 from modattn_data.sim.scene import make_env
 from modattn_data.sim.tasks import TaskMonitor
@@ -33,12 +33,15 @@ def _start(env, task: str, target: str, seed: int):
     return expert, TaskMonitor(task, target).start(env)
 
 
-def _run(env, expert, monitor, until=None) -> None:
-    """Step the expert until done (or until `until(expert)` holds)."""
+def _run(env, expert, monitor, until=None, goals: list | None = None) -> None:
+    """Step the expert until done (or until `until(expert)` holds); its goals go to `goals`."""
     for _ in range(STEP_CAP):
         if expert.done() or (until is not None and until(expert)):
             return
-        env.step(expert.to_controller(expert.goal()))
+        goal = expert.goal()
+        if goals is not None:
+            goals.append(goal)
+        env.step(expert.to_controller(goal))
         monitor.update(env)
 
 
@@ -197,15 +200,33 @@ def test_grasp_yaw_is_the_nearest_safe_one(env):
 @pytest.mark.parametrize("target,seed", [("milk", 2), ("bread", 9)])
 def test_putdown_always_turns_counter_clockwise(env, target, seed):
     """The sense of the put-down's turn does not depend on the start pose (which a policy no longer
-    sees once the target is lifted): counter-clockwise, a quarter turn, and the task succeeds."""
+    sees once the target is lifted): counter-clockwise, a quarter turn, and the task succeeds. The
+    goals' yaw stays in the arm's `action_yaw_range` and never jumps, where the milk's turn (seed 2)
+    takes the fingers through the Euler yaw's +-pi."""
     expert, monitor = _start(env, "putdown", target, seed)
     lo, hi = expert.turnable
     start = expert.start_obj_yaw
-    _run(env, expert, monitor)
+    goals: list = []
+    _run(env, expert, monitor, goals=goals)
     assert not expert.failed and monitor.success, (expert.failure, monitor.last)
     turned = float(np.angle(np.exp(1j * (expert.object_yaw(target) - start))))
     assert 0.9 < turned < 2.2, turned  # counter-clockwise, about a quarter turn
     assert lo <= expert.near_home(expert.plan.info["grasp_yaw"]) <= hi
+    yaw = np.array([g[5] for g in goals])
+    low, high = action_yaw_range(env)
+    assert low <= yaw.min() and yaw.max() < high
+    assert np.abs(np.diff(yaw)).max() <= 2 * YAW_LEAD + 1e-3  # continuous: no 2pi jump
+    if target == "milk":
+        assert yaw.max() > np.pi  # the turn that an Euler yaw in (-pi, pi] would have wrapped
+
+
+def test_rpy_yaw_in_the_given_range():
+    """`rotation_to_rpy` gives the same rotation with its yaw in [yaw_low, yaw_low + 2pi)."""
+    for yaw in (-3.0, -0.5, 1.0, 3.1, 4.0, 4.6):
+        rpy = rotation_to_rpy(rpy_to_rotation(np.array([np.pi, 0.0, yaw])), yaw_low=-np.pi / 2)
+        assert -np.pi / 2 <= rpy[2] < 1.5 * np.pi
+        np.testing.assert_allclose(rpy_to_rotation(rpy), rpy_to_rotation(np.array([np.pi, 0.0, yaw])), atol=1e-9)
+        assert abs(np.angle(np.exp(1j * (rpy[2] - yaw)))) < 1e-9
 
 
 def test_goal_depends_on_state_not_time(env):

@@ -16,6 +16,7 @@ import pytest
 
 from modattn_data.cli import main as cli_main
 from modattn_data.contract import (
+    ACTION_YAW_RANGE,
     RUNS_FILE,
     SIM_DRIVER,
     SIM_EPISODE_SUCCESS,
@@ -32,11 +33,13 @@ from modattn_data.errors import ConfigError
 from modattn_data.record.recorder import (
     EpisodeSpec,
     ExpertError,
+    WRAPPED_YAW_ACTION_DEFINITION,
     RecordConfig,
     read_runs,
     record,
     shards_dir,
 )
+from modattn_data.record.upgrade import rewrap_action_yaw
 from modattn_data.sim.episode import SETTLE_STEPS, run_expert_episode
 from modattn_data.sim.experts import make_expert
 from modattn_data.sim.instructions import (
@@ -296,9 +299,10 @@ def test_resume_extends_a_recording_with_run_parameters_in_its_feature_info(tmp_
 
 def test_upgrade_copies_an_earlier_recording_into_the_current_contract(reference, tmp_path):
     """A recording of an earlier `record` (no sim.driver / sim.episode_success, run parameters in the
-    feature info) is copied by `modattn-data upgrade` into one with the current features: the source is
-    left as it was, the expert drove every frame and every episode is done, the run parameters are in
-    the run record, and the copy merges with a current recording."""
+    feature info, the action yaw in another 2pi window) is copied by `modattn-data upgrade` into one
+    with the current features: the source is left as it was, the expert drove every frame and every
+    episode is done, the run parameters are in the run record, the yaw and the action statistics are
+    the current recorder's, and the copy merges with a current recording."""
     from lerobot.datasets.dataset_tools import merge_datasets, remove_feature
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -307,8 +311,13 @@ def test_upgrade_copies_an_earlier_recording_into_the_current_contract(reference
                    [SIM_DRIVER, SIM_EPISODE_SUCCESS], output_dir=old, repo_id="modattn/panda_all")
     info = json.loads((old / "meta" / "info.json").read_text())
     legacy = {"seed": 0, "tasks": ["pick", "push", "putdown"], "instructions": "train", "noise": None}
-    info["features"] = with_feature_meta(info["features"], recording={**feature_meta(info["features"], "recording"), **legacy})
+    recording = {k: v for k, v in feature_meta(info["features"], "recording").items() if k != ACTION_YAW_RANGE}
+    recording.update(legacy, action=WRAPPED_YAW_ACTION_DEFINITION)
+    info["features"] = with_feature_meta(info["features"], recording=recording)
     (old / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    ref_yaw = np.stack(_frames(reference)["action"])[:, 5]
+    rewrap_action_yaw(old, float(np.median(ref_yaw)) - 2 * np.pi)  # about half the frames 2pi lower
+    assert np.abs(np.stack(_frames(old)["action"])[:, 5] - ref_yaw).max() > 6
     before = {p: p.read_bytes() for p in old.rglob("*") if p.is_file()}
     with pytest.raises(ConfigError, match="earlier version.*modattn-data upgrade"):
         record(_cfg(old, episodes=4, resume=True))
@@ -324,7 +333,16 @@ def test_upgrade_copies_an_earlier_recording_into_the_current_contract(reference
     assert (run["episode_from"], run["episode_to"]) == (0, 3)
     frames, ref = _frames(new), _frames(reference)
     assert (np.stack(frames[SIM_DRIVER]) == 0).all() and (np.stack(frames[SIM_EPISODE_SUCCESS]) == 1).all()
-    np.testing.assert_array_equal(np.stack(frames["action"]), np.stack(ref["action"]))
+    np.testing.assert_allclose(np.stack(frames["action"]), np.stack(ref["action"]), atol=2e-6)
+    new_stats = json.loads((new / "meta" / "stats.json").read_text())["action"]
+    ref_stats = json.loads((reference / "meta" / "stats.json").read_text())["action"]
+    for key in ("mean", "std", "min", "max"):
+        np.testing.assert_allclose(new_stats[key], ref_stats[key], atol=1e-5, err_msg=key)
+    def episode_means(root: Path) -> np.ndarray:
+        return np.stack(pd.concat(pd.read_parquet(p) for p in sorted((root / "meta" / "episodes").rglob("*.parquet")))
+                        ["stats/action/mean"])
+
+    np.testing.assert_allclose(episode_means(new), episode_means(reference), atol=1e-5)
     merged = merge_datasets([LeRobotDataset("modattn/panda_all", root=new, video_backend="pyav"),
                              LeRobotDataset("modattn/panda_all", root=reference, video_backend="pyav")],
                             output_repo_id="local/merged", output_dir=tmp_path / "merged")
