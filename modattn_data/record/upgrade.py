@@ -1,7 +1,7 @@
 """`modattn-data upgrade`: bring a recording made by an earlier version of `record` to the current
 data contract, as a new dataset (the source is never altered).
 
-Two things changed in the contract since the first recordings:
+Three things changed in the contract since the first recordings:
 
 * the per-frame features `sim.driver` (who drove each step) and `sim.episode_success` (the task was
   done) were added for policy-in-the-loop recordings (`record --policy`). A recording without them
