@@ -68,6 +68,13 @@ def label_check(labeled: Path) -> dict:
     }
 
 
+def weights_digest(policy_dir: Path) -> str:
+    """The first 12 hex digits of the SHA-256 of a checkpoint's weights (model.safetensors)."""
+    import hashlib
+
+    return hashlib.sha256((policy_dir / "model.safetensors").read_bytes()).hexdigest()[:12]
+
+
 def training_curve(train_dir: Path) -> dict:
     """First and last logged training loss, from lerobot-train's log."""
     import re
@@ -109,11 +116,13 @@ def main(argv: list[str] | None = None) -> int:
                       "--workers", str(args.workers), "--out", str(out / "eval"), "--quiet"], done=out / "eval" / "results.json")
     shipped = None
     if (SHIPPED_POLICY / "config.json").exists():
+        # one folder per version of the shipped weights: an updated checkout evaluates the new ones
+        shipped_out = out / f"eval_shipped_{weights_digest(SHIPPED_POLICY)}"
         step.run("eval_shipped", [mdata, "eval", "--policy", str(SHIPPED_POLICY), "--robot", ROBOT,
                                   "--episodes", str(args.eval_episodes), "--workers", str(args.workers),
-                                  "--out", str(out / "eval_shipped"), "--quiet"],
-                 done=out / "eval_shipped" / "results.json")
-        shipped = json.loads((out / "eval_shipped" / "results.json").read_text())["summary"]
+                                  "--out", str(shipped_out), "--quiet"],
+                 done=shipped_out / "results.json")
+        shipped = json.loads((shipped_out / "results.json").read_text())["summary"]
     else:
         logger.warning("no shipped policy at %s: only the demo's own policy is evaluated", SHIPPED_POLICY)
 
