@@ -11,7 +11,7 @@ Three things changed in the contract since the first recordings:
   `meta/modattn_runs.json` (`contract.RUNS_FILE`), so that recordings with different seeds, noise or
   drivers have equal features and merge with `lerobot-edit-dataset --operation.type=merge`;
 * the action's yaw was an Euler yaw in (-pi, pi], which jumps by 2pi where the fingers turn through
-  +-pi (about a quarter of the put-down demonstrations do). It is now continuous: in the arm's
+  +-pi (a put-down's quarter turn often does: `benchmarks/yaw_jumps.py`). It is now continuous: in the arm's
   `action_yaw_range` (within pi of its home yaw), stored in the recording metadata
   (`contract.ACTION_YAW_RANGE`). The upgrade re-wraps the yaw into that range — the same rotation,
   so the arm's motion is unchanged — and recomputes the action statistics (per episode and overall).
@@ -97,6 +97,7 @@ def rewrap_action_yaw(root: Path, low: float) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
     from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
+    from lerobot.datasets.io_utils import load_stats, write_stats
 
     col = ACTION_NAMES.index("yaw")
     feature = {ACTION: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)}}
@@ -104,33 +105,28 @@ def rewrap_action_yaw(root: Path, low: float) -> None:
     for path in sorted((root / "data").glob("*/*.parquet")):
         table = pq.read_table(path)
         i = table.schema.get_field_index(ACTION)
-        field = table.schema.field(i)
         actions = np.stack(table.column(ACTION).to_numpy(zero_copy_only=False)).astype(np.float32)
         actions[:, col] = np.mod(actions[:, col] - low, 2 * np.pi) + low
-        flat = pa.array(actions.reshape(-1), type=field.type.value_type)
-        table = table.set_column(i, field, pa.FixedSizeListArray.from_arrays(flat, actions.shape[1])
-                                 if pa.types.is_fixed_size_list(field.type) else
-                                 pa.ListArray.from_arrays(np.arange(0, actions.size + 1, actions.shape[1], dtype=np.int32), flat))
-        pq.write_table(table, path, compression="snappy")
-        episodes = table.column("episode_index").to_numpy()
-        for e in np.unique(episodes):
-            per_episode[int(e)] = compute_episode_stats({ACTION: actions[episodes == e]}, feature)[ACTION]
+        column = pa.FixedSizeListArray.from_arrays(pa.array(actions.reshape(-1)), actions.shape[1])
+        pq.write_table(table.set_column(i, table.schema.field(i), column.cast(table.schema.field(i).type)), path,
+                       compression="snappy")
+        # an episode's frames are contiguous in a data file
+        episodes, starts = np.unique(table.column("episode_index").to_numpy(), return_index=True)
+        order = np.argsort(starts)
+        for e, chunk in zip(episodes[order], np.split(actions, starts[order][1:])):
+            per_episode[int(e)] = compute_episode_stats({ACTION: chunk}, feature)[ACTION]
     for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
         table = pq.read_table(path)
         rows = table.column("episode_index").to_pylist()
         for stat in per_episode[rows[0]]:
-            name = f"stats/{ACTION}/{stat}"
-            j = table.schema.get_field_index(name)
-            if j < 0:
-                continue
-            values = [np.asarray(per_episode[r][stat]).reshape(-1).tolist() for r in rows]
-            table = table.set_column(j, table.schema.field(j), pa.array(values, type=table.schema.field(j).type))
+            j = table.schema.get_field_index(f"stats/{ACTION}/{stat}")
+            if j >= 0:
+                values = [np.asarray(per_episode[r][stat]).reshape(-1).tolist() for r in rows]
+                table = table.set_column(j, table.schema.field(j), pa.array(values, type=table.schema.field(j).type))
         pq.write_table(table, path, compression="snappy")
-    stats_file = root / "meta" / "stats.json"
-    stats = json.loads(stats_file.read_text()) if stats_file.is_file() else {}
-    total = aggregate_stats([{ACTION: per_episode[e]} for e in sorted(per_episode)])[ACTION]
-    stats[ACTION] = {k: np.asarray(v).tolist() for k, v in total.items()}
-    stats_file.write_text(json.dumps(stats, indent=4) + "\n")
+    stats = load_stats(root) or {}
+    stats[ACTION] = aggregate_stats([{ACTION: per_episode[e]} for e in sorted(per_episode)])[ACTION]
+    write_stats(stats, root)
 
 
 def upgrade_recording(root: str | Path, out: str | Path, overwrite: bool = False) -> Path:
