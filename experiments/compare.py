@@ -61,13 +61,14 @@ evaluation          30 episodes per task       50 episodes per task
 device              cpu                        cuda
 =================== ========================== =====================================
 
-Time at cpu scale on 2 CPU cores, an estimate from the rates measured for the ModAttn small preset
-(about 2.3 training steps/s at batch 32, so 4000 steps ≈ 30 min; 90 evaluation episodes ≈ 18 min
-with 2 workers): 8 trainings ≈ 4 h and 8 evaluations ≈ 2.4 h, about 6.5 hours on an existing
-dataset (``--data``). Recording and labelling 400 DART episodes adds about 45 minutes (2 workers),
-about 7.2 hours in all. BC-Z small's training rate has not been measured; the rest of a budget of
-about 10 hours is the margin for it and for a machine shared with other work. The paper scale's
-time has not been measured.
+Time at cpu scale, measured by `python experiments/compare.py --out runs/compare` on 2 otherwise
+idle CPU cores (its steps.json): recording and labelling 400 DART episodes 24 min (1404 s + 20 s,
+2 workers); a 4000-step training 20 min for BC-Z (1196 s) and 22 min for ModAttn (1309 s); an
+evaluation of 90 episodes about 8 min with 2 workers (487 s for BC-Z, 455 s for ModAttn, policies
+that fail most episodes, which run to the step cap). One seed of the four variants is about 2 hours,
+the default two seeds about 4.3 hours with the recording. Beside other work the same steps took up
+to twice as long (experiments/cpu_scale.py's run: the recording 43 min, a ModAttn training 32 min).
+The paper scale's time has not been measured.
 """
 
 from __future__ import annotations

@@ -83,11 +83,13 @@ second; ``--targets ur5e,panda`` restores it — UR5e is kept as the case where 
 changes), the source recording (400 demonstrations for the paper's 1600), the evaluation (15 episodes
 per task and point, 45 per point, so the intervals are wide), and the fine-tunes'
 length (1500 steps, against 4000 for the source and the scratch trainings). ``--dry-run`` prints the
-time of each step estimated from rates measured on 2 cores (recording ≈ 15 frames/s with 2 workers,
-about 100 frames an episode; training ≈ 2.3 steps/s at batch 32, measured for ModAttn's small preset
-and assumed for BC-Z's; evaluation of 90 episodes ≈ 18 min with 2 workers), with no allowance for
-start-up and labelling. For the defaults it prints 7.8 hours (record 1.4 h, source 1.0 h, finetune
-1.4 h, scratch 1.9 h, eval 2.1 h); for the full grid (``--targets ur5e,panda``) 13.6 hours. The paper
+time of each step estimated from rates measured on 2 otherwise idle cores (recording ≈ 3.5 s an
+episode with 2 workers; 4000 training steps at batch 32 in ≈ 22 min for ModAttn's small preset and
+≈ 20 min for BC-Z's; evaluation of 90 episodes ≈ 8 min with 2 workers), with no allowance for
+labelling. For the defaults it prints 4.8 hours (record 0.7 h, source 0.7 h,
+finetune 1.0 h, scratch 1.5 h, eval 0.9 h); for the full grid (``--targets ur5e,panda``)
+8.4 hours. Beside other work the same steps took up to twice as long (the Panda recording 43 min,
+a ModAttn training 32 min, in experiments/cpu_scale.py's run). The paper
 scale's time is not estimated (the rates are the CPU's).
 """
 
@@ -124,10 +126,11 @@ FROZEN = ("LANG", "TAR2D", "TAR3D")
 PROPRIO = "PROPRIO"
 LIST_OPTIONS = ("targets", "demos", "methods")
 
-# Rates measured on 2 CPU cores at the cpu scale, for --dry-run's estimate.
-RECORD_S_PER_EPISODE = 45 * 60 / 400  # 400 DART episodes ≈ 45 min with 2 workers (≈ 15 frames/s)
-TRAIN_STEPS_PER_S = 2.3  # ModAttn small preset, batch 32
-EVAL_S_PER_EPISODE = 18 * 60 / 90  # 90 episodes ≈ 18 min with 2 workers
+# Rates measured on 2 otherwise idle CPU cores at the cpu scale (the Panda run of
+# `python experiments/compare.py --out runs/compare`, its steps.json), for --dry-run's estimate.
+RECORD_S_PER_EPISODE = 1404 / 400  # 400 DART episodes in 1404 s with 2 workers (≈ 29 frames/s)
+TRAIN_STEPS_PER_S = {"modattn": 4000 / 1309, "bcz": 4000 / 1196}  # small presets, batch 32, 128 px, start-up included
+EVAL_S_PER_EPISODE = 470 / 90  # 90 episodes in 455–487 s with 2 workers (most fail and run to the step cap)
 
 
 @dataclass(frozen=True)
@@ -307,6 +310,11 @@ class Transfer:
             return c.steps
         return c.scratch_steps if METHODS[method].init is None else c.finetune_steps
 
+    @staticmethod
+    def policy_type_of(method: str) -> str:
+        """The policy type a job of `method` trains (source_<type> or a METHODS key)."""
+        return method.removeprefix("source_") if method.startswith("source_") else METHODS[method].policy_type
+
     def checkpoint(self, robot: str, method: str, demos: int | None = None) -> Path:
         steps = self.steps_of(method)
         return self.train_dir(robot, method, demos) / "checkpoints" / f"{steps:06d}" / "pretrained_model"
@@ -343,10 +351,8 @@ class Transfer:
         c = self.cfg
         steps = self.steps_of(method)
         out_dir = self.train_dir(robot, method, demos)
-        if method.startswith("source_"):
-            policy_type, init = method.removeprefix("source_"), None
-        else:
-            policy_type, init = METHODS[method].policy_type, METHODS[method].init
+        policy_type = self.policy_type_of(method)
+        init = None if method.startswith("source_") else METHODS[method].init
         cmd = [bin_path("lerobot-train")]
         if init is None:
             cmd += [f"--policy.type={policy_type}", f"--policy.preset={SCALES[c.scale]['preset']}",
@@ -434,7 +440,7 @@ class Transfer:
             return 0.0
         if job.kind == "eval":
             return EVAL_S_PER_EPISODE * c.eval_episodes_per_task * len(TASKS)
-        return self.steps_of(job.method) / TRAIN_STEPS_PER_S
+        return self.steps_of(job.method) / TRAIN_STEPS_PER_S[self.policy_type_of(job.method)]
 
     # -- running --------------------------------------------------------------------------------------
     def dry_run(self) -> list[str]:
@@ -447,7 +453,7 @@ class Transfer:
         if self.cfg.step in ("all", "report"):
             lines.append(f"report: writes transfer.md, transfer.json and transfer.png in {self.cfg.results}")
         if self.cfg.scale == "cpu":
-            lines += ["", "estimated time on 2 CPU cores (measured rates; start-up and labelling not counted):"]
+            lines += ["", "estimated time on 2 idle CPU cores (measured rates; labelling not counted):"]
             by_kind: dict[str, float] = {}
             for job in jobs:
                 by_kind[job.kind] = by_kind.get(job.kind, 0.0) + self.estimate_s(job)

@@ -40,7 +40,7 @@ def _dry_run(capsys, *argv) -> dict[str, list[str]]:
         name, sep, cmd = line.partition(": ")
         if sep and (name.startswith("train_") or name.startswith(("record_", "label_", "eval_"))):
             jobs[name.split(" ")[0]] = shlex.split(cmd)
-    assert "estimated time on 2 CPU cores" in out and "  all: " in out
+    assert "estimated time on 2 idle CPU cores" in out and "  all: " in out
     return jobs
 
 
