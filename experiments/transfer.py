@@ -128,7 +128,7 @@ LIST_OPTIONS = ("targets", "demos", "methods")
 
 # Rates measured on 2 otherwise idle CPU cores at the cpu scale (the Panda run of
 # `python experiments/compare.py --out runs/compare`, its steps.json), for --dry-run's estimate.
-RECORD_S_PER_EPISODE = 1404 / 400  # 400 DART episodes in 1404 s with 2 workers (≈ 29 frames/s)
+RECORD_S_PER_EPISODE = 1404 / 400  # 400 DART episodes in 1404 s with 2 workers (39779 frames, ≈ 28 frames/s)
 TRAIN_STEPS_PER_S = {"modattn": 4000 / 1309, "bcz": 4000 / 1196}  # small presets, batch 32, 128 px, start-up included
 EVAL_S_PER_EPISODE = 470 / 90  # 90 episodes in 455–487 s with 2 workers (most fail and run to the step cap)
 
