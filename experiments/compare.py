@@ -66,7 +66,7 @@ idle CPU cores (its steps.json): recording and labelling 400 DART episodes 24 mi
 2 workers); a 4000-step training 20 min for BC-Z (1196 s) and 22 min for ModAttn (1309 s); an
 evaluation of 90 episodes about 8 min with 2 workers (487 s for BC-Z, 455 s for ModAttn, policies
 that fail most episodes, which run to the step cap). One seed of the four variants is about 2 hours,
-the default two seeds about 4.3 hours with the recording. Beside other work the same steps took up
+the default two seeds 4.2 hours with the recording (the sum of its steps.json's wall times). Beside other work the same steps took up
 to twice as long (experiments/cpu_scale.py's run: the recording 43 min, a ModAttn training 32 min).
 The paper scale's time has not been measured.
 """
