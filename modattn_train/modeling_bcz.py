@@ -37,20 +37,18 @@ cleared from the config, so the fine-tuned checkpoint loads as it was trained.
 from __future__ import annotations
 
 import logging
-from collections import deque
 
 import torch
 import torch.nn.functional as F  # noqa: N812
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
-from .augment import colour_jitter, crop_images, pixel_units, sample_views
+from .augment import colour_jitter, crop_images, sample_views
 from .configuration_bcz import REINIT_GROUPS, BCZConfig
 from .losses import masked_mean
+from .modeling_chunk_policy import ChunkPolicy
 from .network import _norm, mlp
-from .text_encoder import SentenceEncoder
 
 logger = logging.getLogger(__name__)
 
@@ -125,8 +123,9 @@ class BCZNet(nn.Module):
         return [b.film for b in self.vision.blocks]
 
 
-class BCZPolicy(PreTrainedPolicy):
-    """BC-Z as a LeRobot policy (see the module docstring for its tensors and loss)."""
+class BCZPolicy(ChunkPolicy, PreTrainedPolicy):
+    """BC-Z as a LeRobot policy (see the module docstring for its tensors and loss; the behaviour it
+    shares with ModAttn, `modeling_chunk_policy.ChunkPolicy`'s)."""
 
     config_class = BCZConfig
     name = "bcz"
@@ -137,113 +136,22 @@ class BCZPolicy(PreTrainedPolicy):
         config.validate_features()
         config.validate_action_execution()
         self.config = config
-        text = SentenceEncoder(config.text_encoder, config.text_encoder_path, frozen=config.freeze_text_encoder)
-        if config.freeze_text_encoder:
-            object.__setattr__(self, "_text_encoder", text)  # not a submodule: not saved, stays on CPU
-        else:
-            self.text_encoder = text
+        text = self._setup_inputs(config, dataset_stats)
         state_dim = config.robot_state_feature.shape[0]
         self.action_dim = config.action_feature.shape[0]
         self.net = BCZNet(config, state_dim, self.action_dim, text.dim)
-        # pixel units for colour jitter: LeRobot's unnormaliser with the camera's dataset stats
-        cam_stats = (dataset_stats or {}).get(config.camera_key)
-        self._image_stats = {config.camera_key: cam_stats} if cam_stats else None
-        self._pixel_affine = None
-        if config.augment_colour > 0 and self._image_stats is None:
-            logger.warning("augment_colour is set but there are no dataset stats for %s: colour jitter is off",
-                           config.camera_key)
-        self._ensembler = None
-        if config.temporal_ensemble_coeff is not None:
-            from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
-
-            self._ensembler = ACTTemporalEnsembler(config.temporal_ensemble_coeff, config.chunk_size)
         self.reset()
 
-    # -- transfer ---------------------------------------------------------------------------------
-    @staticmethod
-    def _fill_state_from_dataset(config: BCZConfig, meta) -> None:
-        """Re-create the state encoder's input size when the dataset's robot has another
-        observation.state size than the checkpoint the config comes from (transfer)."""
-        config._transferred_from_state_dim = None
-        st = meta.features.get(OBS_STATE) if meta is not None else None
-        if st is None or not config.input_features or OBS_STATE not in config.input_features:
-            return
-        old = config.input_features[OBS_STATE].shape[0]
-        if old != st["shape"][0]:
-            logger.info("transfer: the dataset's robot has %d state dims, the checkpoint's %d; "
-                        "re-creating the proprioception encoder (PROPRIO)", st["shape"][0], old)
-            config.input_features[OBS_STATE] = PolicyFeature(type=FeatureType.STATE, shape=tuple(st["shape"]))
-            config._transferred_from_state_dim = old
-
-    @staticmethod
-    def _group_prefixes(name: str) -> list[str]:
+    def _group_prefixes(self, name: str) -> list[str]:
         """state_dict prefixes of a `reinit_modules` name (VISION, PROPRIO, HEAD)."""
         return list(REINIT_GROUPS[name])
 
-    @classmethod
-    def _load_as_safetensor(cls, model: "BCZPolicy", model_file: str, map_location: str, strict: bool):
-        """Load weights, keeping fresh the tensors whose shape changed (PROPRIO on transfer) and those
-        of `reinit_modules`, which is then cleared (it applies to this one load)."""
-        from safetensors.torch import load_file
-
-        state = load_file(model_file, device="cpu")
-        own = model.state_dict()
-        reinit = [p for n in model.config.reinit_modules for p in model._group_prefixes(n)]
-        dropped = [k for k in state
-                   if (k in own and own[k].shape != state[k].shape) or any(k.startswith(p) for p in reinit)]
-        for k in dropped:
-            state.pop(k)
-        missing, unexpected = model.load_state_dict(state, strict=False)
-        missing = [k for k in missing if k not in dropped]
-        if missing or unexpected:
-            logger.warning("checkpoint keys missing: %s; unexpected: %s", missing, unexpected)
-        if dropped:
-            logger.info("kept fresh weights for %d tensors: %s", len(dropped), sorted({k.rsplit('.', 2)[0] for k in dropped}))
-        if model.config.reinit_modules:
-            logger.info("re-initialised %s; reinit_modules cleared, so the fine-tuned checkpoint loads as trained",
-                        ", ".join(model.config.reinit_modules))
-            model.config.reinit_modules = []
-        return model
-
-    # -- LeRobot API ------------------------------------------------------------------------------
-    def get_optim_params(self) -> list:
-        return [p for p in self.parameters() if p.requires_grad]
-
-    def reset(self):
-        """Start a new episode: empty the action queue and the temporal ensemble."""
-        self._action_queue = deque([], maxlen=self.config.n_action_steps)
-        if getattr(self, "_ensembler", None) is not None:
-            self._ensembler.reset()
-
     # -- forward ----------------------------------------------------------------------------------
-    def _text(self) -> SentenceEncoder:
-        return self._text_encoder if self.config.freeze_text_encoder else self.text_encoder
-
-    def _image(self, batch: dict) -> Tensor:
-        """The camera image of a preprocessed batch, (B, 3, image_size, image_size), normalised."""
-        cfg = self.config
-        img = batch[cfg.camera_key]
-        if img.dim() == 5:  # (B, T, C, H, W) with n_obs_steps = 1
-            img = img[:, -1]
-        if img.shape[-1] != cfg.image_size or img.shape[-2] != cfg.image_size:
-            img = F.interpolate(img, size=(cfg.image_size, cfg.image_size), mode="bilinear",
-                                align_corners=False, antialias=True)
-        return img
-
     def _run(self, batch: dict, image: Tensor | None = None) -> Tensor:
         """The normalised action chunk (B, chunk_size, action_dim) for a preprocessed batch (its
         camera image, or `image` (B, 3, image_size, image_size) in its place)."""
-        img = self._image(batch) if image is None else image
-        state = batch[OBS_STATE]
-        if state.dim() == 3:
-            state = state[:, -1]
-        task = batch.get("task")
-        if task is None:
-            raise KeyError("the batch has no 'task' (the language instruction)")
-        if isinstance(task, str):
-            task = [task] * img.shape[0]
-        lang = self._text()(list(task)).to(device=img.device, dtype=img.dtype)  # (B, E)
-        out = self.net(img, lang, state.to(img.dtype))
+        img, lang, state = self._inputs(batch, image)
+        out = self.net(img, lang, state)
         return out.view(img.shape[0], self.config.chunk_size, self.action_dim)
 
     def augment(self, img: Tensor) -> Tensor:
@@ -255,11 +163,7 @@ class BCZPolicy(PreTrainedPolicy):
                                          device=img.device)
             img = crop_images(img, *(t.to(img.dtype) for t in (scale, x0, y0)))
         if cfg.augment_colour > 0 and self._image_stats is not None:
-            if self._pixel_affine is None or self._pixel_affine[0] != str(img.device):
-                cam = cfg.camera_key
-                self._pixel_affine = (str(img.device), *pixel_units(
-                    cam, cfg.image_features[cam], cfg.normalization_mapping, self._image_stats, img.device))
-            img = colour_jitter(img, cfg.augment_colour, self._pixel_affine[1], self._pixel_affine[2])
+            img = colour_jitter(img, cfg.augment_colour, *self._pixel_units(img.device))
         return img
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
@@ -282,16 +186,3 @@ class BCZPolicy(PreTrainedPolicy):
         """The (B, chunk_size, action_dim) normalised action chunk."""
         self.eval()
         return self._run(batch)
-
-    @torch.no_grad()
-    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """The (B, action_dim) normalised action for this step: ``n_action_steps`` actions of each
-        chunk from a queue, or with ``temporal_ensemble_coeff`` a new chunk every step, ensembled
-        (LeRobot's `ACTTemporalEnsembler`)."""
-        self.eval()
-        if self._ensembler is not None:
-            return self._ensembler.update(self.predict_action_chunk(batch))
-        if len(self._action_queue) == 0:
-            actions = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
-            self._action_queue.extend(actions.transpose(0, 1))
-        return self._action_queue.popleft()

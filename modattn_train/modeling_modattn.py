@@ -37,15 +37,12 @@ the missing features.
 
 import json
 import logging
-from collections import deque
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F  # noqa: N812
-from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION
 from torch import Tensor
 
 from modattn_data.contract import (
@@ -63,7 +60,6 @@ from .augment import (
     crop_uv,
     geometric_transforms_of,
     geometric_transforms_of_config,
-    pixel_units,
     sample_views,
 )
 from .configuration_modattn import ENCODER_GROUPS, ModAttnConfig
@@ -77,6 +73,7 @@ from .losses import (
     supervised_attention_loss,
     uv_to_patch,
 )
+from .modeling_chunk_policy import ChunkPolicy
 from .network import ModAttnNet
 from .supervision import (
     VALID_KEY,
@@ -87,7 +84,6 @@ from .supervision import (
     uv_key,
     visible_key,
 )
-from .text_encoder import SentenceEncoder
 
 logger = logging.getLogger(__name__)
 
@@ -102,8 +98,9 @@ def _object_names_from_dataset(meta) -> list[str] | None:
     return None
 
 
-class ModAttnPolicy(PreTrainedPolicy):
-    """ModAttn as a LeRobot policy (see the module docstring for its tensors and losses).
+class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
+    """ModAttn as a LeRobot policy (see the module docstring for its tensors and losses; the behaviour
+    it shares with BC-Z, `modeling_chunk_policy.ChunkPolicy`'s).
 
     `dataset_meta` (LeRobot's ``make_policy`` passes it) completes an unset config: hierarchy spec,
     label sizes, object names; and provides the per-frame labels for training.
@@ -122,11 +119,7 @@ class ModAttnPolicy(PreTrainedPolicy):
         self._check_modules(config.freeze_modules, "freeze_modules")
         self._check_modules(config.reinit_modules, "reinit_modules")
 
-        text = SentenceEncoder(config.text_encoder, config.text_encoder_path, frozen=config.freeze_text_encoder)
-        if config.freeze_text_encoder:
-            object.__setattr__(self, "_text_encoder", text)  # not a submodule: not saved, stays on CPU
-        else:
-            self.text_encoder = text
+        text = self._setup_inputs(config, dataset_stats)
         state_dim = config.robot_state_feature.shape[0]
         action_dim = config.action_feature.shape[0]
         self.net = ModAttnNet(
@@ -155,18 +148,6 @@ class ModAttnPolicy(PreTrainedPolicy):
         self.uv_points = [pt for k in self.label_keys if (pt := point_of_uv_target(k)) and k == uv_key(pt)]
         self._refuse_geometric_image_transforms()
         self._transforms_checked = False
-        # pixel units for colour jitter: LeRobot's own unnormaliser step with the camera's dataset stats
-        cam_stats = (dataset_stats or {}).get(config.camera_key)
-        self._image_stats = {config.camera_key: cam_stats} if cam_stats else None
-        self._pixel_affine = None
-        if config.augment_colour > 0 and self._image_stats is None:
-            logger.warning("augment_colour is set but there are no dataset stats for %s: colour jitter is off",
-                           config.camera_key)
-        self._ensembler = None
-        if config.temporal_ensemble_coeff is not None:
-            from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
-
-            self._ensembler = ACTTemporalEnsembler(config.temporal_ensemble_coeff, config.chunk_size)
         trainable = [m for m in self.spec.curriculum() if m not in config.freeze_modules]
         if not trainable:
             raise ValueError("freeze_modules freezes every module: nothing would be trained")
@@ -199,19 +180,8 @@ class ModAttnPolicy(PreTrainedPolicy):
         label sizes and integer targets (the dataset's features, else the data contract's), object
         names (the recording's, else the contract's); and re-create the joint encoder's input size
         when the dataset's robot has another joint count than a checkpoint (transfer)."""
-        config._transferred_from_state_dim = None
+        ModAttnPolicy._fill_state_from_dataset(config, meta)
         features = meta.features if meta is not None else {}
-        if meta is not None:
-            st = features.get(OBS_STATE)
-            if st is not None and config.input_features and OBS_STATE in config.input_features:
-                old = config.input_features[OBS_STATE].shape[0]
-                if old != st["shape"][0]:
-                    logger.info(
-                        "transfer: the dataset's robot has %d state dims, the checkpoint's %d; "
-                        "re-creating the proprioception encoder (PROPRIO)", st["shape"][0], old,
-                    )
-                    config.input_features[OBS_STATE] = PolicyFeature(type=FeatureType.STATE, shape=tuple(st["shape"]))
-                    config._transferred_from_state_dim = old
         if config.hierarchy_json is None:
             config.hierarchy_json = json.dumps(dataset_hierarchy(features).to_dict())
         spec = HierarchySpec.from_dict(json.loads(config.hierarchy_json))
@@ -268,47 +238,17 @@ class ModAttnPolicy(PreTrainedPolicy):
 
     @classmethod
     def _load_as_safetensor(cls, model: "ModAttnPolicy", model_file: str, map_location: str, strict: bool):
-        """Load weights, dropping tensors whose shape changed (PROPRIO on transfer) or that are re-initialised."""
-        from safetensors.torch import load_file
-
-        state = load_file(model_file, device="cpu")
-        own = model.state_dict()
-        reinit = [p for n in model.config.reinit_modules for p in model._group_prefixes(n)]
-        dropped = []
-        for k in list(state):
-            if k in own and own[k].shape != state[k].shape:
-                dropped.append(k)
-                state.pop(k)
-            elif any(k == pre or k.startswith(pre) for pre in reinit):
-                dropped.append(k)
-                state.pop(k)
-        missing, unexpected = model.load_state_dict(state, strict=False)
-        missing = [k for k in missing if k not in dropped]
-        if missing or unexpected:
-            logger.warning("checkpoint keys missing: %s; unexpected: %s", missing, unexpected)
-        if dropped:
-            logger.info("kept fresh weights for %d tensors: %s", len(dropped), sorted({k.rsplit('.', 2)[0] for k in dropped}))
+        """Load weights (`ChunkPolicy._load_tensors`); on transfer the curriculum restarts, and the
+        frozen modules are frozen again."""
+        cls._load_tensors(model, model_file)
         if model.config._transferred_from_state_dim is not None or model.config.reinit_modules:
             model.curriculum.reset()
             logger.info("transfer: curriculum restarts at stage 0 (%s)", model.curriculum.stages[0])
-        if model.config.reinit_modules:
-            # An instruction for the load that starts a fine-tune: cleared, so that the fine-tuned
-            # checkpoint (evaluation, lerobot-train --resume) loads the tensors it was trained to.
-            logger.info("re-initialised %s; reinit_modules cleared", ", ".join(model.config.reinit_modules))
-            model.config.reinit_modules = []
+        cls._clear_reinit(model)
         model._apply_freeze()
         return model
 
     # -- LeRobot API ------------------------------------------------------------------------------
-    def get_optim_params(self) -> list:
-        return [p for p in self.parameters() if p.requires_grad]
-
-    def reset(self):
-        """Start a new episode: empty the action queue and the temporal ensemble."""
-        self._action_queue = deque([], maxlen=self.config.n_action_steps)
-        if getattr(self, "_ensembler", None) is not None:
-            self._ensembler.reset()
-
     def train(self, mode: bool = True):
         super().train(mode)
         if mode and getattr(self, "_val_n", 0) > 0:
@@ -352,20 +292,6 @@ class ModAttnPolicy(PreTrainedPolicy):
             img = colour_jitter(img, cfg.augment_colour, scale, offset)
         return img, labels
 
-    def _pixel_units(self, device) -> tuple[Tensor, Tensor]:
-        """Per-channel (3,) ``scale`` and ``offset`` with pixels = input * scale + offset: the camera's
-        normalisation, read off LeRobot's own unnormaliser step built with the dataset's stats (every
-        LeRobot normalisation mode is a per-channel affine map)."""
-        if self._pixel_affine is None or self._pixel_affine[0] != str(device):
-            cam = self.config.camera_key
-            try:
-                scale, offset = pixel_units(cam, self.config.image_features[cam], self.config.normalization_mapping,
-                                            self._image_stats, device)
-            except ValueError as e:
-                raise ConfigError(str(e)) from None
-            self._pixel_affine = (str(device), scale, offset)
-        return self._pixel_affine[1], self._pixel_affine[2]
-
     def _refuse_geometric_image_transforms(self) -> None:
         """Refuse LeRobot image transforms that move pixels while uv labels are trained on: those of
         the training config (`--dataset.image_transforms`, either backend) and of the dataset object
@@ -399,36 +325,12 @@ class ModAttnPolicy(PreTrainedPolicy):
             )
 
     # -- forward ----------------------------------------------------------------------------------
-    def _text(self) -> SentenceEncoder:
-        return self._text_encoder if self.config.freeze_text_encoder else self.text_encoder
-
-    def _image(self, batch: dict) -> Tensor:
-        """The camera image of a preprocessed batch, (B, 3, image_size, image_size), normalised."""
-        cfg = self.config
-        img = batch[cfg.camera_key]  # (B, 3, H, W), or (B, 1, 3, H, W)
-        if img.dim() == 5:  # (B, T, C, H, W) with n_obs_steps = 1
-            img = img[:, -1]
-        if img.shape[-1] != cfg.image_size or img.shape[-2] != cfg.image_size:
-            img = F.interpolate(img, size=(cfg.image_size, cfg.image_size), mode="bilinear",
-                                align_corners=False, antialias=True)
-        return img
-
     def _encode(self, batch: dict, image: Tensor | None = None) -> dict:
         """Run the network on a preprocessed batch (its camera image, or `image` (B, 3, image_size,
         image_size) in its place). Returns ``slots`` {module: (B, D)}, ``attn`` {module: (B, heads, N)}
         (softmax over the N = G*G + 2 + M tokens: patches row-major, then language, proprio, the slots
         in spec order) and ``outputs`` {module: decoded slot}."""
-        img = self._image(batch) if image is None else image
-        state = batch[OBS_STATE]
-        if state.dim() == 3:
-            state = state[:, -1]
-        task = batch.get("task")
-        if task is None:
-            raise KeyError("the batch has no 'task' (the language instruction)")
-        if isinstance(task, str):
-            task = [task] * img.shape[0]
-        lang = self._text()(list(task)).to(img.device)  # (B, text_dim) sentence embeddings
-        return self.net(img, lang, state)
+        return self.net(*self._inputs(batch, image))
 
     def _labels(self, batch: dict, device) -> dict[str, Tensor]:
         """The ``label.*`` tensors the losses read, (B, dim) each: from the batch, else by the
@@ -568,20 +470,6 @@ class ModAttnPolicy(PreTrainedPolicy):
             raise ValueError("the hierarchy has no controller module (target 'action')")
         b = out["outputs"][ctrl[0]].shape[0]
         return out["outputs"][ctrl[0]].view(b, self.config.chunk_size, -1)
-
-    @torch.no_grad()
-    def select_action(self, batch: dict[str, Tensor]) -> Tensor:
-        """The (B, action_dim) normalised action for this step. With ``temporal_ensemble_coeff``: a new
-        chunk every step, the action the exponentially weighted average of every chunk's prediction
-        for this step (LeRobot's `ACTTemporalEnsembler`); otherwise ``n_action_steps`` actions of each
-        chunk from a queue."""
-        self.eval()
-        if self._ensembler is not None:
-            return self._ensembler.update(self.predict_action_chunk(batch))
-        if len(self._action_queue) == 0:
-            actions = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
-            self._action_queue.extend(actions.transpose(0, 1))
-        return self._action_queue.popleft()
 
     @torch.no_grad()
     def select_action_with_modules(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
