@@ -6,6 +6,8 @@
     python experiments/transfer.py --step finetune --targets ur5e --demos 80 160
     python experiments/transfer.py --targets ur5e,panda --demos 80,160,240,320   # the paper's grid
     python experiments/transfer.py --scale paper --out runs/transfer_paper       # GPU
+    python experiments/transfer.py --demos 240 --source-modattn checkpoints/kinova3_modattn_small \
+        --source-bcz checkpoints/kinova3_bcz_small                                # the shipped sources
 
 Methods (``--methods``, default all three), for each target robot and each k of ``--demos``:
 
@@ -26,7 +28,7 @@ flag: the source's joint encoder is then kept where the sizes match. Where they 
 UR5e, 8 → 7 state entries, joints + gripper) the encoder is re-created for the new size whatever the
 option (the policies do that when ``observation.state`` changes size).
 
-Steps (``--step``: record, label, source, finetune, scratch, eval, report or all), each a real
+Steps (``--step``: record, label, source, finetune, scratch, eval, report or all; and ship), each a real
 command whose output goes to ``<out>/logs/<name>.log`` and whose command line, wall time and commit
 go to ``<out>/steps.json``; a step whose result exists is skipped, an interrupted one continues
 (``record --resume``, ``lerobot-train --config_path=…/train_config.json --resume=true``,
@@ -50,10 +52,27 @@ go to ``<out>/steps.json``; a step whose result exists is skipped, an interrupte
              commands, commit and machine; the figure: success against demonstrations, one line per
              method, one panel per target robot, the intervals as bars. Written only from results
              files that exist; otherwise an error names the missing files and the commands that make
-             them.
+             them;
+* ship     — (not part of ``all``) copies the source checkpoints this run trained to ``--ship-to``
+             (default the repository's ``checkpoints/``) as ``<source>_<type>_<preset>``, e.g.
+             ``checkpoints/kinova3_modattn_small``, each with a README naming the recording, labelling
+             and training commands, their commits and the source evaluation.
 
 With ``all`` the steps run point by point (the trainings of a (robot, k), then their evaluations), so
 an interrupted run has whole points to report.
+
+Source checkpoints given (``--source-modattn PATH``, ``--source-bcz PATH``: a ``pretrained_model``
+folder of that policy type trained on the source robot, such as the shipped
+``checkpoints/kinova3_modattn_small`` and ``checkpoints/kinova3_bcz_small``, which this script's
+source step trained) are fine-tuned from as they are: their source training is not run, nor the
+source recording and labelling when every source the chosen methods need is given. The source
+evaluations still run, on the given checkpoints.
+
+A curve in several runs: the report keeps the points of the ``transfer.json`` already in
+``--results`` that the run does not have itself, where that report's settings are this run's (the
+recordings' seeds and sizes, the training and evaluation settings; ``POINT_SETTINGS``) and its source
+checkpoints are the same files (their SHA-256). The report names the run and commit each kept point
+comes from. ``--keep-previous false`` writes this run's points alone.
 
 Scales (every number can be overridden by its option):
 
@@ -99,6 +118,7 @@ import dataclasses
 import json
 import logging
 import shlex
+import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,13 +138,18 @@ from modattn_data.runner import bin_path  # noqa: E402
 
 logger = logging.getLogger("modattn.experiments.transfer")
 
-STEPS = ("record", "label", "source", "finetune", "scratch", "eval", "report")
+STEPS = ("record", "label", "source", "finetune", "scratch", "eval", "report", "ship")
 # The modules a ModAttn fine-tune freezes, following the paper.
 FROZEN = ("LANG", "TAR2D", "TAR3D")
 # The joint encoder's name for reinit_modules (ModAttn: configuration_modattn.ENCODER_GROUPS; BC-Z:
 # configuration_bcz.REINIT_GROUPS).
 PROPRIO = "PROPRIO"
 LIST_OPTIONS = ("targets", "demos", "methods")
+# The settings that make two runs' points of one curve: a point of an earlier report is kept beside
+# this run's only where the earlier run had these settings too (workers and paths may differ).
+POINT_SETTINGS = ("scale", "source", "noise", "camera_size", "episodes", "seed", "target_seed", "steps", "finetune_steps",
+                  "scratch_steps", "batch_size", "lr", "finetune_lr", "curriculum_max_steps", "augment_shift",
+                  "n_action_steps", "keep_proprio", "train_seed", "eval_seed", "eval_episodes_per_task", "max_steps")
 
 # Rates measured on 2 otherwise idle CPU cores at the cpu scale (the Panda run of
 # `python experiments/compare.py --out runs/compare`, its steps.json), for --dry-run's estimate.
@@ -190,6 +215,14 @@ class TransferConfig(ScaledConfig):
     train_seed: int = 0  # lerobot-train --seed
     eval_seed: int = 0
     finetune_lr: float | None = None  # default: --lr
+    # Fine-tune from these source checkpoints (pretrained_model folders trained on --source) instead
+    # of training them; e.g. checkpoints/kinova3_modattn_small and checkpoints/kinova3_bcz_small.
+    source_modattn: str | None = None
+    source_bcz: str | None = None
+    # The report keeps the earlier points of the transfer.json in --results made with the same settings.
+    keep_previous: bool = True
+    # Where --step ship puts the source checkpoints (<source>_<type>_<preset> folders).
+    ship_to: str = str(ROOT / "checkpoints")
 
     def resolve(self) -> TransferConfig:
         """A copy with every option checked and every None filled from the scale."""
@@ -235,8 +268,42 @@ class TransferConfig(ScaledConfig):
             if value is not None and not value > 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0, got {value}")
         filled.update(targets=targets, demos=demos)
+        given = {f"source_{t}": given_source(getattr(self, f"source_{t}"), t, source)
+                 for t in SOURCE_TITLES if getattr(self, f"source_{t}") is not None}
         return dataclasses.replace(self, source=source, methods=methods,
-                                   finetune_lr=self.lr if self.finetune_lr is None else self.finetune_lr, **filled)
+                                   finetune_lr=self.lr if self.finetune_lr is None else self.finetune_lr, **given, **filled)
+
+
+def given_source(path: str, policy_type: str, robot: str) -> str:
+    """The absolute path of a source checkpoint given with --source-<type>, checked: a pretrained_model
+    folder of that policy type whose observation.state is the source robot's."""
+    option = f"--source-{policy_type}"
+    folder = Path(path).expanduser().resolve()
+    config = folder / "config.json"
+    if not config.is_file():
+        raise ConfigError(f"{option} {path}: no config.json there; give a pretrained_model folder (e.g. "
+                          f"checkpoints/{robot}_{policy_type}_small, or <training output>/checkpoints/last/pretrained_model)")
+    cfg = json.loads(config.read_text())
+    if cfg.get("type") != policy_type:
+        raise ConfigError(f"{option} {path} is a {cfg.get('type')!r} checkpoint; {option} takes a {policy_type} one")
+    state = cfg.get("input_features", {}).get("observation.state", {}).get("shape")
+    if state is not None and list(state) != [state_size(robot)]:
+        raise ConfigError(f"{option} {path} was trained on {state[0]} state entries; the source robot {robot} has "
+                          f"{state_size(robot)} (its joints + the gripper): give a checkpoint trained on {robot}, "
+                          "or pass --source with the robot it was trained on")
+    return str(folder)
+
+
+def file_sha256(path: Path) -> str | None:
+    import hashlib
+
+    if not path.is_file():
+        return None
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 @dataclass
@@ -315,7 +382,14 @@ class Transfer:
         """The policy type a job of `method` trains (source_<type> or a METHODS key)."""
         return method.removeprefix("source_") if method.startswith("source_") else METHODS[method].policy_type
 
+    def given(self, method: str) -> Path | None:
+        """The checkpoint given for source method `method` (source_<type>), or None where it is trained here."""
+        path = getattr(self.cfg, method, None) if method.startswith("source_") else None
+        return Path(path) if path else None
+
     def checkpoint(self, robot: str, method: str, demos: int | None = None) -> Path:
+        if (given := self.given(method)) is not None:
+            return given
         steps = self.steps_of(method)
         return self.train_dir(robot, method, demos) / "checkpoints" / f"{steps:06d}" / "pretrained_model"
 
@@ -402,16 +476,18 @@ class Transfer:
     def plan(self, step: str) -> list[Job]:
         """Every job `step` runs, in order."""
         c = self.cfg
-        robots = [c.source, *c.targets]
+        sources = [f"source_{t}" for t in self.source_types()]
+        trained = [m for m in sources if self.given(m) is None]
+        # the source recording is needed only to train a source here
+        robots = [c.source, *c.targets] if trained else list(c.targets)
         jobs: list[Job] = []
         if step in ("all", "record"):
             jobs += [Job("record", f"record_{r}", self.raw(r) / "meta" / "info.json", r) for r in robots]
         if step in ("all", "label"):
             jobs += [Job("label", f"label_{r}", self.labeled(r) / "meta" / "info.json", r) for r in robots]
-        sources = [f"source_{t}" for t in self.source_types()]
         if step in ("all", "source"):
             jobs += [Job("source", f"train_{m}", self.checkpoint(c.source, m) / "config.json", c.source, m, env=TRAIN_ENV)
-                     for m in sources]
+                     for m in trained]
         if step in ("all", "eval") and c.eval_source:
             jobs += [Job("eval", f"eval_{c.source}_{m}", self.results_file(c.source, m), c.source, m) for m in sources]
         for robot in c.targets:
@@ -478,7 +554,76 @@ class Transfer:
             self.log.run(job.name, cmd, done, job.env, full)
         if c.step in ("all", "report"):
             return list(write_report(collect(self), Path(c.results)))
+        if c.step == "ship":
+            return self.ship()
         return []
+
+    def ship(self) -> list[Path]:
+        """Copy the source checkpoints trained by this run to --ship-to, each with its README."""
+        c = self.cfg
+        shipped = []
+        for t in self.source_types():
+            method = f"source_{t}"
+            if self.given(method) is not None:
+                raise ConfigError(f"the {SOURCE_TITLES[t]} source was given (--source-{t}), not trained by this run: "
+                                  "there is nothing of it to ship")
+            src = self.checkpoint(c.source, method)
+            if not (src / "config.json").exists():
+                raise ConfigError(f"no {SOURCE_TITLES[t]} source checkpoint at {src}: run --step source first")
+            dst = Path(c.ship_to) / f"{c.source}_{t}_{SCALES[c.scale]['preset']}"
+            if dst.exists():
+                shutil.rmtree(dst)
+            shutil.copytree(src, dst)
+            (dst / "README.md").write_text(self.checkpoint_readme(t, dst))
+            shipped.append(dst)
+        return shipped
+
+    def checkpoint_readme(self, policy_type: str, dst: Path) -> str:
+        """What a shipped source checkpoint is: its data, the commands that made it, its evaluation."""
+        c = self.cfg
+        method, title, robot = f"source_{policy_type}", SOURCE_TITLES[policy_type], robot_title(c.source)
+        st = self.state
+        info = dataset_info(self.raw(c.source)) or {}
+        cmd = lambda name: shown(st.get(name, {}).get("command", "n/a"))  # noqa: E731
+        commit = lambda name: st.get(name, {}).get("commit", "n/a")  # noqa: E731
+        here = shown(str(dst))
+        preset = SCALES[c.scale]["preset"]
+        other = [f"--source-{t} {shown(str(Path(c.ship_to) / f'{c.source}_{t}_{preset}'))}"
+                 for t in self.source_types() if t != policy_type]
+        lines = [
+            f"# {dst.name}: {title}, {preset} preset, trained on {robot}",
+            "",
+            f"The source policy of `experiments/transfer.py`: trained by its source step "
+            f"(`python experiments/transfer.py --out {shown(str(self.out))}`) on {_n(info.get('total_episodes'))} {robot} "
+            f"demonstrations of all three tasks ({_n(info.get('total_frames'))} frames, {c.camera_size} px, "
+            f"`--noise {c.noise}`, recording seed {c.seed}), recorded (commit {commit(f'record_{c.source}')}) and "
+            f"labelled (commit {commit(f'label_{c.source}')}) by:",
+            "",
+            "    " + cmd(f"record_{c.source}"),
+            "    " + cmd(f"label_{c.source}"),
+            "",
+            f"and trained (commit {commit(f'train_{method}')}) with:",
+            "",
+            "    " + cmd(f"train_{method}"),
+            "",
+            f"`model.safetensors` SHA-256: {file_sha256(dst / 'model.safetensors')}.",
+            "",
+            "Fine-tune it onto another robot as the transfer experiment does (the target robot is recorded, "
+            f"labelled and trained on; {robot} is not):",
+            "",
+            f"    python experiments/transfer.py --out runs/transfer --demos 160 --source-{policy_type} {here} "
+            + " ".join(other),
+            "",
+        ]
+        results = self.results_file(c.source, method)
+        if results.exists():
+            s = json.loads(results.read_text())["summary"]
+            lo, hi = s["success_ci95"]
+            lines += [f"On {s['episodes']} {robot} evaluation episodes (eval seed {c.eval_seed}, held-out phrasings) it "
+                      f"succeeded in {s['successes']} ({_pct(s['success_rate'])}, 95% interval {_pct(lo)}–{_pct(hi)}); "
+                      "per task: " + ", ".join(f"{t} {g['successes']}/{g['episodes']}" for t, g in s["tasks"].items())
+                      + f"; by (commit {commit(f'eval_{c.source}_{method}')}):", "", "    " + cmd(f"eval_{c.source}_{method}"), ""]
+        return "\n".join(lines)
 
     def _check_inputs(self, job: Job) -> None:
         """ConfigError when `job` cannot run (or its existing result is of another run)."""
@@ -544,15 +689,47 @@ def point(summary: dict) -> dict:
             "seconds": summary.get("seconds")}
 
 
-def collect(tr: Transfer) -> dict:
-    """Every figure of the run, from the results files; ConfigError naming the missing ones."""
+def previous_report(tr: Transfer) -> tuple[dict | None, str | None]:
+    """The transfer.json already in --results whose points the report keeps, and, where there is one
+    that is not kept, why (None, None: none there, or --keep-previous false)."""
     c = tr.cfg
+    path = Path(c.results) / "transfer.json"
+    if not c.keep_previous or not path.exists():
+        return None, None
+    prev = json.loads(path.read_text())
+    pc = prev.get("config", {})
+    ours = dataclasses.asdict(c)
+    diff = [f"{k} {pc.get(k)!r} (this run: {ours[k]!r})" for k in POINT_SETTINGS if pc.get(k) != ours[k]]
+    for t, s in prev.get("source", {}).items():
+        sha = file_sha256(tr.checkpoint(c.source, f"source_{t}") / "model.safetensors")
+        if s.get("sha256") and sha and s["sha256"] != sha:
+            diff.append(f"the {SOURCE_TITLES.get(t, t)} source checkpoint (another model.safetensors)")
+    if diff:
+        return None, f"{path} was made with other settings: {', '.join(diff)}"
+    return prev, None
+
+
+def _run_of(data: dict) -> dict:
+    return {"invocation": data["invocation"], "commit": data["commit"]}
+
+
+def collect(tr: Transfer) -> dict:
+    """Every figure of the run, from the results files, with the points an earlier report of the same
+    settings has and this run has not (`previous_report`); ConfigError naming the missing ones."""
+    c = tr.cfg
+    prev, not_kept = previous_report(tr)
+    if not_kept:
+        logger.info("not keeping the earlier points: %s", not_kept)
+    prev_points = {(p["robot"], p["method"], p["demos"]): p for p in (prev or {}).get("points", [])}
+    prev_source = (prev or {}).get("source", {})
+    prev_run = _run_of(prev) if prev else None
     wanted = [(c.source, f"source_{t}", None) for t in tr.source_types()] if c.eval_source else []
     wanted += [(r, m, k) for r in c.targets for k in c.demos for m in c.methods]
     missing = []
     for robot, method, k in wanted:
         path = tr.results_file(robot, method, k)
-        if path.exists():
+        kept = prev_source.get(method.removeprefix("source_")) if k is None else prev_points.get((robot, method, k))
+        if path.exists() or kept is not None:
             continue
         line = f"  {path}\n    made by: {shown(shlex.join(tr.eval_cmd(robot, method, k)))}"
         ckpt = tr.checkpoint(robot, method, k)
@@ -565,34 +742,54 @@ def collect(tr: Transfer) -> dict:
                           "missing:\n" + "\n".join(missing)
                           + f"\n(`python experiments/transfer.py --out {shown(str(tr.out))} --step all` with this run's "
                             "options runs what is missing)")
+    invocation = (f"python experiments/transfer.py {shlex.join(tr.argv)}" if tr.argv is not None
+                  else f"python experiments/transfer.py --scale {c.scale} --out {shown(str(tr.out))}")
+    this_run = {"invocation": invocation, "commit": git_commit()}
     source = {}
     for robot, method, k in wanted:
-        if k is None:
+        if k is not None:
+            continue
+        t = method.removeprefix("source_")
+        ckpt = tr.checkpoint(robot, method)
+        if tr.results_file(robot, method).exists():
             s = check_results(tr.results_file(robot, method), tr.expected(robot), "transfer")
-            t = method.removeprefix("source_")
-            source[t] = {"title": SOURCE_TITLES[t], "robot": robot, **point(s),
-                         "results": str(tr.results_file(robot, method)), "checkpoint": str(tr.checkpoint(robot, method))}
+            source[t] = {"title": SOURCE_TITLES[t], "robot": robot, **point(s), "results": str(tr.results_file(robot, method)),
+                         "checkpoint": str(ckpt), "sha256": file_sha256(ckpt / "model.safetensors"), "run": this_run}
+        else:
+            source[t] = {"run": prev_run, **prev_source[t]}
+    source.update({t: {"run": prev_run, **s} for t, s in prev_source.items() if t not in source})
     points = []
     for robot, method, k in wanted:
         if k is None:
             continue
+        if not tr.results_file(robot, method, k).exists():
+            continue  # kept from the earlier report, below
         s = check_results(tr.results_file(robot, method, k), tr.expected(robot), "transfer")
         points.append({"method": method, "title": METHODS[method].title, "robot": robot, "demos": k, **point(s),
                        "results": str(tr.results_file(robot, method, k)),
-                       "checkpoint": str(tr.checkpoint(robot, method, k))})
+                       "checkpoint": str(tr.checkpoint(robot, method, k)), "run": this_run})
+    here = {(p["robot"], p["method"], p["demos"]) for p in points}
+    points += [{"run": prev_run, **p} for key, p in prev_points.items() if key not in here]
+    points.sort(key=lambda p: (p["robot"], p["demos"], list(METHODS).index(p["method"])))
+    targets = list(dict.fromkeys([*c.targets, *(prev["config"]["targets"] if prev else [])]))
+    demos = sorted({*c.demos, *(p["demos"] for p in points)})
     recordings = {}
-    for robot in (c.source, *c.targets):
-        info = dataset_info(tr.raw(robot)) or {}
+    for robot in (c.source, *targets):
+        info = dataset_info(tr.raw(robot))
+        if info is None and prev and robot in prev.get("recordings", {}):
+            recordings[robot] = {**prev["recordings"][robot], "run": prev_run}
+            continue
+        info = info or {}
         recordings[robot] = {"role": tr.role(robot), "root": str(tr.raw(robot)), "episodes": info.get("total_episodes"),
                              "frames": info.get("total_frames"), "state_size": state_size(robot),
-                             "seed": c.seed if robot == c.source else c.target_seed}
-    steps = shown_steps(tr.state, {job.name for job in tr.plan("all")})
+                             "seed": c.seed if robot == c.source else c.target_seed, "run": this_run}
+    steps = dict((prev or {}).get("steps", {}))
+    steps.update(shown_steps(tr.state, {job.name for job in tr.plan("all")}))
     resolved = {k: v for k, v in dataclasses.asdict(c).items() if k not in ("dry_run", "step", "results")}
+    resolved.update(targets=targets, demos=demos)
     return {
         "config": resolved,
-        "invocation": (f"python experiments/transfer.py {shlex.join(tr.argv)}" if tr.argv is not None
-                       else f"python experiments/transfer.py --scale {c.scale} --out {shown(str(tr.out))}"),
-        "commit": git_commit(),
+        **this_run,
         "machine": machine(),
         "recordings": recordings,
         "training": {"preset": SCALES[c.scale]["preset"], "image_size": c.camera_size, "source_steps": c.steps,
@@ -682,6 +879,18 @@ def write_report(data: dict, results_dir: Path) -> tuple[Path, Path, Path]:
             tasks = [f"{s['tasks'][t]['successes']}/{s['tasks'][t]['episodes']}" for t in TASKS]
             lines.append(f"| {s['title']} | {s['successes']}/{s['episodes']} ({_pct(s['success_rate'])}) | {_ci(s)} | "
                          + " | ".join(tasks) + f" | {_cm(s['TAR3D_cm'])} | {_cm(s['EE3D_cm'])} | {_cm(s['DISP_cm'])} |")
+    runs: dict[tuple, list[str]] = {}
+    for s in data["source"].values():
+        runs.setdefault(_run_key(s, data), []).append(f"{s['title']} on {robot_title(s['robot'])} (source)")
+    for p in data["points"]:
+        runs.setdefault(_run_key(p, data), []).append(f"{robot_title(p['robot'])} k = {p['demos']} {p['title']}")
+    lines += ["", "## Runs", "", "The points come from these runs of this script, all with the same settings "
+              "(a later run keeps the earlier report's points it does not make itself):", ""]
+    for (invocation, commit), what in runs.items():
+        lines.append(f"- `{invocation}` (commit {commit}): {'; '.join(what)}")
+    given = [f"{SOURCE_TITLES[t]} `{shown(cfg[f'source_{t}'])}`" for t in SOURCE_TITLES if cfg.get(f"source_{t}")]
+    if given:
+        lines += ["", f"The last run fine-tuned the given source checkpoints {', '.join(given)} (not trained by it)."]
     lines += ["", "## Steps", "", "| step | wall time | code (commit) | command |", "| --- | --- | --- | --- |"]
     for name, st in data["steps"].items():
         secs = st.get("seconds")
@@ -691,6 +900,11 @@ def write_report(data: dict, results_dir: Path) -> tuple[Path, Path, Path]:
     md = results_dir / "transfer.md"
     md.write_text("\n".join(lines) + "\n")
     return md, js, png
+
+
+def _run_key(entry: dict, data: dict) -> tuple[str, str | None]:
+    run = entry.get("run") or _run_of(data)
+    return run["invocation"], run["commit"]
 
 
 def write_plot(data: dict, path: Path) -> Path:

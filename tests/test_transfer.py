@@ -110,7 +110,7 @@ def test_dry_run_commands(tmp_path, capsys):
     (["--demos", "0"], r"--demos must be distinct numbers >= 1"),
     (["--methods", "bcz"], r"unknown method 'bcz'; valid methods: modattn_finetune, bcz_finetune, modattn_scratch"),
     (["--scale", "gpu"], r"--scale must be one of cpu, paper"),
-    (["--step", "train"], r"--step must be all or one of record, label, source, finetune, scratch, eval, report"),
+    (["--step", "train"], r"--step must be all or one of record, label, source, finetune, scratch, eval, report, ship"),
     (["--finetune-steps", "0"], r"--finetune-steps must be >= 1"),
 ])
 def test_bad_inputs(argv, match, tmp_path):
@@ -227,6 +227,26 @@ def test_eval_of_a_finetuned_checkpoint(tiny, tmp_path):
     assert "## UR5e (6 joints; 1 demonstrations recorded, seed 1)" in md
 
 
+def test_ship_the_source_checkpoints(tiny, tmp_path, capsys):
+    out, argv = tiny
+    dst = tmp_path / "checkpoints"
+    assert transfer.main([*argv, "--step", "ship", "--ship-to", str(dst)]) == 0
+    printed = capsys.readouterr().out
+    for t in ("modattn", "bcz"):
+        shipped = dst / f"kinova3_{t}_small"
+        assert f"wrote {shipped}" in printed
+        assert (shipped / "model.safetensors").read_bytes() == (_ckpt(out, "source", t) / "model.safetensors").read_bytes()
+        readme = (shipped / "README.md").read_text()
+        assert f"lerobot-train --policy.type={t}" in readme and "modattn-data record --robot kinova3" in readme
+        assert transfer.file_sha256(shipped / "model.safetensors") in readme
+    # what was shipped is a source to fine-tune from
+    given = ["--source-modattn", str(dst / "kinova3_modattn_small"), "--source-bcz", str(dst / "kinova3_bcz_small")]
+    jobs = _dry_run(capsys, "--out", str(tmp_path / "fresh"), *TINY, *given)
+    assert _flag(jobs["train_ur5e_modattn_finetune_k1"], "policy.path") == str(dst / "kinova3_modattn_small")
+    with pytest.raises(ConfigError, match=r"was given \(--source-modattn\), not trained by this run"):
+        transfer.main([*argv, *given, "--step", "ship", "--ship-to", str(dst)])
+
+
 # -- the report and the figure from results files -----------------------------------------------------
 def _summary(robot: str, successes: list[int], per_task: int, modules: bool) -> dict:
     from modattn_data.eval.stats import wilson_interval
@@ -290,4 +310,86 @@ def test_report_and_plot_from_results_files(tmp_path, capsys):
     bad.unlink()
     with pytest.raises(ConfigError, match=r"1 results file is missing:\n  .*panda/modattn_scratch/k80/results.json\n"
                                           r"    made by: modattn-data eval"):
-        transfer.main([*argv, "--step", "report"])
+        transfer.main([*argv, "--step", "report", "--keep-previous", "false"])
+    # by default the earlier report's point stands in for the missing file
+    assert transfer.main([*argv, "--step", "report"]) == 0
+    kept = json.loads((res / "transfer.json").read_text())
+    assert len(kept["points"]) == 12
+
+
+def _write_results(tr, demos_seen: dict) -> None:
+    """A results.json for every evaluation of `tr` (successes varied by job), recorded in `demos_seen`."""
+    for i, job in enumerate(tr.plan("eval")):
+        s = _summary(job.robot, [i % 6, (i + 2) % 6, i % 4], 5, job.method not in ("bcz_finetune", "source_bcz"))
+        job.done.parent.mkdir(parents=True, exist_ok=True)
+        job.done.write_text(json.dumps({"summary": s, "episodes": []}))
+        demos_seen[(job.robot, job.method, job.demos)] = s["successes"]
+
+
+def test_report_keeps_the_points_of_an_earlier_run(tmp_path, capsys):
+    """A curve made in two runs (k = 80, then k = 160 in a fresh folder): the second report keeps the
+    first's points, names the run of each, and drops them when a setting differs."""
+    res = tmp_path / "results"
+    common = ["--results", str(res), "--targets", "ur5e", "--eval-episodes-per-task", "5"]
+    first = ["--out", str(tmp_path / "run_a"), "--demos", "80", *common]
+    second = ["--out", str(tmp_path / "run_b"), "--demos", "160", "--eval-source", "false", *common]
+    seen: dict = {}
+    for argv in (first, second):
+        cfg = transfer.parse_config(transfer.TransferConfig, transfer._comma_lists(argv)).resolve()
+        _write_results(transfer.Transfer(cfg), seen)
+    assert transfer.main([*first, "--step", "report"]) == 0
+    assert transfer.main([*second, "--step", "report"]) == 0
+    capsys.readouterr()
+    data = json.loads((res / "transfer.json").read_text())
+    assert [(p["demos"], p["method"]) for p in data["points"]] == [(k, m) for k in (80, 160) for m in transfer.METHODS]
+    for p in data["points"]:
+        assert p["successes"] == seen[(p["robot"], p["method"], p["demos"])]
+        assert p["run"]["invocation"] == "python experiments/transfer.py " + shlex.join(
+            [*(first if p["demos"] == 80 else second), "--step", "report"])
+    assert data["config"]["demos"] == [80, 160] and set(data["source"]) == {"modattn", "bcz"}
+    assert data["source"]["modattn"]["run"] == data["points"][0]["run"]
+    md = (res / "transfer.md").read_text()
+    assert "| 80 | " in md and "| 160 | " in md and "## Runs" in md
+    assert f"`python experiments/transfer.py {shlex.join([*first, '--step', 'report'])}`" in md
+    assert "ModAttn on Kinova3 (source)" in md and "UR5e k = 160 BC-Z, fine-tuned" in md
+
+    # another setting: the earlier points are not of this curve
+    other = [*second, "--finetune-steps", "1000"]
+    cfg = transfer.parse_config(transfer.TransferConfig, transfer._comma_lists(other)).resolve()
+    transfer.Transfer(cfg).results_file("ur5e", "modattn_finetune", 160).unlink()  # only k = 160 scratch and BC-Z left
+    with pytest.raises(ConfigError, match=r"1 results file is missing:\n  .*ur5e/modattn_finetune/k160/results.json"):
+        transfer.main([*other, "--step", "report"])
+    assert transfer.main([*second, "--step", "report", "--keep-previous", "false", "--methods", "bcz_finetune"]) == 0
+    alone = json.loads((res / "transfer.json").read_text())
+    assert [(p["demos"], p["method"]) for p in alone["points"]] == [(160, "bcz_finetune")] and alone["source"] == {}
+
+
+def _fake_checkpoint(folder: Path, policy_type: str, state: int) -> Path:
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(
+        {"type": policy_type, "input_features": {"observation.state": {"type": "STATE", "shape": [state]}}}))
+    return folder
+
+
+def test_given_source_checkpoints(tmp_path, capsys):
+    out = tmp_path / "run"
+    src = _fake_checkpoint(tmp_path / "kinova3_modattn", "modattn", 8)
+    bcz = _fake_checkpoint(tmp_path / "kinova3_bcz", "bcz", 8)
+    jobs = _dry_run(capsys, "--out", str(out), "--demos", "80", "--source-modattn", str(src), "--source-bcz", str(bcz))
+    # nothing of the source robot is recorded, labelled or trained; the given checkpoints are fine-tuned and evaluated
+    assert not [n for n in jobs if "kinova3" in n and not n.startswith("eval_")] and "train_source_modattn" not in jobs
+    assert _flag(jobs["train_ur5e_modattn_finetune_k80"], "policy.path") == str(src)
+    assert _flag(jobs["train_ur5e_bcz_finetune_k80"], "policy.path") == str(bcz)
+    ev = jobs["eval_kinova3_source_modattn"]
+    assert ev[ev.index("--policy") + 1] == str(src) and ev[ev.index("--robot") + 1] == "kinova3"
+    # one given: the other is trained, so the source robot is recorded
+    half = _dry_run(capsys, "--out", str(out), "--demos", "80", "--source-modattn", str(src))
+    assert "record_kinova3" in half and "train_source_bcz" in half and "train_source_modattn" not in half
+    for argv, match in [
+        (["--source-modattn", str(bcz)], r"--source-modattn .* is a 'bcz' checkpoint; --source-modattn takes a modattn one"),
+        (["--source-bcz", str(tmp_path / "nowhere")], r"--source-bcz .*nowhere: no config.json there"),
+        (["--source-modattn", str(_fake_checkpoint(tmp_path / "ur5e_modattn", "modattn", 7))],
+         r"trained on 7 state entries; the source robot kinova3 has 8"),
+    ]:
+        with pytest.raises(ConfigError, match=match):
+            transfer.main(["--dry-run", "--out", str(out), *argv])
