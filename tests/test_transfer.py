@@ -247,6 +247,22 @@ def test_ship_the_source_checkpoints(tiny, tmp_path, capsys):
         transfer.main([*argv, *given, "--step", "ship", "--ship-to", str(dst)])
 
 
+@pytest.mark.parametrize("policy_type", ["modattn", "bcz"])
+def test_the_shipped_source_checkpoints(policy_type):
+    """checkpoints/kinova3_<type>_small: what --source-<type> takes, the file its README names, and a
+    policy of Kinova3's state (7 joints + gripper)."""
+    from modattn_train.modeling_bcz import BCZPolicy
+    from modattn_train.modeling_modattn import ModAttnPolicy
+
+    folder = ROOT / "checkpoints" / f"kinova3_{policy_type}_small"
+    assert transfer.given_source(str(folder), policy_type, "kinova3") == str(folder)
+    readme = (folder / "README.md").read_text()
+    assert f"SHA-256: {transfer.file_sha256(folder / 'model.safetensors')}" in readme
+    assert f"lerobot-train --policy.type={policy_type}" in readme
+    policy = {"modattn": ModAttnPolicy, "bcz": BCZPolicy}[policy_type].from_pretrained(folder)
+    assert policy.config.robot_state_feature.shape == (transfer.state_size("kinova3"),)
+
+
 # -- the report and the figure from results files -----------------------------------------------------
 def _summary(robot: str, successes: list[int], per_task: int, modules: bool) -> dict:
     from modattn_data.eval.stats import wilson_interval
