@@ -295,15 +295,13 @@ def given_source(path: str, policy_type: str, robot: str) -> str:
 
 
 def file_sha256(path: Path) -> str | None:
+    """The SHA-256 of a file (None where there is none)."""
     import hashlib
 
     if not path.is_file():
         return None
-    digest = hashlib.sha256()
     with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 @dataclass
@@ -755,8 +753,6 @@ def collect(tr: Transfer) -> dict:
             s = check_results(tr.results_file(robot, method), tr.expected(robot), "transfer")
             source[t] = {"title": SOURCE_TITLES[t], "robot": robot, **point(s), "results": str(tr.results_file(robot, method)),
                          "checkpoint": str(ckpt), "sha256": file_sha256(ckpt / "model.safetensors"), "run": this_run}
-        else:
-            source[t] = {"run": prev_run, **prev_source[t]}
     source.update({t: {"run": prev_run, **s} for t, s in prev_source.items() if t not in source})
     points = []
     for robot, method, k in wanted:
