@@ -38,7 +38,8 @@ go to ``<out>/steps.json``; a step whose result exists is skipped, an interrupte
              (seed ``--seed``) and ``--target-episodes`` per target robot (seed ``--target-seed``);
              the k-demonstration sets are the first k episodes of the target recording
              (``lerobot-train --dataset.episodes=[0,…,k-1]``), so the smaller sets are inside the larger;
-* label    — ``modattn-data label`` of each recording;
+             a larger ``--demos`` later extends the recording (``--resume``);
+* label    — ``modattn-data label`` of each recording (again, when the recording was extended);
 * source   — ``lerobot-train`` of ModAttn and BC-Z on the source recording (``--steps``);
 * finetune — per target and k: the two fine-tunes (``--finetune-steps``);
 * scratch  — per target and k: ModAttn from scratch (``--scratch-steps``);
@@ -503,7 +504,16 @@ class Transfer:
     def is_done(self, job: Job) -> bool:
         if job.kind == "record":
             return recorded_episodes(self.raw(job.robot)) >= self.wanted_episodes(job.robot)
+        if job.kind == "label":  # a recording extended since (or to be extended by the record step): relabelled
+            lab = recorded_episodes(self.labeled(job.robot))
+            return lab > 0 and lab >= max(recorded_episodes(self.raw(job.robot)), self.wanted_episodes(job.robot))
         return job.done.exists()
+
+    def _label_is_stale(self, robot: str) -> bool:
+        """Whether the labelled copy is of fewer episodes than the recording holds now (the
+        recording was extended for a larger --demos or --episodes)."""
+        lab = recorded_episodes(self.labeled(robot))
+        return 0 < lab < recorded_episodes(self.raw(robot))
 
     def estimate_s(self, job: Job) -> float:
         """Seconds `job` takes at the rates measured on 2 CPU cores (0 for labelling)."""
@@ -542,6 +552,10 @@ class Transfer:
         c = self.cfg
         for job in self.plan(c.step):
             self._check_inputs(job)
+            if job.kind == "label" and self._label_is_stale(job.robot):
+                logger.info("%s holds %d episodes, the recording %d: labelling it again", self.labeled(job.robot),
+                            recorded_episodes(self.labeled(job.robot)), recorded_episodes(self.raw(job.robot)))
+                shutil.rmtree(self.labeled(job.robot))
             # the command is made now: an earlier job may have made what it resumes from
             cmd = self.command(job)
             if job.kind in ("source", "finetune", "scratch"):
@@ -645,7 +659,7 @@ class Transfer:
         lab, raw = recorded_episodes(self.labeled(robot)), recorded_episodes(self.raw(robot))
         if not raw:
             raise ConfigError(f"no {robot} recording at {self.raw(robot)}: run --step record first")
-        if lab and lab != raw:
+        if lab > raw:
             raise ConfigError(f"the labelled {robot} recording {self.labeled(robot)} has {lab} episodes, the recording "
                               f"{raw}: delete {self.labeled(robot)} and run --step label again")
 
@@ -660,8 +674,7 @@ class Transfer:
             what = f"--demos {wanted}" if job.demos is not None else f"--episodes {wanted}"
             raise ConfigError(f"the labelled {job.robot} recording {lab} has {have} episode{'s' if have != 1 else ''}; "
                               f"{what} needs {wanted}: record more (--step record with "
-                              f"--{'target-' if job.demos is not None else ''}episodes {wanted}), then delete {lab} "
-                              "and run --step label")
+                              f"--{'target-' if job.demos is not None else ''}episodes {wanted}), then --step label")
         if job.kind == "finetune":
             src = self.checkpoint(c.source, f"source_{METHODS[job.method].init}")
             if not (src / "config.json").exists():

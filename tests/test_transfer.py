@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import shlex
+import shutil
 import sys
 from pathlib import Path
 
@@ -213,6 +214,33 @@ def test_refusals_on_the_recordings(tiny, tmp_path):
     with pytest.raises(ConfigError, match=r"(?s)cannot write the report: 2 results files are missing:.*made by: "
                                           r"modattn-data eval .*modattn_finetune/k1 --quiet"):
         transfer.main([*argv, "--eval-source", "false", "--step", "report", "--results", str(tmp_path / "res")])
+
+
+def test_an_extended_target_recording_is_labelled_again(tiny, tmp_path, capsys):
+    """A larger --target-episodes extends the recording (--resume) and the label step relabels it
+    instead of keeping the smaller labelled copy."""
+    out, argv = tiny
+    copy = tmp_path / "run"
+    shutil.copytree(out / "data", copy / "data", ignore=shutil.ignore_patterns("*_source*"))
+    args = [a if a != str(out) else str(copy) for a in argv]
+    args = [*args, "--demos", "1", "2", "--target-episodes", "2", "--methods", "modattn_scratch"]
+    labelled = copy / "data" / "ur5e_target_labeled"
+    assert transfer.recorded_episodes(labelled) == 1
+
+    def shown() -> str:
+        capsys.readouterr()
+        assert transfer.main(["--dry-run", *args]) == 0
+        return capsys.readouterr().out
+
+    before = shown()
+    assert "record_ur5e: " in before and " --episodes 2 " in before and "--resume" in before
+    assert "label_ur5e: " in before  # to run, not "(done: skipped)"
+    assert transfer.main([*args, "--step", "record"]) == 0
+    assert transfer.recorded_episodes(copy / "data" / "ur5e_target") == 2
+    assert transfer.main([*args, "--step", "label"]) == 0
+    assert transfer.recorded_episodes(labelled) == 2
+    after = shown()
+    assert "record_ur5e (done: skipped)" in after and "label_ur5e (done: skipped)" in after
 
 
 def test_eval_of_a_finetuned_checkpoint(tiny, tmp_path):
