@@ -412,33 +412,6 @@ def test_resume_after_a_kill_between_shards(reference, tmp_path):
     assert_same_episodes(reference, root)
 
 
-def test_a_worker_that_dies_stops_the_recording(reference, tmp_path):
-    """A shard's process killed alone (as by the OOM killer): datatrove's pool would wait for its
-    lost task forever; the recording stops with a message instead, and --resume finishes it."""
-    root = tmp_path / "lost"
-    progress = shards_dir(root) / "progress" / "00001.json"
-    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    proc = subprocess.Popen(_cli(root, 2), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    try:
-        deadline = time.time() + 300
-        while time.time() < deadline and proc.poll() is None and not (progress.exists() and progress.read_text()):
-            time.sleep(0.1)
-        pid = json.loads(progress.read_text())["pid"]
-        assert pid != proc.pid
-        os.kill(pid, signal.SIGKILL)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    assert proc.returncode == 2, err
-    assert f"the process recording shard 1 (pid {pid}) ended before the shard was finished" in err
-    assert "rerun the same command with --resume" in err
-    record(_cfg(root, workers=2, resume=True))
-    assert_same_episodes(reference, root)
-
-
 def test_resume_refuses_other_settings_and_says_which(reference):
     with pytest.raises(ConfigError, match="already holds a dataset; pass --resume"):
         record(_cfg(reference, episodes=4))

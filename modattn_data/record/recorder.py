@@ -18,8 +18,7 @@ While recording, `<root>.shards/` holds:
     logs/                        datatrove's logging dir: completions/ (finished shards), logs/, stats/
     rank_00003/episode_000123/   one finalised LeRobot dataset per finished episode of shard 3
     shard_00003/                 shard 3, once all its episodes exist (they are aggregated into it)
-    progress/00003.json          shard 3's counts this run (episodes, failed attempts, frames) and
-                                 the process that records it (pid)
+    progress/00003.json          shard 3's counts this run (episodes, failed attempts, frames)
 
 Resume. A finished shard is skipped (datatrove's completion record, or its `shard_` dataset).
 Inside a shard every episode is its own small dataset, written under `.tmp` and renamed once
@@ -28,11 +27,6 @@ missing ones. (LeRobot's `LeRobotDataset.resume` reopens a *finalised* dataset; 
 killed never writes its parquet footers -- LeRobot's `finalize` docstring: "otherwise ... the dataset
 will be invalid" -- so one growing dataset per shard would lose the whole shard.) `--resume` on a
 finished dataset with more `--episodes` records the new ones and aggregates them after the old.
-
-A worker that dies. When a `--workers` process ends without finishing its shard (killed, or a crash in
-native code), datatrove's process pool starts another but never re-runs the lost task, and would wait
-for it forever. The progress thread checks that every unfinished shard's process is alive, and stops
-the recording with `WorkerDied` (which says to rerun with `--resume`) when one is gone.
 
 The recording's settings (robot, cameras, render settings, codec, ...) and the simulated camera's
 exact calibration go into the dataset as `info` of the `observation.state` feature
@@ -54,7 +48,6 @@ import json
 import logging
 import os
 import shutil
-import signal
 import sys
 import threading
 import time
@@ -121,10 +114,6 @@ ACTION_DEFINITION = ("absolute grip-site goal [x, y, z, roll, pitch, yaw (extrin
 WRAPPED_YAW_ACTION_DEFINITION = ("absolute grip-site goal [x, y, z, roll, pitch, yaw (extrinsic xyz, rad), "
                                  "gripper (-1 open, +1 closed)] in the robot base frame")
 FRAME_DEFINITION = "robot base (robot0_base body), metres"
-
-
-class WorkerDied(ModAttnError, RuntimeError):
-    """A `--workers` process ended before its shard was finished; the finished episodes are kept."""
 
 
 class ExpertError(ModAttnError, RuntimeError):
@@ -645,14 +634,13 @@ class RecordShard(PipelineStep):
         todo = [i for i in episodes if not _is_dataset(_episode_dir(shards, rank, i))]
         progress = shards / "progress" / f"{rank:05d}.json"
         progress.parent.mkdir(parents=True, exist_ok=True)
-        counts = {"episodes": 0, "failed": 0, "frames": 0, "pid": os.getpid()}  # pid: for the watchdog
-        progress.write_text(json.dumps(counts))
+        counts = {"episodes": 0, "failed": 0, "frames": 0}
         if todo:
             recorder = EpisodeRecorder(self.cfg, threads=self.threads, legacy_meta=self.legacy_meta)
             try:
                 for i in todo:
                     got = recorder.record(i, _episode_dir(shards, rank, i))
-                    counts = {**counts, "episodes": counts["episodes"] + 1, "failed": counts["failed"] + got["failed"],
+                    counts = {"episodes": counts["episodes"] + 1, "failed": counts["failed"] + got["failed"],
                               "frames": counts["frames"] + got["frames"]}
                     progress.write_text(json.dumps(counts))
                     self.stat_update("episodes")
@@ -854,8 +842,7 @@ def write_slurm_scripts(shards_executor, aggregate_executor) -> list[Path]:
 
 
 class _ProgressBar:
-    """tqdm bar (episodes done of N, success rate, frames/s), read from what the shards write; and
-    the watch on the shards' processes (`WorkerDied`)."""
+    """tqdm bar (episodes done of N, success rate, frames/s), read from what the shards write."""
 
     def __init__(self, cfg: RecordConfig, plan: dict):
         from tqdm import tqdm
@@ -867,10 +854,6 @@ class _ProgressBar:
             p.unlink()  # counts of an earlier run
         self.t0, self.stop = time.time(), threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True, name="modattn-progress")
-        self.died: tuple[int, int] | None = None  # (rank, pid) of a shard whose process is gone
-        # the pool's wait in the main thread is broken by a SIGINT sent to that thread
-        self.can_interrupt = (threading.current_thread() is threading.main_thread()
-                              and signal.getsignal(signal.SIGINT) is signal.default_int_handler)
 
     def done(self) -> int:
         n = self.plan["first"]
@@ -891,31 +874,10 @@ class _ProgressBar:
         self.bar.n = self.done()
         self.bar.refresh()
 
-    def dead_worker(self) -> tuple[int, int] | None:
-        """(rank, pid) of an unfinished shard whose recording process is gone, if any."""
-        for path in sorted((self.shards / "progress").glob("*.json")):
-            rank, pid = int(path.stem), json.loads(path.read_text() or "{}").get("pid")
-            if pid in (None, os.getpid()) or _is_dataset(_shard_dataset(self.shards, rank)):
-                continue
-            if not _process_alive(pid):
-                return rank, pid
-        return None
-
-    def _watch(self) -> None:
-        if self.died is not None or (dead := self.dead_worker()) is None:
-            return
-        self.died = dead
-        if self.can_interrupt:
-            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
-        else:
-            logger.error("the process recording shard %d (pid %d) is gone, and datatrove's pool waits for it: "
-                         "stop this recording and rerun it with --resume", *dead)
-
     def _loop(self) -> None:
         while not self.stop.wait(PROGRESS_POLL_S):
             try:
                 self.update()
-                self._watch()
             except (OSError, ValueError):  # a file being written; the next poll reads it
                 pass
 
@@ -930,21 +892,6 @@ class _ProgressBar:
             self.bar.n = self.bar.total
             self.bar.refresh()
         self.bar.close()
-
-
-def _process_alive(pid: int) -> bool:
-    """Whether process `pid` still runs (a zombie does not)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:  # Linux: the state field follows the parenthesised command name
-        state = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0]
-    except (OSError, IndexError):
-        return True
-    return state not in ("Z", "X")
 
 
 def record(cfg: RecordConfig) -> Path:
@@ -999,19 +946,10 @@ def record(cfg: RecordConfig) -> Path:
         logger.info("submitted; the dataset appears at %s when the aggregation job ends", root)
         return root
     t0 = time.time()
-    bar = _ProgressBar(cfg, plan)
     try:
-        with bar:
+        with _ProgressBar(cfg, plan):
             shards_executor.run()
     except KeyboardInterrupt:
-        if bar.died is not None:
-            rank, pid = bar.died
-            raise WorkerDied(
-                f"the process recording shard {rank} (pid {pid}) ended before the shard was finished (killed, or "
-                f"a crash in native code; its log: {shards / 'logs' / 'record' / 'logs' / f'task_{rank:05d}.log'}), "
-                f"and datatrove's pool would wait for it forever, so the recording stopped. The finished episodes "
-                f"are kept in {shards}: rerun the same command with --resume"
-            ) from None
         logger.warning("interrupted: finished episodes are kept in %s; rerun with --resume to continue", shards)
         raise
     aggregate_executor.run()
