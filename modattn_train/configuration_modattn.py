@@ -16,6 +16,7 @@ from typing import ClassVar
 from lerobot.configs import PreTrainedConfig
 
 from .configuration_chunk_policy import ChunkPolicyConfig
+from .state_history import validate_offsets
 
 PRESETS: dict[str, dict] = {
     # Paper, "Network Architectures": Tab. image encoder (7x7/64/s1, 3x3/128/s2, 3x3/256/s2, 3x3/256/s2,
@@ -115,6 +116,10 @@ class ModAttnConfig(ChunkPolicyConfig):
     curriculum_max_steps: int = 3000  # step budget of a stage: advance even without a plateau
     curriculum_window: int = 50  # steps per round when no held-out eval loss is available
 
+    # Proprioceptive history (modattn_train/state_history.py): frame offsets k (e.g. [5, 15, 30, 60]);
+    # the proprioception token also encodes s_t - s_{t-k} for each. Empty: the current state only.
+    state_history: list[int] = field(default_factory=list)
+
     # Transfer: freeze named modules (module names of the spec or VISION, LANGUAGE, PROPRIO; also the
     # names `reinit_modules` takes). The proprioception encoder is re-created automatically when the
     # joint count changes.
@@ -149,6 +154,8 @@ class ModAttnConfig(ChunkPolicyConfig):
             raise ValueError("curriculum_patience and curriculum_window must be >= 1")
         if self.hierarchy_json is not None:
             json.loads(self.hierarchy_json)  # fail early on a malformed spec
+        self.state_history = list(self.state_history)
+        validate_offsets(self.state_history)
 
     @property
     def grid_stride(self) -> int:

@@ -92,6 +92,11 @@ class ChunkPolicy:
             state.pop(k)
         missing, unexpected = model.load_state_dict(state, strict=False)
         missing = [k for k in missing if k not in dropped]
+        added = [k for k in missing if k.startswith("net.history.")]
+        if added:
+            logger.info("state history added to a checkpoint without one: its encoder starts at zero "
+                        "(the policy starts as the checkpoint)")
+            missing = [k for k in missing if k not in added]
         if missing or unexpected:
             logger.warning("checkpoint keys missing: %s; unexpected: %s", missing, unexpected)
         if dropped:

@@ -42,7 +42,7 @@ from pathlib import Path
 import torch
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
 from modattn_data.contract import (
@@ -75,6 +75,7 @@ from .losses import (
 )
 from .modeling_chunk_policy import ChunkPolicy
 from .network import ModAttnNet
+from .state_history import PastStates, StateBuffer, history_features, state_units
 from .supervision import (
     VALID_KEY,
     LabelNormalizer,
@@ -126,6 +127,12 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
             config, self.spec, state_dim, action_dim, text.dim, len(config.target_names),
             dict(config.label_dims), list(config.class_targets),
         )
+        # state history: past states of the training dataset's frames; those given since reset() at run time
+        self._past_states: PastStates | None = None
+        self._state_scale: Tensor | None = None
+        self._state_buffer = StateBuffer(config.state_history) if config.state_history else None
+        if config.state_history and dataset_meta is not None:
+            self.attach_past_states(dataset_meta.root, dataset_stats)
         # per-frame labels of the dataset the policy was built with, by global frame `index`
         self.label_keys = required_label_keys(self.spec) + [VALID_KEY]
         self._label_table: LabelTable | None = None
@@ -223,7 +230,7 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
         if name == "LANGUAGE":
             return ["net.text_proj.", "text_encoder."]
         if name == "PROPRIO":
-            return ["net.proprio."]
+            return ["net.proprio.", "net.history."]
         return [f"net.blocks.{name}.", f"net.decoders.{name}.", f"net.slots.{name}"]
 
     def _apply_freeze(self) -> None:
@@ -324,13 +331,48 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
                 "\"kwargs\": {\"brightness\": [0.8, 1.2]}}}' without \"affine\"; docs/policy.md)"
             )
 
+    # -- state history --------------------------------------------------------------------------
+    def attach_past_states(self, root, stats: dict | None) -> None:
+        """Read the past states of dataset frames (batches with an ``index``) from the
+        dataset at `root`, normalised with `stats` ({observation.state: ...}: those of the
+        preprocessor the batches go through). Done at construction for the training dataset;
+        `modattn_data.eval.module_errors` calls it for its held-out dataset."""
+        try:
+            self._state_scale = state_units(OBS_STATE, self.config.robot_state_feature,
+                                            self.config.normalization_mapping, stats, "cpu")
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        self._past_states = PastStates(root, OBS_STATE, self.config.state_history)
+
+    def _history(self, batch: dict, state: Tensor) -> Tensor | None:
+        """(B, H * P) `state_history.history_features` of the batch, or None without ``state_history``:
+        from the dataset for dataset frames (an ``index`` in the batch), else from
+        the states `select_action` was given since `reset`."""
+        if not self.config.state_history:
+            return None
+        if "index" in batch:
+            if self._past_states is None:
+                raise ConfigError(
+                    "this policy reads the states before each frame (state_history) and has no dataset to read "
+                    "them from: build it with the dataset's metadata, or call attach_past_states(root, stats)"
+                )
+            index = batch["index"].reshape(-1)
+            past = self._past_states(index)  # (B, H, P) raw
+            now = self._past_states.table[index.long().cpu()]  # (B, P) raw
+            diff = (now[:, None, :] - past) / self._state_scale  # normalised units: the offset cancels
+            return diff.flatten(1).to(device=state.device, dtype=state.dtype)
+        if len(self._state_buffer.frames) == 0:  # predict_action_chunk called without select_action
+            self._state_buffer.push(state)
+        return history_features(state, self._state_buffer.past().to(state.device, state.dtype))
+
     # -- forward ----------------------------------------------------------------------------------
     def _encode(self, batch: dict, image: Tensor | None = None) -> dict:
         """Run the network on a preprocessed batch (its camera image, or `image` (B, 3, image_size,
         image_size) in its place). Returns ``slots`` {module: (B, D)}, ``attn`` {module: (B, heads, N)}
         (softmax over the N = G*G + 2 + M tokens: patches row-major, then language, proprio, the slots
         in spec order) and ``outputs`` {module: decoded slot}."""
-        return self.net(*self._inputs(batch, image))
+        img, lang, state = self._inputs(batch, image)
+        return self.net(img, lang, state, self._history(batch, state))
 
     def _labels(self, batch: dict, device) -> dict[str, Tensor]:
         """The ``label.*`` tensors the losses read, (B, dim) each: from the batch, else by the
@@ -470,6 +512,21 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
             raise ValueError("the hierarchy has no controller module (target 'action')")
         b = out["outputs"][ctrl[0]].shape[0]
         return out["outputs"][ctrl[0]].view(b, self.config.chunk_size, -1)
+
+    def reset(self):
+        """Start a new episode: empty the action queue, the temporal ensemble and the state history."""
+        super().reset()
+        if getattr(self, "_state_buffer", None) is not None:
+            self._state_buffer.reset()
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """`ChunkPolicy.select_action`; with ``state_history`` it first keeps this step's state (call it
+        once per control step, and `reset` between episodes)."""
+        if self._state_buffer is not None:
+            state = batch[OBS_STATE]
+            self._state_buffer.push(state[:, -1] if state.dim() == 3 else state)
+        return super().select_action(batch, **kwargs)
 
     @torch.no_grad()
     def select_action_with_modules(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:

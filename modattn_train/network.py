@@ -167,6 +167,13 @@ class ModAttnNet(nn.Module):
         self.vision = ImageEncoder(cfg)
         self.text_proj = nn.Linear(text_dim, d)
         self.proprio = mlp(state_dim, list(cfg.proprio_hidden), d)
+        # state history (B, H * state_dim) -> added to the proprioception token; the last layer starts
+        # at zero, so a checkpoint without history keeps its behaviour when history is added
+        self.history = None
+        if cfg.state_history:
+            self.history = mlp(len(cfg.state_history) * state_dim, list(cfg.proprio_hidden), d)
+            nn.init.zeros_(self.history[-1].weight)
+            nn.init.zeros_(self.history[-1].bias)
         self.slots = nn.ParameterDict({m: nn.Parameter(torch.randn(d) * 0.02) for m in self.names})
         self.blocks = nn.ModuleDict(
             {m: ModuleBlock(d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout) for m in self.names}
@@ -200,9 +207,11 @@ class ModAttnNet(nn.Module):
         d = self.text_proj.out_features
         self.proprio = mlp(state_dim, hidden, d).to(self.text_proj.weight.device)
 
-    def forward(self, image: Tensor, lang: Tensor, state: Tensor) -> dict:
+    def forward(self, image: Tensor, lang: Tensor, state: Tensor, history: Tensor | None = None) -> dict:
         """image (B, 3, S, S) normalised, S = image_size; lang (B, text_dim) the instruction's
-        sentence embedding; state (B, state_dim) normalised joints. Returns
+        sentence embedding; state (B, state_dim) normalised joints; history (B, H * state_dim) the
+        state's differences to its past (`state_history.history_features`), with ``state_history``
+        only. Returns
 
         * ``slots``: {module: (B, D)} each module's register slot after its layer;
         * ``attn``: {module: (B, heads, N)} its attention over the N = G*G + 2 + M key tokens
@@ -213,6 +222,10 @@ class ModAttnNet(nn.Module):
         b = img_tok.shape[0]
         lang_tok = self.text_proj(lang.to(img_tok.dtype))[:, None]  # (B, 1, D)
         prop_tok = self.proprio(state)[:, None]  # (B, 1, D)
+        if self.history is not None:
+            if history is None:
+                raise ValueError("this network encodes a state history: pass history (B, H * state_dim)")
+            prop_tok = prop_tok + self.history(history.to(prop_tok.dtype))[:, None]
         slots = {m: self.slots[m].expand(b, -1) for m in self.names}  # learned initial slots, (B, D) each
         attn: dict[str, Tensor] = {}
         named = {"language": lang_tok[:, 0], "proprio": prop_tok[:, 0]}

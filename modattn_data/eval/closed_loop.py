@@ -34,7 +34,8 @@ Output folder (``--out``, default ``<policy>/eval/<robot>``):
 
 * ``results.json`` — ``{"summary": ..., "episodes": [...]}``. Each episode: ``index``, ``task``,
   ``target``, ``instruction``, ``seed`` (layout seed), ``success``, ``failure`` (a category of
-  `FAILURE_CATEGORIES`, None on success), ``steps``, ``TAR3D_cm`` / ``EE3D_cm`` / ``DISP_cm`` /
+  `FAILURE_CATEGORIES`, None on success), ``steps``, ``end_state`` (the task predicate's terms at
+  the last step, `Rollout.end_state`: which one failed), ``TAR3D_cm`` / ``EE3D_cm`` / ``DISP_cm`` /
   ``LANG_acc`` (None for a policy without that module); ``line`` (the instructions file's line
   number) with ``--instructions-file``, ``synonym`` (the target's name in the instruction, None for
   an object without synonyms) with ``--synonyms``. The summary::
@@ -335,6 +336,7 @@ def run_episode(rollout: Rollout, episode: EvalEpisode, policy, pre, post, cams:
         "success": rollout.success,
         "failure": rollout.failure,
         "steps": rollout.steps,
+        "end_state": rollout.end_state,
         **{f"{k}_cm": (100 * float(np.mean(v)) if v else None) for k, v in errs.items()},
         "LANG_acc": float(np.mean(lang)) if lang else None,
     }

@@ -189,11 +189,22 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
     return result
 
 
+def normaliser_stats(pre) -> dict:
+    """The stats of the normaliser step of a policy's preprocessor (those it was trained with)."""
+    for step in getattr(pre, "steps", []):
+        if type(step).__name__ == "NormalizerProcessorStep":
+            return step.stats
+    raise ConfigError("the policy's preprocessor has no normaliser step: its stats are unknown")
+
+
 def module_errors(cfg: ModuleErrorsConfig) -> dict:
     """Evaluate `cfg.policy` on `cfg.episodes` of `cfg.root`; writes `cfg.json` when given."""
     cfg.validate()
     policy, pre, post = load_policy_and_processors(cfg.policy)
     ds = episode_frames(cfg.root, cfg.episodes, chunk=policy.config.chunk_size, repo_id=cfg.repo_id)
+    if getattr(policy.config, "state_history", None):
+        # the past states of the held-out frames, normalised as the checkpoint's preprocessor does
+        policy.attach_past_states(cfg.root, normaliser_stats(pre))
     result = {"policy": str(cfg.policy), "dataset": str(cfg.root), "episodes": cfg.episodes,
               **evaluate(policy, pre, post, ds, cfg.batch_size)}
     if cfg.json:

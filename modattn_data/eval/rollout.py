@@ -229,6 +229,17 @@ class Rollout:
         return self.success or self.truncated
 
     @property
+    def end_state(self) -> dict:
+        """The task predicate's terms at the current step (`TaskMonitor`): ``height`` (m, the
+        target's lowest point above the table), ``moved`` (m, horizontal), ``tilt`` and ``turn``
+        (rad), ``grasped``, ``touched``, and ``max_rise`` (m, the highest lift so far) — after the
+        episode, which term of the predicate failed."""
+        if self._monitor is None:
+            raise RuntimeError("reset() the rollout before reading its state")
+        state = {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v)) for k, v in self._monitor.last.items()}
+        return {**state, "max_rise": float(self._monitor.max_rise)}
+
+    @property
     def failure(self) -> str | None:
         """The failure category of a finished, failed episode (`modattn_data.eval.failures`);
         None while it runs and for a success."""

@@ -1,0 +1,316 @@
+"""Put-down with and without proprioceptive history (`--policy.state_history`), Panda, small preset.
+
+    python experiments/state_history.py --out runs/history                  # every step
+    python experiments/state_history.py --dry-run                           # the commands
+    python experiments/state_history.py --step report                       # the tables from what ran
+
+The put-down turns the held target a quarter turn from its start yaw, then sets it down and lets go
+(`modattn_data.sim.experts.PutDownExpert`). Once the target is lifted, how much of the turn is done
+is not in the current frame: the grasp yaw was chosen from the start pose, and a cube turned 90 deg
+looks as it did. The joints of earlier frames say it (`modattn_train.state_history`). This
+experiment measures what that history is worth on the put-down alone, in two settings:
+
+* ``plain`` / ``history`` — ModAttn trained from scratch on ``--episodes`` put-down demonstrations
+  (``--noise dart``), the recipe of ``experiments/cpu_scale.py``'s base training, without and with
+  ``--policy.state_history``;
+* ``finetune_plain`` / ``finetune_history`` — ``--base`` (default the shipped
+  ``checkpoints/panda_small``) trained on for ``--finetune-steps`` on the same demonstrations,
+  without and with history (its encoder starts at zero: the fine-tune starts as the checkpoint);
+* ``base`` — ``--base`` itself, evaluated on the same episodes.
+
+Every policy plays the same ``--eval-episodes`` put-down episodes (new layouts, held-out phrasings,
+seed ``--eval-seed``) with temporal ensembling (``--n-action-steps 1 --temporal-ensemble-coeff
+0.01``, as the shipped policy). Fine-tuning on put-down alone says nothing about pick and push; they
+are not evaluated here.
+
+Steps (``--step``: record, label, train, eval, report or all), each a real command with its log in
+``<out>/logs/<name>.log`` and its command line, wall time and commit in ``<out>/steps.json``; a step
+whose result exists is skipped, an interrupted one continues (``record --resume``,
+``lerobot-train --resume``, ``modattn-data eval --resume``). The report writes
+``state_history.md`` and ``state_history.json`` in ``--results``: per policy the put-down success
+with its Wilson 95% interval, the failure categories, and for the failed episodes how they ended
+(still holding the target at the step cap; the turn reached), from each episode's ``end_state``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from experiments.common import (  # noqa: E402
+    TRAIN_ENV,
+    StepLog,
+    dataset_info,
+    eval_cmd,
+    git_commit,
+    json_list,
+    machine,
+    resume_train_cmd,
+    shown_steps,
+    tracking_off,
+)
+from modattn_data.cli import echo, run_command  # noqa: E402
+from modattn_data.config import parse_config  # noqa: E402
+from modattn_data.errors import ConfigError  # noqa: E402
+from modattn_data.eval.stats import wilson_interval  # noqa: E402
+from modattn_data.runner import bin_path  # noqa: E402
+
+REPO_ID = "modattn/panda_putdown"
+STEPS = ("record", "label", "train", "eval", "report")
+VARIANTS = ("plain", "history", "finetune_plain", "finetune_history")
+EVAL_EXTRA = ("--task", "putdown", "--n-action-steps", "1", "--temporal-ensemble-coeff", "0.01")
+
+
+@dataclass
+class HistoryConfig:
+    """Put-down with and without state history (see the module doc)."""
+
+    out: str = str(ROOT / "runs" / "history")
+    results: str = str(ROOT / "docs" / "results" / "state_history")
+    step: str = "all"
+    dry_run: bool = False
+    # Put-down demonstrations recorded (seed --seed, --noise dart) for every training.
+    episodes: int = 200
+    seed: int = 300
+    camera_size: int = 128
+    workers: int = 2
+    # The history's frame offsets (20 Hz): 0.25, 0.75, 1.5 and 3 s back.
+    offsets: list[int] = field(default_factory=lambda: [5, 15, 30, 60])
+    # Which trainings run (all four by default).
+    variants: list[str] = field(default_factory=lambda: list(VARIANTS))
+    steps: int = 4000  # from scratch
+    finetune_steps: int = 2000
+    batch_size: int = 32
+    num_workers: int = 2
+    lr: float = 1e-3
+    # The checkpoint the fine-tunes start from, also evaluated as it is.
+    base: str = str(ROOT / "checkpoints" / "panda_small")
+    eval_episodes: int = 30
+    eval_seed: int = 0
+    device: str = "cpu"
+
+    def validate(self) -> None:
+        if self.step not in ("all", *STEPS):
+            raise ConfigError(f"--step must be all or one of {', '.join(STEPS)}, got {self.step!r}")
+        bad = [v for v in self.variants if v not in VARIANTS]
+        if bad:
+            raise ConfigError(f"unknown --variants {bad}; valid: {', '.join(VARIANTS)}")
+        for name in ("episodes", "steps", "finetune_steps", "eval_episodes", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if any(v.startswith("finetune") for v in self.variants) or self.step in ("all", "eval"):
+            if not (Path(self.base) / "config.json").exists():
+                raise ConfigError(f"--base {self.base} is not a saved policy (no config.json); pass a pretrained_model folder")
+
+
+class HistoryRun:
+    def __init__(self, cfg: HistoryConfig):
+        cfg.validate()
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        self.data = self.out / "data" / "panda_putdown"
+        self.labeled = self.out / "data" / "panda_putdown_labeled"
+        self.mdata = bin_path("modattn-data")
+        self.log = StepLog(self.out)
+        self.commands: list[str] = []
+
+    def run(self, name: str, cmd: list[str], done: Path | None = None, env: dict | None = None,
+            full: list[str] | None = None) -> None:
+        if self.cfg.dry_run:
+            self.commands.append(" ".join(full or cmd))
+            return
+        self.log.run(name, cmd, done, env, full)
+
+    # -- the steps -------------------------------------------------------------------------------
+    def record(self) -> None:
+        c = self.cfg
+        cmd = [self.mdata, "record", "--robot", "panda", "--task", "putdown", "--episodes", str(c.episodes),
+               "--root", str(self.data), "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
+               "--workers", str(c.workers), "--seed", str(c.seed), "--noise", "dart", "--quiet"]
+        started = self.data.exists() or Path(str(self.data) + ".shards").exists()
+        done = self.data / "meta" / "info.json"
+        if done.exists() and json.loads(done.read_text())["total_episodes"] < c.episodes:
+            done = None
+        self.run("record", cmd + ["--resume"] if started else cmd, done, full=cmd)
+
+    def label(self) -> None:
+        self.run("label", [self.mdata, "label", "--root", str(self.data), "--out", str(self.labeled)],
+                 done=self.labeled / "meta" / "info.json")
+
+    def train_dir(self, variant: str) -> Path:
+        return self.out / "train" / variant
+
+    def policy_dir(self, variant: str) -> Path:
+        if variant == "base":
+            return Path(self.cfg.base)
+        return self.train_dir(variant) / "checkpoints" / "last" / "pretrained_model"
+
+    def train_cmd(self, variant: str) -> tuple[list[str], int]:
+        c, out_dir = self.cfg, self.train_dir(variant)
+        finetune = variant.startswith("finetune")
+        steps = c.finetune_steps if finetune else c.steps
+        cmd = [bin_path("lerobot-train")]
+        cmd += [f"--policy.path={c.base}"] if finetune else [
+            "--policy.type=modattn", "--policy.preset=small", f"--policy.image_size={c.camera_size}"]
+        cmd += [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={self.labeled}", "--dataset.video_backend=pyav",
+                f"--policy.device={c.device}", "--policy.push_to_hub=false", tracking_off(),
+                "--policy.scheduler=cosine", f"--policy.optimizer_lr={c.lr}", f"--steps={steps}",
+                f"--batch_size={c.batch_size}", f"--num_workers={c.num_workers}", f"--save_freq={min(1000, steps)}",
+                f"--log_freq={max(1, min(200, steps // 20))}", "--seed=0", f"--output_dir={out_dir}",
+                f"--job_name=state_history_{variant}"]
+        if not finetune:  # cpu_scale.py's base recipe
+            cmd += ["--policy.curriculum_max_steps=300", "--policy.augment_shift=0.04", "--policy.n_action_steps=5"]
+        if variant.endswith("history"):
+            cmd.append(f"--policy.state_history={json_list(c.offsets).replace(chr(34), '')}")
+        return cmd, steps
+
+    def train(self) -> None:
+        for v in self.cfg.variants:
+            full, steps = self.train_cmd(v)
+            out_dir = self.train_dir(v)
+            done = out_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "config.json"
+            self.run(f"train_{v}", resume_train_cmd(out_dir, steps, bin_path("lerobot-train")) or full,
+                     done=done, env=TRAIN_ENV, full=full)
+
+    def eval_dir(self, variant: str) -> Path:
+        return self.out / "eval" / variant
+
+    def evaluate(self) -> None:
+        c = self.cfg
+        for v in ("base", *c.variants):
+            out = self.eval_dir(v)
+            cmd = eval_cmd(self.mdata, self.policy_dir(v), "panda", episodes_per_task=c.eval_episodes,
+                           seed=c.eval_seed, workers=c.workers, device=c.device, out=out, extra=EVAL_EXTRA)
+            full = [x for x in cmd if x != "--resume"]
+            self.run(f"eval_{v}", cmd, done=out / "results.json", full=full)
+
+    # -- the report ------------------------------------------------------------------------------
+    def collect(self) -> dict:
+        rows, missing = {}, []
+        for v in ("base", *self.cfg.variants):
+            path = self.eval_dir(v) / "results.json"
+            if not path.exists():
+                missing.append(str(path))
+                continue
+            rows[v] = summarise(json.loads(path.read_text()), self.cfg.eval_episodes)
+        if not rows:
+            raise ConfigError("no evaluation to report; missing: " + ", ".join(missing)
+                              + " (run python experiments/state_history.py --step eval)")
+        steps = shown_steps(self.log.state, {n for n in self.log.state})
+        return {
+            "written_by": "python experiments/state_history.py --step report",
+            "commit": git_commit(), "machine": machine(),
+            "data": {"root": str(self.data.relative_to(ROOT)) if self.data.is_relative_to(ROOT) else str(self.data),
+                     "episodes": (dataset_info(self.data) or {}).get("total_episodes"),
+                     "frames": (dataset_info(self.data) or {}).get("total_frames"), "seed": self.cfg.seed},
+            "offsets": self.cfg.offsets, "base": self.cfg.base,
+            "policies": rows, "missing": missing, "steps": steps,
+        }
+
+    def report(self) -> list[Path]:
+        result = self.collect()
+        results = Path(self.cfg.results)
+        results.mkdir(parents=True, exist_ok=True)
+        (results / "state_history.json").write_text(json.dumps(result, indent=2) + "\n")
+        (results / "state_history.md").write_text(markdown(result))
+        return [results / "state_history.json", results / "state_history.md"]
+
+    def execute(self) -> list[Path]:
+        todo = STEPS if self.cfg.step == "all" else (self.cfg.step,)
+        written: list[Path] = []
+        for name in todo:
+            if name == "report":
+                if not self.cfg.dry_run:
+                    written += self.report()
+            else:
+                {"record": self.record, "label": self.label, "train": self.train, "eval": self.evaluate}[name]()
+        return written
+
+
+LABELS = {
+    "base": "the base checkpoint as it is",
+    "plain": "from scratch",
+    "history": "from scratch, state history",
+    "finetune_plain": "base fine-tuned",
+    "finetune_history": "base fine-tuned, state history",
+}
+
+
+def summarise(results: dict, expected_episodes: int) -> dict:
+    """Put-down success (Wilson 95%), failures, and how the failed episodes ended, of one results.json."""
+    eps = [e for e in results["episodes"] if e["task"] == "putdown"]
+    if len(eps) != expected_episodes:
+        raise ConfigError(f"{results['summary'].get('results_file', 'a results.json')} has {len(eps)} put-down "
+                          f"episodes, not --eval-episodes {expected_episodes}: delete its folder to evaluate again")
+    wins = sum(bool(e["success"]) for e in eps)
+    failed = [e for e in eps if not e["success"]]
+    ends = [e.get("end_state") for e in failed]
+    held = [s for s in ends if s and s["grasped"]]
+    return {
+        "episodes": len(eps), "successes": wins, "success_rate": wins / len(eps),
+        "success_ci95": list(wilson_interval(wins, len(eps))),
+        "failures": results["summary"]["tasks"]["putdown"]["failures"],
+        "failed_holding_at_cap": len(held) if all(ends) else None,
+        "held_turn_deg": sorted(round(math.degrees(s["turn"]), 1) for s in held),
+        "held_height_cm": sorted(round(100 * s["height"], 1) for s in held),
+        "TAR3D_cm": results["summary"]["tasks"]["putdown"].get("TAR3D_cm"),
+        "policy": results["summary"].get("policy"),
+    }
+
+
+def markdown(r: dict) -> str:
+    d = r["data"]
+    lines = [
+        "# Put-down with and without proprioceptive history",
+        "",
+        f"Written by `{r['written_by']}` (commit {r['commit']}, {r['machine']}).",
+        f"Demonstrations: {d['episodes']} put-down episodes ({d['frames']} frames, 128 px, `--noise dart`, seed "
+        f"{d['seed']}). History offsets: {r['offsets']} frames (20 Hz). Base checkpoint: `{Path(r['base']).name}`.",
+        "Every policy plays the same put-down episodes (new layouts, held-out phrasings, eval seed 0) with temporal "
+        "ensembling.",
+        "",
+        "| policy | success | 95% interval | failures | failed while still holding the target at the step cap | TAR3D |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for v, g in r["policies"].items():
+        lo, hi = g["success_ci95"]
+        fails = ", ".join(f"{k} {n}" for k, n in g["failures"].items() if n) or "none"
+        held = "—" if g["failed_holding_at_cap"] is None else str(g["failed_holding_at_cap"])
+        tar = "—" if g["TAR3D_cm"] is None else f"{g['TAR3D_cm']:.2f} cm"
+        lines.append(f"| {LABELS[v]} (`{v}`) | {g['successes']}/{g['episodes']} ({100 * g['success_rate']:.1f}%) | "
+                     f"{100 * lo:.1f}%–{100 * hi:.1f}% | {fails} | {held} | {tar} |")
+    lines += ["", "Of the failed episodes that still held the target at the step cap, the turn reached "
+              "(degrees; the expert turns 90 and the task needs at least 45) and the target's height above the table:", ""]
+    for v, g in r["policies"].items():
+        if g["held_turn_deg"]:
+            lines.append(f"* `{v}`: turn {g['held_turn_deg']}; height (cm) {g['held_height_cm']}")
+    if r["missing"]:
+        lines += ["", "Not run yet: " + ", ".join(f"`{m}`" for m in r["missing"])]
+    lines += ["", "## Commands", "", "| step | wall time | commit | command |", "| --- | --- | --- | --- |"]
+    for name, s in r["steps"].items():
+        t = f"{s['seconds'] / 60:.1f} min" if "seconds" in s else "—"
+        lines.append(f"| {name} | {t} | {s.get('commit') or '—'} | `{s['shown']}` |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = parse_config(HistoryConfig, argv, prog="python experiments/state_history.py")
+    run = HistoryRun(cfg)
+    if not cfg.dry_run:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    for path in run.execute():
+        echo(f"wrote {path}")
+    for line in run.commands:
+        echo(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_command("python experiments/state_history.py", main))

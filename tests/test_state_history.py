@@ -1,0 +1,135 @@
+"""ModAttn's proprioceptive history (`--policy.state_history`): the past states read from the dataset
+in training are the ones the policy keeps itself at run time, frame for frame; the history encoder
+starts at zero, so adding history to a checkpoint keeps its behaviour; bad offsets are refused."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+from lerobot.utils.constants import OBS_STATE
+
+from modattn_data.errors import ConfigError
+from modattn_train.configuration_modattn import ModAttnConfig
+from modattn_train.modeling_modattn import ModAttnPolicy
+from modattn_train.state_history import StateBuffer
+from modattn_train.synthetic import make_synthetic_dataset
+
+REPO = "local/modattn_synthetic"
+CHUNK = 4
+OFFSETS = [1, 3, 6]
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("syn_hist") / "ds"
+    make_synthetic_dataset(root, episodes=2, frames=9, image_size=32, state_dim=8, use_videos=False)
+    return LeRobotDataset(REPO, root=root, delta_timestamps={"action": [i / 20 for i in range(CHUNK)]})
+
+
+def _policy(ds, **kw):
+    cfg = ModAttnConfig(device="cpu", chunk_size=CHUNK, n_action_steps=1, **kw)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    return policy, pre
+
+
+class Spy:
+    """Stands in for the network's forward: keeps the history argument of every call."""
+
+    def __init__(self, net):
+        self.net, self.histories = net, []
+
+    def __call__(self, img, lang, state, history=None):
+        self.histories.append(None if history is None else history.clone())
+        return self.net.__class__.forward(self.net, img, lang, state, history)
+
+
+def _frames(ds, episode):
+    lo = int(ds.meta.episodes["dataset_from_index"][episode])
+    hi = int(ds.meta.episodes["dataset_to_index"][episode])
+    return [ds[i] for i in range(lo, hi)]
+
+
+def _batched(item):
+    return {k: (v.unsqueeze(0) if isinstance(v, torch.Tensor) else [v] if isinstance(v, str) else v)
+            for k, v in item.items()}
+
+
+def test_training_history_is_the_run_time_history(ds, monkeypatch):
+    """Episode 1 (not the first: the dataset's global index is offset) played frame by frame through
+    select_action gives, at every step, the history the training path reads for that frame."""
+    policy, pre = _policy(ds, state_history=OFFSETS)
+    spy = Spy(policy.net)
+    monkeypatch.setattr(policy.net, "forward", spy)
+    frames = _frames(ds, 1)
+    assert len(frames) > max(OFFSETS), "the episode must be longer than the longest offset"
+    trained = []
+    for item in frames:  # training path: batches carry the frame's index
+        batch = pre(_batched(item))
+        policy._encode(batch)
+        trained.append(spy.histories[-1])
+    spy.histories.clear()
+    policy.reset()
+    for item in frames:  # run time: what an environment gives (no index, no frame_index)
+        obs = {k: v for k, v in _batched(item).items() if k.startswith("observation.") or k == "task"}
+        batch = pre(obs)
+        assert "index" not in batch
+        policy.select_action(batch)
+    assert len(spy.histories) == len(frames)
+    for t, (a, b) in enumerate(zip(trained, spy.histories, strict=True)):
+        assert a.shape == (1, len(OFFSETS) * 8)
+        assert torch.allclose(a, b, atol=1e-5), f"frame {t}: {a} vs {b}"
+    # before the episode's first frame the history reads the first frame: zero differences at t = 0
+    assert torch.count_nonzero(trained[0]) == 0
+    # and it moves: the states differ across the episode
+    assert torch.count_nonzero(trained[-1]) > 0
+    # reset() starts the next episode afresh
+    policy.reset()
+    policy.select_action(pre({k: v for k, v in _batched(frames[-1]).items() if k.startswith("observation.") or k == "task"}))
+    assert torch.count_nonzero(spy.histories[-1]) == 0
+
+
+def test_history_starts_at_zero_so_a_checkpoint_keeps_its_behaviour(ds, tmp_path):
+    plain, pre = _policy(ds)
+    plain.save_pretrained(tmp_path / "plain")
+    cfg = ModAttnConfig.from_pretrained(tmp_path / "plain")
+    cfg.state_history = OFFSETS
+    cfg.pretrained_path = str(tmp_path / "plain")
+    with_history = make_policy(cfg, ds_meta=ds.meta)
+    assert any(k.startswith("net.history.") for k in with_history.state_dict())
+    batch = pre(_batched(_frames(ds, 0)[5]))
+    plain.eval(), with_history.eval()
+    assert torch.allclose(plain.predict_action_chunk(batch), with_history.predict_action_chunk(batch), atol=1e-6)
+    # the history changes the proprioception token once its encoder has learned something
+    torch.nn.init.normal_(with_history.net.history[-1].weight)
+    assert not torch.allclose(plain.predict_action_chunk(batch), with_history.predict_action_chunk(batch), atol=1e-6)
+
+
+def test_a_saved_history_policy_needs_a_dataset_for_dataset_frames(ds, tmp_path):
+    policy, pre = _policy(ds, state_history=OFFSETS)
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = ModAttnPolicy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config.state_history == OFFSETS
+    batch = pre(_batched(_frames(ds, 0)[3]))
+    with pytest.raises(ConfigError, match="attach_past_states"):
+        loaded._encode(batch)
+    loaded.attach_past_states(ds.root, ds.meta.stats)
+    policy.eval(), loaded.eval()
+    assert torch.allclose(policy.predict_action_chunk(batch), loaded.predict_action_chunk(batch), atol=1e-6)
+
+
+@pytest.mark.parametrize("offsets", [[3, 1], [0, 2], [2, 2], [1, 500]])
+def test_bad_offsets_are_refused(offsets):
+    with pytest.raises(ValueError, match="state_history"):
+        ModAttnConfig(state_history=offsets)
+
+
+def test_state_buffer_answers_the_first_frame_before_the_episode():
+    buf = StateBuffer([2, 4])
+    for t in range(6):
+        buf.push(torch.full((1, 3), float(t)))
+        past = buf.past()
+        assert past[0, 0, 0].item() == max(0, t - 2) and past[0, 1, 0].item() == max(0, t - 4)
+    assert OBS_STATE == "observation.state"
