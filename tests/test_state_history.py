@@ -133,3 +133,30 @@ def test_state_buffer_answers_the_first_frame_before_the_episode():
         past = buf.past()
         assert past[0, 0, 0].item() == max(0, t - 2) and past[0, 1, 0].item() == max(0, t - 4)
     assert OBS_STATE == "observation.state"
+
+
+def test_the_experiment_script_trains_with_and_without_history(tmp_path):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from experiments.state_history import HistoryConfig, HistoryRun, summarise
+
+    run = HistoryRun(HistoryConfig(out=str(tmp_path / "run"), dry_run=True, offsets=[2, 4]))
+    run.execute()
+    train = [c for c in run.commands if "lerobot-train" in c]
+    assert len(train) == 4
+    assert [("--policy.state_history=[2,4]" in c) for c in train] == [False, True, False, True]
+    assert all("--policy.path=" in c for c in train[2:]) and not any("--policy.path=" in c for c in train[:2])
+    evals = [c for c in run.commands if " eval " in c]
+    assert len(evals) == 5 and all("--task putdown" in c for c in evals)
+    with pytest.raises(ConfigError, match="variants"):
+        HistoryRun(HistoryConfig(out=str(tmp_path / "x"), variants=["nope"]))
+
+    end = {"height": 0.05, "moved": 0.0, "tilt": 0.0, "turn": 2.0, "grasped": True, "touched": True, "max_rise": 0.1}
+    eps = [{"task": "putdown", "success": i < 3, "end_state": end} for i in range(5)]
+    results = {"episodes": eps, "summary": {"tasks": {"putdown": {"failures": {"not_placed": 2}, "TAR3D_cm": 1.0}}}}
+    g = summarise(results, 5)
+    assert g["successes"] == 3 and g["failed_holding_at_cap"] == 2 and g["held_turn_deg"] == [114.6, 114.6]
+    with pytest.raises(ConfigError, match="--eval-episodes"):
+        summarise(results, 30)
