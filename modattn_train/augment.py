@@ -129,24 +129,35 @@ def colour_jitter(img: Tensor, strength: float, scale: Tensor | None = None, off
     return px.sub_(offset.view(1, 3, 1)).div_(scale.view(1, 3, 1)).view(img.shape)
 
 
-def pixel_units(camera_key: str, feature: Any, norm_map: dict, stats: dict, device) -> tuple[Tensor, Tensor]:
-    """Per-channel (3,) ``scale`` and ``offset`` with pixels = input * scale + offset for the
-    normalised camera image `camera_key`: read off LeRobot's own unnormaliser step built with the
-    camera's dataset `stats` ({camera_key: {...}}) and the policy's `norm_map` (every LeRobot
-    normalisation mode is a per-channel affine map). Raises ValueError when it is not affine."""
+def normaliser_affine(key: str, feature: Any, norm_map: dict, stats: dict, device,
+                      shape: tuple[int, ...]) -> tuple[Tensor, Tensor] | None:
+    """``scale`` and ``offset`` with raw = normalised * scale + offset for feature `key`, read off
+    LeRobot's own unnormaliser step built with the dataset's `stats` ({key: {...}}) and the policy's
+    `norm_map` by probing it with constant tensors of `shape` (the feature's with a batch of one,
+    flattened to the per-channel entries that vary); None when the map is not affine (every LeRobot
+    normalisation mode is)."""
     from lerobot.processor import TransitionKey, UnnormalizerProcessorStep, create_transition
 
-    step = UnnormalizerProcessorStep(features={camera_key: feature}, norm_map=norm_map, stats=stats, device=device)
+    step = UnnormalizerProcessorStep(features={key: feature}, norm_map=norm_map, stats=stats, device=device)
 
     def unnorm(v: float) -> Tensor:
-        z = torch.full((1, 3, 1, 1), v, dtype=torch.float32, device=device)
-        return step(create_transition(observation={camera_key: z}))[TransitionKey.OBSERVATION][camera_key].reshape(3)
+        z = torch.full(shape, v, dtype=torch.float32, device=device)
+        return step(create_transition(observation={key: z}))[TransitionKey.OBSERVATION][key].reshape(-1)
 
     p0, p1, p2 = unnorm(0.0), unnorm(1.0), unnorm(2.0)
     if not torch.allclose(p2 - p1, p1 - p0, rtol=1e-4, atol=1e-6):
+        return None
+    return p1 - p0, p0
+
+
+def pixel_units(camera_key: str, feature: Any, norm_map: dict, stats: dict, device) -> tuple[Tensor, Tensor]:
+    """Per-channel (3,) ``scale`` and ``offset`` with pixels = input * scale + offset for the
+    normalised camera image `camera_key` (`normaliser_affine`). Raises ValueError when it is not affine."""
+    affine = normaliser_affine(camera_key, feature, norm_map, stats, device, (1, 3, 1, 1))
+    if affine is None:
         raise ValueError(f"the normalisation of {camera_key} is not affine per channel: colour jitter cannot work "
                          "in pixel units; set --policy.augment_colour=0")
-    return p1 - p0, p0
+    return affine
 
 
 # -- LeRobot's image transforms ---------------------------------------------------------------------

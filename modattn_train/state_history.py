@@ -43,28 +43,22 @@ def validate_offsets(offsets: list[int]) -> None:
 
 
 def state_units(state_key: str, feature: Any, norm_map: dict, stats: dict | None, device) -> Tensor:
-    """(P,) ``scale`` with normalised = (raw - offset) / scale for `state_key`: read off LeRobot's own
-    unnormaliser step built with the dataset's `stats` and the policy's `norm_map`. Raises ValueError
-    without stats or for a normalisation that is not affine per dimension."""
-    from lerobot.processor import TransitionKey, UnnormalizerProcessorStep, create_transition
+    """(P,) ``scale`` with normalised = (raw - offset) / scale for `state_key`
+    (`augment.normaliser_affine`: LeRobot's own unnormaliser step built with the dataset's `stats`
+    and the policy's `norm_map`). Raises ValueError without stats or for a normalisation that is
+    not affine per dimension."""
+    from .augment import normaliser_affine
 
     if not stats or state_key not in stats:
         raise ValueError(
             f"state_history needs the dataset's stats of {state_key} to normalise the past states; "
             "train with a LeRobot dataset (its meta/stats.json)"
         )
-    p = int(feature.shape[0])
-    step = UnnormalizerProcessorStep(features={state_key: feature}, norm_map=norm_map,
-                                     stats={state_key: stats[state_key]}, device=device)
-
-    def unnorm(v: float) -> Tensor:
-        z = torch.full((1, p), v, dtype=torch.float32, device=device)
-        return step(create_transition(observation={state_key: z}))[TransitionKey.OBSERVATION][state_key].reshape(p)
-
-    p0, p1, p2 = unnorm(0.0), unnorm(1.0), unnorm(2.0)
-    if not torch.allclose(p2 - p1, p1 - p0, rtol=1e-4, atol=1e-6):
+    affine = normaliser_affine(state_key, feature, norm_map, {state_key: stats[state_key]}, device,
+                               (1, int(feature.shape[0])))
+    if affine is None:
         raise ValueError(f"the normalisation of {state_key} is not affine per dimension: state_history cannot use it")
-    return p1 - p0
+    return affine[0]
 
 
 class PastStates:
