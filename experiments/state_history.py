@@ -59,6 +59,7 @@ from experiments.common import (  # noqa: E402
 from modattn_data.cli import echo, run_command  # noqa: E402
 from modattn_data.config import parse_config  # noqa: E402
 from modattn_data.errors import ConfigError  # noqa: E402
+from modattn_data.eval.rollout import MAX_STEPS  # noqa: E402
 from modattn_data.eval.stats import wilson_interval  # noqa: E402
 from modattn_data.runner import bin_path  # noqa: E402
 
@@ -203,15 +204,21 @@ class HistoryRun:
         if not rows:
             raise ConfigError("no evaluation to report; missing: " + ", ".join(missing)
                               + " (run python experiments/state_history.py --step eval)")
+        pairs = {}
+        for a, b in (("plain", "history"), ("finetune_plain", "finetune_history")):
+            if a in rows and b in rows:
+                ra, rb = (json.loads((self.eval_dir(v) / "results.json").read_text())["episodes"] for v in (a, b))
+                pairs[f"{a} vs {b}"] = paired(ra, rb)
         steps = shown_steps(self.log.state, {n for n in self.log.state})
         return {
             "written_by": "python experiments/state_history.py --step report",
             "commit": git_commit(), "machine": machine(),
             "data": {"root": str(self.data.relative_to(ROOT)) if self.data.is_relative_to(ROOT) else str(self.data),
                      "episodes": (dataset_info(self.data) or {}).get("total_episodes"),
-                     "frames": (dataset_info(self.data) or {}).get("total_frames"), "seed": self.cfg.seed},
+                     "frames": (dataset_info(self.data) or {}).get("total_frames"), "seed": self.cfg.seed,
+                     "episode_length": episode_lengths(self.data)},
             "offsets": self.cfg.offsets, "base": self.cfg.base,
-            "policies": rows, "missing": missing, "steps": steps,
+            "policies": rows, "paired": pairs, "missing": missing, "steps": steps,
         }
 
     def report(self) -> list[Path]:
@@ -265,6 +272,34 @@ def summarise(results: dict, expected_episodes: int) -> dict:
     }
 
 
+def episode_lengths(root: Path) -> dict | None:
+    """Median, 90th percentile and longest episode (frames) of a recording: how long the expert takes."""
+    import numpy as np
+    import pandas as pd
+
+    files = sorted((root / "meta" / "episodes").glob("**/*.parquet"))
+    if not files:
+        return None
+    lengths = pd.concat([pd.read_parquet(f, columns=["length"]) for f in files])["length"].to_numpy()
+    return {"median": float(np.median(lengths)), "p90": float(np.percentile(lengths, 90)), "max": int(lengths.max())}
+
+
+def paired(a: list[dict], b: list[dict]) -> dict:
+    """Episode by episode (the same layouts and sentences): how many only `a` won, only `b`, both, neither."""
+    if [e["seed"] for e in a] != [e["seed"] for e in b]:
+        raise ConfigError("the two evaluations played other episodes: evaluate both with the same --eval-seed")
+    won = [(bool(x["success"]), bool(y["success"])) for x, y in zip(a, b, strict=True)]
+    return {"only_first": sum(x and not y for x, y in won), "only_second": sum(y and not x for x, y in won),
+            "both": sum(x and y for x, y in won), "neither": sum(not x and not y for x, y in won)}
+
+
+def _lengths(e: dict | None) -> str:
+    if not e:
+        return ""
+    return (f"; the expert's episodes take {e['median']:.0f} frames (median; 90th percentile {e['p90']:.0f}, "
+            f"longest {e['max']}) against the evaluation's cap of {MAX_STEPS['putdown']}")
+
+
 def markdown(r: dict) -> str:
     d = r["data"]
     lines = [
@@ -272,9 +307,9 @@ def markdown(r: dict) -> str:
         "",
         f"Written by `{r['written_by']}` (commit {r['commit']}, {r['machine']}).",
         f"Demonstrations: {d['episodes']} put-down episodes ({d['frames']} frames, 128 px, `--noise dart`, seed "
-        f"{d['seed']}). History offsets: {r['offsets']} frames (20 Hz). Base checkpoint: `{Path(r['base']).name}`.",
+        f"{d['seed']}){_lengths(d.get('episode_length'))}. History offsets: {r['offsets']} frames (20 Hz). Base checkpoint: `{Path(r['base']).name}`.",
         "Every policy plays the same put-down episodes (new layouts, held-out phrasings, eval seed 0) with temporal "
-        "ensembling.",
+        "ensembling. The trainings saw put-down demonstrations only; pick and push are not evaluated here.",
         "",
         "| policy | success | 95% interval | failures | failed while still holding the target at the step cap | TAR3D |",
         "| --- | --- | --- | --- | --- | --- |",
@@ -291,12 +326,19 @@ def markdown(r: dict) -> str:
     for v, g in r["policies"].items():
         if g["held_turn_deg"]:
             lines.append(f"* `{v}`: turn {g['held_turn_deg']}; height (cm) {g['held_height_cm']}")
+    if r["paired"]:
+        lines += ["", "Episode by episode (the same layouts and sentences):", ""]
+        for name, c in r["paired"].items():
+            a, b = name.split(" vs ")
+            lines.append(f"* `{a}` vs `{b}`: won by both {c['both']}, only by `{a}` {c['only_first']}, "
+                         f"only by `{b}` {c['only_second']}, by neither {c['neither']}")
     if r["missing"]:
         lines += ["", "Not run yet: " + ", ".join(f"`{m}`" for m in r["missing"])]
     lines += ["", "## Commands", "", "| step | wall time | commit | command |", "| --- | --- | --- | --- |"]
     for name, s in r["steps"].items():
         t = f"{s['seconds'] / 60:.1f} min" if "seconds" in s else "—"
         lines.append(f"| {name} | {t} | {s.get('commit') or '—'} | `{s['shown']}` |")
+    lines += ["", "A step without a wall time was not run by this script: its result was already there."]
     return "\n".join(lines) + "\n"
 
 

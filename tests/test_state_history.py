@@ -140,7 +140,7 @@ def test_the_experiment_script_trains_with_and_without_history(tmp_path):
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from experiments.state_history import HistoryConfig, HistoryRun, summarise
+    from experiments.state_history import HistoryConfig, HistoryRun, paired, summarise
 
     run = HistoryRun(HistoryConfig(out=str(tmp_path / "run"), dry_run=True, offsets=[2, 4]))
     run.execute()
@@ -160,3 +160,8 @@ def test_the_experiment_script_trains_with_and_without_history(tmp_path):
     assert g["successes"] == 3 and g["failed_holding_at_cap"] == 2 and g["held_turn_deg"] == [114.6, 114.6]
     with pytest.raises(ConfigError, match="--eval-episodes"):
         summarise(results, 30)
+    a = [{"seed": i, "success": i in (0, 1)} for i in range(4)]
+    b = [{"seed": i, "success": i in (1, 2, 3)} for i in range(4)]
+    assert paired(a, b) == {"only_first": 1, "only_second": 2, "both": 1, "neither": 0}
+    with pytest.raises(ConfigError, match="other episodes"):
+        paired(a, [{**e, "seed": 9} for e in b])
