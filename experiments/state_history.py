@@ -20,8 +20,9 @@ experiment measures what that history is worth on the put-down alone, in two set
 
 Every policy plays the same ``--eval-episodes`` put-down episodes (new layouts, held-out phrasings,
 seed ``--eval-seed``) with temporal ensembling (``--n-action-steps 1 --temporal-ensemble-coeff
-0.01``, as the shipped policy). Fine-tuning on put-down alone says nothing about pick and push; they
-are not evaluated here.
+0.01``, as the shipped policy). The fine-tunes also play ``--eval-episodes`` episodes of each of the
+three tasks, as the shipped policy's evaluation does: what training on put-down alone does to
+pick and push.
 
 Steps (``--step``: record, label, train, eval, report or all), each a real command with its log in
 ``<out>/logs/<name>.log`` and its command line, wall time and commit in ``<out>/steps.json``; a step
@@ -191,6 +192,18 @@ class HistoryRun:
                            seed=c.eval_seed, workers=c.workers, device=c.device, out=out, extra=EVAL_EXTRA)
             full = [x for x in cmd if x != "--resume"]
             self.run(f"eval_{v}", cmd, done=out / "results.json", full=full)
+        for v in self.all_task_variants:  # what a put-down fine-tune does to pick and push
+            out = self.eval_all_dir(v)
+            cmd = eval_cmd(self.mdata, self.policy_dir(v), "panda", episodes_per_task=c.eval_episodes,
+                           seed=c.eval_seed, workers=c.workers, device=c.device, out=out, extra=EVAL_EXTRA[2:])
+            self.run(f"eval_all_{v}", cmd, done=out / "results.json", full=[x for x in cmd if x != "--resume"])
+
+    @property
+    def all_task_variants(self) -> list[str]:
+        return [v for v in self.cfg.variants if v.startswith("finetune")]
+
+    def eval_all_dir(self, variant: str) -> Path:
+        return self.out / "eval_all" / variant
 
     # -- the report ------------------------------------------------------------------------------
     def collect(self) -> dict:
@@ -204,6 +217,16 @@ class HistoryRun:
         if not rows:
             raise ConfigError("no evaluation to report; missing: " + ", ".join(missing)
                               + " (run python experiments/state_history.py --step eval)")
+        all_tasks = {}
+        for v in self.all_task_variants:
+            path = self.eval_all_dir(v) / "results.json"
+            if not path.exists():
+                missing.append(str(path))
+                continue
+            summary = json.loads(path.read_text())["summary"]
+            all_tasks[v] = {t: {k: g[k] for k in ("episodes", "successes", "success_rate", "success_ci95", "failures")}
+                            for t, g in summary["tasks"].items()}
+            all_tasks[v]["all"] = {k: summary[k] for k in ("episodes", "successes", "success_rate", "success_ci95")}
         pairs = {}
         for a, b in (("plain", "history"), ("finetune_plain", "finetune_history")):
             if a in rows and b in rows:
@@ -218,7 +241,7 @@ class HistoryRun:
                      "frames": (dataset_info(self.data) or {}).get("total_frames"), "seed": self.cfg.seed,
                      "episode_length": episode_lengths(self.data)},
             "offsets": self.cfg.offsets, "base": self.cfg.base,
-            "policies": rows, "paired": pairs, "missing": missing, "steps": steps,
+            "policies": rows, "all_tasks": all_tasks, "paired": pairs, "missing": missing, "steps": steps,
         }
 
     def report(self) -> list[Path]:
@@ -309,7 +332,7 @@ def markdown(r: dict) -> str:
         f"Demonstrations: {d['episodes']} put-down episodes ({d['frames']} frames, 128 px, `--noise dart`, seed "
         f"{d['seed']}){_lengths(d.get('episode_length'))}. History offsets: {r['offsets']} frames (20 Hz). Base checkpoint: `{Path(r['base']).name}`.",
         "Every policy plays the same put-down episodes (new layouts, held-out phrasings, eval seed 0) with temporal "
-        "ensembling. The trainings saw put-down demonstrations only; pick and push are not evaluated here.",
+        "ensembling. The trainings saw put-down demonstrations only.",
         "",
         "| policy | success | 95% interval | failures | failed while still holding the target at the step cap | TAR3D |",
         "| --- | --- | --- | --- | --- | --- |",
@@ -332,6 +355,15 @@ def markdown(r: dict) -> str:
             a, b = name.split(" vs ")
             lines.append(f"* `{a}` vs `{b}`: won by both {c['both']}, only by `{a}` {c['only_first']}, "
                          f"only by `{b}` {c['only_second']}, by neither {c['neither']}")
+    if r.get("all_tasks"):
+        lines += ["", "The fine-tunes on all three tasks (the shipped policy's evaluation: 30 episodes per task, eval "
+                  "seed 0, temporal ensembling; docs/results/cpu_scale.md has the shipped policy's own figures):", "",
+                  "| policy | pick | push | put-down | all |", "| --- | --- | --- | --- | --- |"]
+        for v, g in r["all_tasks"].items():
+            cells = [f"{g[t]['successes']}/{g[t]['episodes']}" for t in ("pick", "push", "putdown") if t in g]
+            lo, hi = g["all"]["success_ci95"]
+            lines.append(f"| {LABELS[v]} (`{v}`) | " + " | ".join(cells) + f" | {g['all']['successes']}/"
+                         f"{g['all']['episodes']} ({100 * g['all']['success_rate']:.1f}%, {100 * lo:.1f}–{100 * hi:.1f}%) |")
     if r["missing"]:
         lines += ["", "Not run yet: " + ", ".join(f"`{m}`" for m in r["missing"])]
     lines += ["", "## Commands", "", "| step | wall time | commit | command |", "| --- | --- | --- | --- |"]

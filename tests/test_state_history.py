@@ -149,7 +149,8 @@ def test_the_experiment_script_trains_with_and_without_history(tmp_path):
     assert [("--policy.state_history=[2,4]" in c) for c in train] == [False, True, False, True]
     assert all("--policy.path=" in c for c in train[2:]) and not any("--policy.path=" in c for c in train[:2])
     evals = [c for c in run.commands if " eval " in c]
-    assert len(evals) == 5 and all("--task putdown" in c for c in evals)
+    assert len(evals) == 7 and all("--task putdown" in c for c in evals[:5])
+    assert all("--task" not in c and "finetune" in c for c in evals[5:])
     with pytest.raises(ConfigError, match="variants"):
         HistoryRun(HistoryConfig(out=str(tmp_path / "x"), variants=["nope"]))
 
