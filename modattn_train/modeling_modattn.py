@@ -4,9 +4,11 @@ The model, per frame (B frames in a batch; shapes after LeRobot's preprocessor):
 
 * inputs: ``observation.images.<camera>`` (B, 3, H, W) float, normalised with the dataset's stats
   and resized to ``image_size``; ``observation.state`` (B, S) the robot's joints (normalised);
-  ``task`` (B strings) the instruction.
+  ``task`` (B strings) the instruction; with ``state_history``, also the state's differences to the
+  states k frames back (B, H * S), from the dataset in training and kept by `select_action` at run
+  time (`state_history`).
 * tokens (`network.ModAttnNet`): G*G image patches (G = ``grid_size``), one language token, one
-  proprioception token, one register slot per module of the hierarchy spec: N = G*G + 2 + M tokens
+  proprioception token (plus the history's encoding, with ``state_history``), one register slot per module of the hierarchy spec: N = G*G + 2 + M tokens
   of ``dim_model`` dims. Each module's slot is a query over all N tokens; its attention map is
   (B, heads, N) and its decoder reads the slot.
 * outputs: per module the decoded slot: LANG logits (B, n_objects), TAR2D / EE2D uv (B, 2),
