@@ -51,7 +51,6 @@ from experiments.common import (  # noqa: E402
     dataset_info,
     eval_cmd,
     git_commit,
-    json_list,
     machine,
     resume_train_cmd,
     shown_steps,
@@ -170,7 +169,7 @@ class HistoryRun:
         if not finetune:  # cpu_scale.py's base recipe
             cmd += ["--policy.curriculum_max_steps=300", "--policy.augment_shift=0.04", "--policy.n_action_steps=5"]
         if variant.endswith("history"):
-            cmd.append(f"--policy.state_history={json_list(c.offsets).replace(chr(34), '')}")
+            cmd.append("--policy.state_history=[" + ",".join(map(str, c.offsets)) + "]")
         return cmd, steps
 
     def train(self) -> None:
@@ -207,13 +206,14 @@ class HistoryRun:
 
     # -- the report ------------------------------------------------------------------------------
     def collect(self) -> dict:
-        rows, missing = {}, []
+        rows, episodes, missing = {}, {}, []
         for v in ("base", *self.cfg.variants):
             path = self.eval_dir(v) / "results.json"
             if not path.exists():
                 missing.append(str(path))
                 continue
-            rows[v] = summarise(json.loads(path.read_text()), self.cfg.eval_episodes)
+            results = json.loads(path.read_text())
+            rows[v], episodes[v] = summarise(results, self.cfg.eval_episodes), results["episodes"]
         if not rows:
             raise ConfigError("no evaluation to report; missing: " + ", ".join(missing)
                               + " (run python experiments/state_history.py --step eval)")
@@ -230,9 +230,8 @@ class HistoryRun:
         pairs = {}
         for a, b in (("plain", "history"), ("finetune_plain", "finetune_history")):
             if a in rows and b in rows:
-                ra, rb = (json.loads((self.eval_dir(v) / "results.json").read_text())["episodes"] for v in (a, b))
-                pairs[f"{a} vs {b}"] = paired(ra, rb)
-        steps = shown_steps(self.log.state, {n for n in self.log.state})
+                pairs[f"{a} vs {b}"] = paired(episodes[a], episodes[b])
+        steps = shown_steps(self.log.state, set(self.log.state))
         return {
             "written_by": "python experiments/state_history.py --step report",
             "commit": git_commit(), "machine": machine(),

@@ -32,6 +32,9 @@ class ChunkPolicy:
     state_dict prefixes of each of its `reinit_modules` groups in `_group_prefixes`."""
 
     config: ChunkPolicyConfig
+    # state_dict prefixes of optional parts a checkpoint may lack (they keep their initialisation,
+    # which leaves the checkpoint's behaviour unchanged); ModAttn: its state-history encoder
+    optional_prefixes: tuple[str, ...] = ()
 
     # -- construction -----------------------------------------------------------------------------
     def _setup_inputs(self, config: ChunkPolicyConfig, dataset_stats: dict | None) -> SentenceEncoder:
@@ -92,10 +95,10 @@ class ChunkPolicy:
             state.pop(k)
         missing, unexpected = model.load_state_dict(state, strict=False)
         missing = [k for k in missing if k not in dropped]
-        added = [k for k in missing if k.startswith("net.history.")]
+        added = [k for k in missing if k.startswith(model.optional_prefixes)]
         if added:
-            logger.info("state history added to a checkpoint without one: its encoder starts at zero "
-                        "(the policy starts as the checkpoint)")
+            logger.info("parts added to a checkpoint without them keep their initialisation: %s",
+                        sorted({k.rsplit('.', 2)[0] for k in added}))
             missing = [k for k in missing if k not in added]
         if missing or unexpected:
             logger.warning("checkpoint keys missing: %s; unexpected: %s", missing, unexpected)

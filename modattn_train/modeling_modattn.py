@@ -111,6 +111,7 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
 
     config_class = ModAttnConfig
     name = "modattn"
+    optional_prefixes = ("net.history.",)  # its last layer starts at zero: the policy starts as the checkpoint
 
     def __init__(self, config: ModAttnConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
         super().__init__(config)

@@ -91,7 +91,7 @@ class StateBuffer:
 
     def __init__(self, offsets: list[int]):
         self.offsets = list(offsets)
-        self.frames: deque[Tensor] = deque(maxlen=(max(offsets) + 1) if offsets else 1)
+        self.frames: deque[Tensor] = deque(maxlen=max(self.offsets) + 1)
 
     def reset(self) -> None:
         self.frames.clear()

@@ -8,7 +8,6 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
-from lerobot.utils.constants import OBS_STATE
 
 from modattn_data.errors import ConfigError
 from modattn_train.configuration_modattn import ModAttnConfig
@@ -132,7 +131,6 @@ def test_state_buffer_answers_the_first_frame_before_the_episode():
         buf.push(torch.full((1, 3), float(t)))
         past = buf.past()
         assert past[0, 0, 0].item() == max(0, t - 2) and past[0, 1, 0].item() == max(0, t - 4)
-    assert OBS_STATE == "observation.state"
 
 
 def test_the_experiment_script_trains_with_and_without_history(tmp_path):

@@ -191,8 +191,10 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
 
 def normaliser_stats(pre) -> dict:
     """The stats of the normaliser step of a policy's preprocessor (those it was trained with)."""
+    from lerobot.processor import NormalizerProcessorStep
+
     for step in getattr(pre, "steps", []):
-        if type(step).__name__ == "NormalizerProcessorStep":
+        if isinstance(step, NormalizerProcessorStep):
             return step.stats
     raise ConfigError("the policy's preprocessor has no normaliser step: its stats are unknown")
 
