@@ -16,6 +16,10 @@ experiment measures what that history is worth on the put-down alone, in two set
 * ``finetune_plain`` / ``finetune_history`` — ``--base`` (default the shipped
   ``checkpoints/panda_small``) trained on for ``--finetune-steps`` on the same demonstrations,
   without and with history (its encoder starts at zero: the fine-tune starts as the checkpoint);
+* ``mix_plain`` / ``mix_history`` — the same fine-tunes on the put-down demonstrations merged with
+  ``--dagger-episodes`` episodes of all three tasks that ``--base`` drove while the reactive expert
+  labelled every frame (``record --policy --beta``, seed ``--dagger-seed``): a put-down fine-tune
+  that still sees pick and push, in the states the base policy reaches;
 * ``base`` — ``--base`` itself, evaluated on the same episodes.
 
 Every policy plays the same ``--eval-episodes`` put-down episodes (new layouts, held-out phrasings,
@@ -24,7 +28,9 @@ seed ``--eval-seed``) with temporal ensembling (``--n-action-steps 1 --temporal-
 three tasks, as the shipped policy's evaluation does: what training on put-down alone does to
 pick and push.
 
-Steps (``--step``: record, label, train, eval, report or all), each a real command with its log in
+Steps (``--step``: record, label, train, eval, report or all; ``record`` and ``label`` also record
+the DAgger episodes, merge them into the demonstrations (``lerobot-edit-dataset --operation.type=merge``)
+and label the merge when a ``mix`` variant is asked for), each a real command with its log in
 ``<out>/logs/<name>.log`` and its command line, wall time and commit in ``<out>/steps.json``; a step
 whose result exists is skipped, an interrupted one continues (``record --resume``,
 ``lerobot-train --resume``, ``modattn-data eval --resume``). The report writes
@@ -65,7 +71,7 @@ from modattn_data.runner import bin_path  # noqa: E402
 
 REPO_ID = "modattn/panda_putdown"
 STEPS = ("record", "label", "train", "eval", "report")
-VARIANTS = ("plain", "history", "finetune_plain", "finetune_history")
+VARIANTS = ("plain", "history", "finetune_plain", "finetune_history", "mix_plain", "mix_history")
 EVAL_EXTRA = ("--task", "putdown", "--n-action-steps", "1", "--temporal-ensemble-coeff", "0.01")
 
 
@@ -84,7 +90,7 @@ class HistoryConfig:
     workers: int = 2
     # The history's frame offsets (20 Hz): 0.25, 0.75, 1.5 and 3 s back.
     offsets: list[int] = field(default_factory=lambda: [5, 15, 30, 60])
-    # Which trainings run (all four by default).
+    # Which trainings run (all by default).
     variants: list[str] = field(default_factory=lambda: list(VARIANTS))
     steps: int = 4000  # from scratch
     finetune_steps: int = 2000
@@ -93,6 +99,10 @@ class HistoryConfig:
     lr: float = 1e-3
     # The checkpoint the fine-tunes start from, also evaluated as it is.
     base: str = str(ROOT / "checkpoints" / "panda_small")
+    # The mix variants' DAgger episodes (all three tasks, --base driving with probability 1 - beta).
+    dagger_episodes: int = 150
+    dagger_beta: float = 0.3
+    dagger_seed: int = 109
     eval_episodes: int = 30
     eval_seed: int = 0
     device: str = "cpu"
@@ -103,10 +113,12 @@ class HistoryConfig:
         bad = [v for v in self.variants if v not in VARIANTS]
         if bad:
             raise ConfigError(f"unknown --variants {bad}; valid: {', '.join(VARIANTS)}")
-        for name in ("episodes", "steps", "finetune_steps", "eval_episodes", "batch_size"):
+        for name in ("episodes", "steps", "finetune_steps", "eval_episodes", "batch_size", "dagger_episodes"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if any(v.startswith("finetune") for v in self.variants) or self.step in ("all", "eval"):
+        if not 0.0 <= self.dagger_beta <= 1.0:
+            raise ConfigError(f"--dagger-beta must be in [0, 1], got {self.dagger_beta}")
+        if any(v.startswith(("finetune", "mix")) for v in self.variants) or self.step in ("all", "eval"):
             if not (Path(self.base) / "config.json").exists():
                 raise ConfigError(f"--base {self.base} is not a saved policy (no config.json); pass a pretrained_model folder")
 
@@ -118,6 +130,9 @@ class HistoryRun:
         self.out = Path(cfg.out)
         self.data = self.out / "data" / "panda_putdown"
         self.labeled = self.out / "data" / "panda_putdown_labeled"
+        self.dagger = self.out / "data" / "dagger_base"  # --base driving, all three tasks
+        self.mix = self.out / "data" / "mix"  # the put-down demonstrations and the DAgger episodes
+        self.mix_labeled = self.out / "data" / "mix_labeled"
         self.mdata = bin_path("modattn-data")
         self.log = StepLog(self.out)
         self.commands: list[str] = []
@@ -140,10 +155,29 @@ class HistoryRun:
         if done.exists() and json.loads(done.read_text())["total_episodes"] < c.episodes:
             done = None
         self.run("record", cmd + ["--resume"] if started else cmd, done, full=cmd)
+        if self.mixing:
+            cmd = [self.mdata, "record", "--robot", "panda", "--task", "all", "--episodes", str(c.dagger_episodes),
+                   "--root", str(self.dagger), "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
+                   "--workers", str(c.workers), "--seed", str(c.dagger_seed), "--policy", c.base,
+                   "--beta", str(c.dagger_beta), "--quiet"]
+            started = self.dagger.exists() or Path(str(self.dagger) + ".shards").exists()
+            self.run("record_dagger", cmd + ["--resume"] if started else cmd,
+                     done=self.dagger / "meta" / "info.json", full=cmd)
+
+    @property
+    def mixing(self) -> bool:
+        return any(v.startswith("mix") for v in self.cfg.variants)
 
     def label(self) -> None:
         self.run("label", [self.mdata, "label", "--root", str(self.data), "--out", str(self.labeled)],
                  done=self.labeled / "meta" / "info.json")
+        if self.mixing:
+            self.run("merge", [bin_path("lerobot-edit-dataset"), f"--new_repo_id={REPO_ID}", f"--new_root={self.mix}",
+                               "--operation.type=merge", f"--operation.repo_ids=[{REPO_ID}, {REPO_ID}]",
+                               f"--operation.roots=[{self.data}, {self.dagger}]"],
+                     done=self.mix / "meta" / "info.json")
+            self.run("label_mix", [self.mdata, "label", "--root", str(self.mix), "--out", str(self.mix_labeled)],
+                     done=self.mix_labeled / "meta" / "info.json")
 
     def train_dir(self, variant: str) -> Path:
         return self.out / "train" / variant
@@ -155,12 +189,13 @@ class HistoryRun:
 
     def train_cmd(self, variant: str) -> tuple[list[str], int]:
         c, out_dir = self.cfg, self.train_dir(variant)
-        finetune = variant.startswith("finetune")
+        finetune = variant.startswith(("finetune", "mix"))
         steps = c.finetune_steps if finetune else c.steps
+        data = self.mix_labeled if variant.startswith("mix") else self.labeled
         cmd = [bin_path("lerobot-train")]
         cmd += [f"--policy.path={c.base}"] if finetune else [
             "--policy.type=modattn", "--policy.preset=small", f"--policy.image_size={c.camera_size}"]
-        cmd += [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={self.labeled}", "--dataset.video_backend=pyav",
+        cmd += [f"--dataset.repo_id={REPO_ID}", f"--dataset.root={data}", "--dataset.video_backend=pyav",
                 f"--policy.device={c.device}", "--policy.push_to_hub=false", tracking_off(),
                 "--policy.scheduler=cosine", f"--policy.optimizer_lr={c.lr}", f"--steps={steps}",
                 f"--batch_size={c.batch_size}", f"--num_workers={c.num_workers}", f"--save_freq={min(1000, steps)}",
@@ -199,7 +234,7 @@ class HistoryRun:
 
     @property
     def all_task_variants(self) -> list[str]:
-        return [v for v in self.cfg.variants if v.startswith("finetune")]
+        return [v for v in self.cfg.variants if v.startswith(("finetune", "mix"))]
 
     def eval_all_dir(self, variant: str) -> Path:
         return self.out / "eval_all" / variant
@@ -228,7 +263,8 @@ class HistoryRun:
                             for t, g in summary["tasks"].items()}
             all_tasks[v]["all"] = {k: summary[k] for k in ("episodes", "successes", "success_rate", "success_ci95")}
         pairs = {}
-        for a, b in (("plain", "history"), ("finetune_plain", "finetune_history")):
+        for a, b in (("plain", "history"), ("finetune_plain", "finetune_history"), ("mix_plain", "mix_history"),
+                     ("finetune_history", "mix_history")):
             if a in rows and b in rows:
                 pairs[f"{a} vs {b}"] = paired(episodes[a], episodes[b])
         steps = shown_steps(self.log.state, set(self.log.state))
@@ -239,6 +275,10 @@ class HistoryRun:
                      "episodes": (dataset_info(self.data) or {}).get("total_episodes"),
                      "frames": (dataset_info(self.data) or {}).get("total_frames"), "seed": self.cfg.seed,
                      "episode_length": episode_lengths(self.data)},
+            "dagger": None if not self.mixing else {
+                "episodes": (dataset_info(self.dagger) or {}).get("total_episodes"),
+                "frames": (dataset_info(self.dagger) or {}).get("total_frames"),
+                "beta": self.cfg.dagger_beta, "seed": self.cfg.dagger_seed},
             "offsets": self.cfg.offsets, "base": self.cfg.base,
             "policies": rows, "all_tasks": all_tasks, "paired": pairs, "missing": missing, "steps": steps,
         }
@@ -269,6 +309,8 @@ LABELS = {
     "history": "from scratch, state history",
     "finetune_plain": "base fine-tuned",
     "finetune_history": "base fine-tuned, state history",
+    "mix_plain": "base fine-tuned with its DAgger episodes",
+    "mix_history": "base fine-tuned with its DAgger episodes, state history",
 }
 
 
@@ -322,6 +364,14 @@ def _lengths(e: dict | None) -> str:
             f"longest {e['max']}) against the evaluation's cap of {MAX_STEPS['putdown']}")
 
 
+def _trained_on(dagger: dict | None) -> str:
+    if not dagger:
+        return "The trainings saw put-down demonstrations only."
+    return (f"The `mix_*` fine-tunes also saw {dagger['episodes']} episodes of all three tasks ({dagger['frames']} frames) "
+            f"that the base checkpoint drove while the expert labelled every frame (`--beta {dagger['beta']}`, seed "
+            f"{dagger['seed']}); the other trainings saw put-down demonstrations only.")
+
+
 def markdown(r: dict) -> str:
     d = r["data"]
     lines = [
@@ -331,7 +381,7 @@ def markdown(r: dict) -> str:
         f"Demonstrations: {d['episodes']} put-down episodes ({d['frames']} frames, 128 px, `--noise dart`, seed "
         f"{d['seed']}){_lengths(d.get('episode_length'))}. History offsets: {r['offsets']} frames (20 Hz). Base checkpoint: `{Path(r['base']).name}`.",
         "Every policy plays the same put-down episodes (new layouts, held-out phrasings, eval seed 0) with temporal "
-        "ensembling. The trainings saw put-down demonstrations only.",
+        "ensembling. " + _trained_on(r.get("dagger")),
         "",
         "| policy | success | 95% interval | failures | failed while still holding the target at the step cap | TAR3D |",
         "| --- | --- | --- | --- | --- | --- |",

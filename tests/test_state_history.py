@@ -143,12 +143,21 @@ def test_the_experiment_script_trains_with_and_without_history(tmp_path):
     run = HistoryRun(HistoryConfig(out=str(tmp_path / "run"), dry_run=True, offsets=[2, 4]))
     run.execute()
     train = [c for c in run.commands if "lerobot-train" in c]
-    assert len(train) == 4
-    assert [("--policy.state_history=[2,4]" in c) for c in train] == [False, True, False, True]
+    assert len(train) == 6
+    assert [("--policy.state_history=[2,4]" in c) for c in train] == [False, True] * 3
     assert all("--policy.path=" in c for c in train[2:]) and not any("--policy.path=" in c for c in train[:2])
+    # the mix variants train on the put-down demonstrations merged with the base policy's DAgger episodes
+    assert all("mix_labeled" in c for c in train[4:]) and not any("mix_labeled" in c for c in train[:4])
+    dagger = [c for c in run.commands if " record " in c and "--policy " in c]
+    assert len(dagger) == 1 and "--task all" in dagger[0] and "--beta 0.3" in dagger[0]
+    merge = [c for c in run.commands if "--operation.type=merge" in c]
+    assert len(merge) == 1 and "panda_putdown," in merge[0] and "dagger_base]" in merge[0]
     evals = [c for c in run.commands if " eval " in c]
-    assert len(evals) == 7 and all("--task putdown" in c for c in evals[:5])
-    assert all("--task" not in c and "finetune" in c for c in evals[5:])
+    assert len(evals) == 11 and all("--task putdown" in c for c in evals[:7])
+    assert all("--task" not in c and ("finetune" in c or "mix" in c) for c in evals[7:])
+    only = HistoryRun(HistoryConfig(out=str(tmp_path / "run2"), dry_run=True, variants=["finetune_history"]))
+    only.execute()
+    assert not any("--operation.type=merge" in c or "--policy " in c and " record " in c for c in only.commands)
     with pytest.raises(ConfigError, match="variants"):
         HistoryRun(HistoryConfig(out=str(tmp_path / "x"), variants=["nope"]))
 
