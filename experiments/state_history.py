@@ -44,6 +44,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import shutil
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +60,7 @@ from experiments.common import (  # noqa: E402
     git_commit,
     machine,
     resume_train_cmd,
+    shown,
     shown_steps,
     tracking_off,
 )
@@ -70,7 +72,7 @@ from modattn_data.eval.stats import wilson_interval  # noqa: E402
 from modattn_data.runner import bin_path  # noqa: E402
 
 REPO_ID = "modattn/panda_putdown"
-STEPS = ("record", "label", "train", "eval", "report")
+STEPS = ("record", "label", "train", "eval", "report", "ship")
 VARIANTS = ("plain", "history", "finetune_plain", "finetune_history", "mix_plain", "mix_history")
 EVAL_EXTRA = ("--task", "putdown", "--n-action-steps", "1", "--temporal-ensemble-coeff", "0.01")
 
@@ -106,10 +108,18 @@ class HistoryConfig:
     eval_episodes: int = 30
     eval_seed: int = 0
     device: str = "cpu"
+    # `ship` copies this variant's checkpoint to --ship-to with a README naming its commands (empty:
+    # nothing is shipped, and `all` skips the step).
+    ship_variant: str = ""
+    ship_to: str = str(ROOT / "checkpoints" / "panda_small")
 
     def validate(self) -> None:
         if self.step not in ("all", *STEPS):
             raise ConfigError(f"--step must be all or one of {', '.join(STEPS)}, got {self.step!r}")
+        if self.ship_variant and self.ship_variant not in self.variants:
+            raise ConfigError(f"--ship-variant {self.ship_variant!r} is not among --variants {self.variants}")
+        if self.step == "ship" and not self.ship_variant:
+            raise ConfigError("--step ship needs --ship-variant, one of --variants (e.g. mix_history)")
         bad = [v for v in self.variants if v not in VARIANTS]
         if bad:
             raise ConfigError(f"unknown --variants {bad}; valid: {', '.join(VARIANTS)}")
@@ -291,6 +301,32 @@ class HistoryRun:
         (results / "state_history.md").write_text(markdown(result))
         return [results / "state_history.json", results / "state_history.md"]
 
+    def ship(self) -> list[Path]:
+        """Copy `--ship-variant`'s checkpoint to `--ship-to` with a README: the fine-tune's commands, its
+        90-episode evaluation, and the base checkpoint's own README below them (its lineage)."""
+        c, v = self.cfg, self.cfg.ship_variant
+        src, dst = self.policy_dir(v), Path(c.ship_to)
+        results = self.eval_all_dir(v) / "results.json"
+        if not (src / "config.json").exists() or not results.exists():
+            raise ConfigError(f"nothing to ship: {src} or {results} is missing (run --step train and --step eval "
+                              f"with --variants {v})")
+        if (dst / "model.safetensors").exists() and (dst / "model.safetensors").read_bytes() == (
+                src / "model.safetensors").read_bytes():
+            logging.info("[ship] %s already holds %s, skipping", dst, src)
+            return []
+        base_readme = (Path(c.base) / "README.md").read_text() if (Path(c.base) / "README.md").exists() else ""
+        if SHIP_MARK in base_readme:
+            raise ConfigError(f"--base {c.base} is itself a checkpoint shipped by this script; pass the checkpoint "
+                              "it was fine-tuned from (its README names it)")
+        readme = checkpoint_readme(self, v, json.loads(results.read_text())["summary"], base_readme)
+        tmp = dst.with_name(dst.name + ".new")
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(src, tmp)
+        (tmp / "README.md").write_text(readme)
+        shutil.rmtree(dst, ignore_errors=True)
+        tmp.rename(dst)
+        return [dst / "README.md"]
+
     def execute(self) -> list[Path]:
         todo = STEPS if self.cfg.step == "all" else (self.cfg.step,)
         written: list[Path] = []
@@ -298,6 +334,9 @@ class HistoryRun:
             if name == "report":
                 if not self.cfg.dry_run:
                     written += self.report()
+            elif name == "ship":
+                if self.cfg.ship_variant and not self.cfg.dry_run:
+                    written += self.ship()
             else:
                 {"record": self.record, "label": self.label, "train": self.train, "eval": self.evaluate}[name]()
         return written
@@ -370,6 +409,49 @@ def _trained_on(dagger: dict | None) -> str:
     return (f"The `mix_*` fine-tunes also saw {dagger['episodes']} episodes of all three tasks ({dagger['frames']} frames) "
             f"that the base checkpoint drove while the expert labelled every frame (`--beta {dagger['beta']}`, seed "
             f"{dagger['seed']}); the other trainings saw put-down demonstrations only.")
+
+
+SHIP_MARK = "Fine-tuned by `python experiments/state_history.py"
+
+
+def checkpoint_readme(run: HistoryRun, variant: str, summary: dict, base_readme: str) -> str:
+    """The shipped checkpoint's README: how it was fine-tuned from the base, and the base's README."""
+    c, state = run.cfg, run.log.state
+    names = ["record", "record_dagger", "merge", "label_mix"] if variant.startswith("mix") else ["record", "label"]
+    cmds = [shown(state[n]["command"]) for n in [*names, f"train_{variant}"]
+            if "command" in state.get(n, {})]
+    dagger = (f" and {c.dagger_episodes} episodes of all three tasks that the base drove while the reactive expert "
+              f"labelled every frame (`--beta {c.dagger_beta}`, seed {c.dagger_seed})") if variant.startswith("mix") else ""
+    lo, hi = summary["success_ci95"]
+    history = (f" It keeps the robot's state history (`state_history` {c.offsets}: the state differences to "
+               "0.25, 0.75, 1.5 and 3 s back enter its proprioception token).") if variant.endswith("history") else ""
+    lines = [
+        "# panda_small: ModAttn, small preset, trained on the CPU",
+        "",
+        f"{SHIP_MARK} --out {shown(str(run.out))} --variants {variant} --ship-variant {variant}` "
+        f"(commit {state.get(f'train_{variant}', {}).get('commit', 'n/a')}): the base checkpoint below, trained on "
+        f"for {c.finetune_steps} steps on {c.episodes} new put-down demonstrations (`--noise dart`, seed {c.seed}){dagger}."
+        + history,
+        "",
+        *("    " + cmd for cmd in cmds),
+        "",
+        "It plays the actions with ACT's temporal ensembling, as the base did (`n_action_steps` 1, "
+        "`temporal_ensemble_coeff` 0.01).",
+        "",
+        "Evaluate it on layouts of your own (any `--seed`):",
+        "",
+        "    modattn-data eval --policy checkpoints/panda_small --robot panda --seed 7",
+        "",
+        f"On {summary['episodes']} evaluation episodes (eval seed {c.eval_seed}, held-out phrasings) it succeeded in "
+        f"{summary['successes']} ({100 * summary['success_rate']:.1f}%, 95% interval {100 * lo:.1f}%–{100 * hi:.1f}%); "
+        "per task: " + ", ".join(f"{t} {g['successes']}/{g['episodes']}" for t, g in summary["tasks"].items())
+        + ". docs/results/state_history/state_history.md has the table.",
+        "",
+    ]
+    if base_readme:
+        body = base_readme.split("\n", 1)[1] if base_readme.startswith("# ") else base_readme
+        lines += ["## The base checkpoint", "", f"`{shown(c.base)}` before this fine-tune; its README:", "", body.strip(), ""]
+    return "\n".join(lines)
 
 
 def markdown(r: dict) -> str:

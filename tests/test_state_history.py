@@ -173,3 +173,45 @@ def test_the_experiment_script_trains_with_and_without_history(tmp_path):
     assert paired(a, b) == {"only_first": 1, "only_second": 2, "both": 1, "neither": 0}
     with pytest.raises(ConfigError, match="other episodes"):
         paired(a, [{**e, "seed": 9} for e in b])
+
+
+def test_ship_copies_the_fine_tune_with_a_readme_naming_its_commands_and_its_base(tmp_path):
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from experiments.state_history import SHIP_MARK, HistoryConfig, HistoryRun
+
+    base = tmp_path / "base"
+    base.mkdir()
+    (base / "config.json").write_text("{}")
+    (base / "model.safetensors").write_bytes(b"old")
+    (base / "README.md").write_text("# panda_small: base\n\nTrained by the base recipe.\n")
+    cfg = HistoryConfig(out=str(tmp_path / "run"), base=str(base), ship_to=str(base), variants=["mix_history"],
+                        ship_variant="mix_history", step="ship")
+    run = HistoryRun(cfg)
+    with pytest.raises(ConfigError, match="nothing to ship"):
+        run.execute()
+    src = run.policy_dir("mix_history")
+    src.mkdir(parents=True)
+    (src / "config.json").write_text("{}")
+    (src / "model.safetensors").write_bytes(b"new")
+    summary = {"episodes": 90, "successes": 60, "success_rate": 60 / 90, "success_ci95": [0.56, 0.75],
+               "tasks": {t: {"successes": 20, "episodes": 30} for t in ("pick", "push", "putdown")}}
+    (run.eval_all_dir("mix_history")).mkdir(parents=True)
+    (run.eval_all_dir("mix_history") / "results.json").write_text(json.dumps({"summary": summary}))
+    run.log.state["train_mix_history"] = {"command": "lerobot-train --policy.path=x", "commit": "abc1234"}
+    run.log.state["merge"] = {"command": "lerobot-edit-dataset --operation.type=merge"}
+    run.execute()
+    assert (base / "model.safetensors").read_bytes() == b"new"
+    readme = (base / "README.md").read_text()
+    assert SHIP_MARK in readme and "lerobot-train --policy.path=x" in readme and "--operation.type=merge" in readme
+    assert "60 (66.7%" in readme and "pick 20/30" in readme
+    assert "## The base checkpoint" in readme and "Trained by the base recipe." in readme
+    assert run.execute() == []  # the same weights are there already
+    (src / "model.safetensors").write_bytes(b"newer")
+    with pytest.raises(ConfigError, match="itself a checkpoint shipped"):  # the base is now the shipped one
+        run.execute()
+    with pytest.raises(ConfigError, match="--ship-variant"):
+        HistoryRun(HistoryConfig(out=str(tmp_path / "x"), step="ship"))
