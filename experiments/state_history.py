@@ -72,7 +72,7 @@ from modattn_data.eval.stats import wilson_interval  # noqa: E402
 from modattn_data.runner import bin_path  # noqa: E402
 
 REPO_ID = "modattn/panda_putdown"
-STEPS = ("record", "label", "train", "eval", "report", "ship")
+STEPS = ("record", "label", "train", "eval", "heldout", "report", "ship")
 VARIANTS = ("plain", "history", "finetune_plain", "finetune_history", "mix_plain", "mix_history")
 EVAL_EXTRA = ("--task", "putdown", "--n-action-steps", "1", "--temporal-ensemble-coeff", "0.01")
 
@@ -108,6 +108,10 @@ class HistoryConfig:
     eval_episodes: int = 30
     eval_seed: int = 0
     device: str = "cpu"
+    # Held-out recorded episodes for the offline module errors (no noise, held-out phrasings): seed 1 is
+    # experiments/cpu_scale.py's held-out recording, so the figures compare with cpu_scale.md's.
+    heldout_episodes: int = 30
+    heldout_seed: int = 1
     # `ship` copies this variant's checkpoint to --ship-to with a README naming its commands (empty:
     # nothing is shipped, and `all` skips the step).
     ship_variant: str = ""
@@ -143,6 +147,8 @@ class HistoryRun:
         self.dagger = self.out / "data" / "dagger_base"  # --base driving, all three tasks
         self.mix = self.out / "data" / "mix"  # the put-down demonstrations and the DAgger episodes
         self.mix_labeled = self.out / "data" / "mix_labeled"
+        self.heldout = self.out / "data" / "panda_heldout"
+        self.heldout_labeled = self.out / "data" / "panda_heldout_labeled"
         self.mdata = bin_path("modattn-data")
         self.log = StepLog(self.out)
         self.commands: list[str] = []
@@ -242,6 +248,30 @@ class HistoryRun:
                            seed=c.eval_seed, workers=c.workers, device=c.device, out=out, extra=EVAL_EXTRA[2:])
             self.run(f"eval_all_{v}", cmd, done=out / "results.json", full=[x for x in cmd if x != "--resume"])
 
+    def heldout_result(self, variant: str) -> Path:
+        return self.out / "heldout" / f"{variant}.json"
+
+    def heldout_step(self) -> None:
+        """The module errors of the base and of the fine-tunes on held-out recorded episodes of all three
+        tasks: the offline figure their closed-loop TAR3D is held against."""
+        c = self.cfg
+        self.run("heldout_record", [self.mdata, "record", "--robot", "panda", "--task", "all",
+                                    "--episodes", str(c.heldout_episodes), "--root", str(self.heldout),
+                                    "--repo-id", REPO_ID, "--camera-size", str(c.camera_size), "--workers", str(c.workers),
+                                    "--seed", str(c.heldout_seed), "--instructions", "eval", "--quiet"],
+                 done=self.heldout / "meta" / "info.json")
+        self.run("heldout_label", [self.mdata, "label", "--root", str(self.heldout), "--out", str(self.heldout_labeled)],
+                 done=self.heldout_labeled / "meta" / "info.json")
+        for v in ("base", *self.all_task_variants):
+            result = self.heldout_result(v)
+            if not self.cfg.dry_run:
+                result.parent.mkdir(parents=True, exist_ok=True)
+            self.run(f"heldout_module_errors_{v}",
+                     [sys.executable, "-m", "modattn_data.eval.module_errors", "--policy", str(self.policy_dir(v)),
+                      "--root", str(self.heldout_labeled), "--repo-id", REPO_ID, "--last-fraction", "1",
+                      "--json", str(result)],
+                     done=result)
+
     @property
     def all_task_variants(self) -> list[str]:
         return [v for v in self.cfg.variants if v.startswith(("finetune", "mix"))]
@@ -271,7 +301,15 @@ class HistoryRun:
             summary = json.loads(path.read_text())["summary"]
             all_tasks[v] = {t: {k: g[k] for k in ("episodes", "successes", "success_rate", "success_ci95", "failures")}
                             for t, g in summary["tasks"].items()}
-            all_tasks[v]["all"] = {k: summary[k] for k in ("episodes", "successes", "success_rate", "success_ci95")}
+            all_tasks[v]["all"] = {k: summary[k] for k in ("episodes", "successes", "success_rate", "success_ci95",
+                                                           "TAR3D_cm", "EE3D_cm", "DISP_cm")}
+        heldout = {}
+        for v in ("base", *self.all_task_variants):
+            path = self.heldout_result(v)
+            if path.exists():
+                m = json.loads(path.read_text())
+                heldout[v] = {"TAR3D_cm": 100 * m["TAR3D_err_m"], "EE3D_cm": 100 * m["EE3D_err_m"],
+                              "DISP_cm": 100 * m["DISP_err_m"], "frames": m["frames"], "episodes": len(m["episodes"])}
         pairs = {}
         for a, b in (("plain", "history"), ("finetune_plain", "finetune_history"), ("mix_plain", "mix_history"),
                      ("finetune_history", "mix_history")):
@@ -290,7 +328,7 @@ class HistoryRun:
                 "frames": (dataset_info(self.dagger) or {}).get("total_frames"),
                 "beta": self.cfg.dagger_beta, "seed": self.cfg.dagger_seed},
             "offsets": self.cfg.offsets, "base": self.cfg.base,
-            "policies": rows, "all_tasks": all_tasks, "paired": pairs, "missing": missing, "steps": steps,
+            "policies": rows, "all_tasks": all_tasks, "heldout_module_errors": heldout, "paired": pairs, "missing": missing, "steps": steps,
         }
 
     def report(self) -> list[Path]:
@@ -338,7 +376,8 @@ class HistoryRun:
                 if self.cfg.ship_variant and not self.cfg.dry_run:
                     written += self.ship()
             else:
-                {"record": self.record, "label": self.label, "train": self.train, "eval": self.evaluate}[name]()
+                {"record": self.record, "label": self.label, "train": self.train, "eval": self.evaluate,
+                 "heldout": self.heldout_step}[name]()
         return written
 
 
@@ -495,6 +534,20 @@ def markdown(r: dict) -> str:
             lo, hi = g["all"]["success_ci95"]
             lines.append(f"| {LABELS[v]} (`{v}`) | " + " | ".join(cells) + f" | {g['all']['successes']}/"
                          f"{g['all']['episodes']} ({100 * g['all']['success_rate']:.1f}%, {100 * lo:.1f}–{100 * hi:.1f}%) |")
+    if r.get("heldout_module_errors"):
+        h = r["heldout_module_errors"]
+        n = next(iter(h.values()))
+        lines += ["", f"Module errors (cm) on {n['episodes']} held-out recorded episodes of all three tasks ({n['frames']} "
+                  "frames; `--step heldout`: no noise, held-out phrasings, seed 1, the held-out recording of "
+                  "experiments/cpu_scale.py) against the same errors in closed loop (the 90-episode evaluation above):", "",
+                  "| policy | TAR3D held-out | TAR3D closed loop | EE3D held-out | EE3D closed loop | DISP held-out | DISP closed loop |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for v, g in h.items():
+            closed = r.get("all_tasks", {}).get(v, {}).get("all", {})
+            cells = []
+            for m in ("TAR3D_cm", "EE3D_cm", "DISP_cm"):
+                cells += [f"{g[m]:.2f}", "—" if closed.get(m) is None else f"{closed[m]:.2f}"]
+            lines.append(f"| {LABELS[v]} (`{v}`) | " + " | ".join(cells) + " |")
     if r["missing"]:
         lines += ["", "Not run yet: " + ", ".join(f"`{m}`" for m in r["missing"])]
     lines += ["", "## Commands", "", "| step | wall time | commit | command |", "| --- | --- | --- | --- |"]

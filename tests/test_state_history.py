@@ -152,7 +152,9 @@ def test_the_experiment_script_trains_with_and_without_history(tmp_path):
     assert len(dagger) == 1 and "--task all" in dagger[0] and "--beta 0.3" in dagger[0]
     merge = [c for c in run.commands if "--operation.type=merge" in c]
     assert len(merge) == 1 and "panda_putdown," in merge[0] and "dagger_base]" in merge[0]
-    evals = [c for c in run.commands if " eval " in c]
+    errors = [c for c in run.commands if "modattn_data.eval.module_errors" in c]  # base and the 4 fine-tunes
+    assert len(errors) == 5 and all("panda_heldout_labeled" in c for c in errors)
+    evals = [c for c in run.commands if " eval --policy" in c]
     assert len(evals) == 11 and all("--task putdown" in c for c in evals[:7])
     assert all("--task" not in c and ("finetune" in c or "mix" in c) for c in evals[7:])
     only = HistoryRun(HistoryConfig(out=str(tmp_path / "run2"), dry_run=True, variants=["finetune_history"]))
