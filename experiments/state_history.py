@@ -28,9 +28,20 @@ seed ``--eval-seed``) with temporal ensembling (``--n-action-steps 1 --temporal-
 three tasks, as the shipped policy's evaluation does: what training on put-down alone does to
 pick and push.
 
-Steps (``--step``: record, label, train, eval, report or all; ``record`` and ``label`` also record
-the DAgger episodes, merge them into the demonstrations (``lerobot-edit-dataset --operation.type=merge``)
-and label the merge when a ``mix`` variant is asked for), each a real command with its log in
+Steps (``--step``: record, label, train, eval, heldout, confirm, report, ship or all; ``record`` and
+``label`` also record the DAgger episodes, merge them into the demonstrations (``lerobot-edit-dataset
+--operation.type=merge``) and label the merge when a ``mix`` variant is asked for):
+
+* heldout — ``--heldout-episodes`` recorded episodes of all three tasks (no noise, held-out phrasings,
+  seed ``--heldout-seed``: 1 and these settings are those of experiments/cpu_scale.py's held-out
+  recording), and the module errors of the base and of each fine-tune on them
+  (``modattn_data.eval.module_errors``): the offline figure the closed-loop TAR3D is held against;
+* confirm — with ``--ship-variant V``: V and the base play the 90 episodes of ``--confirm-seed``. V
+  was chosen on ``--eval-seed``'s episodes, which therefore overstate it;
+* ship — with ``--ship-variant V``, once confirmed: V's checkpoint copied to ``--ship-to`` with a
+  README naming its commands, both evaluations and, below them, the base's own README.
+
+Each step is a real command with its log in
 ``<out>/logs/<name>.log`` and its command line, wall time and commit in ``<out>/steps.json``; a step
 whose result exists is skipped, an interrupted one continues (``record --resume``,
 ``lerobot-train --resume``, ``modattn-data eval --resume``). The report writes
@@ -72,7 +83,7 @@ from modattn_data.eval.stats import wilson_interval  # noqa: E402
 from modattn_data.runner import bin_path  # noqa: E402
 
 REPO_ID = "modattn/panda_putdown"
-STEPS = ("record", "label", "train", "eval", "heldout", "report", "ship")
+STEPS = ("record", "label", "train", "eval", "heldout", "confirm", "report", "ship")
 VARIANTS = ("plain", "history", "finetune_plain", "finetune_history", "mix_plain", "mix_history")
 EVAL_EXTRA = ("--task", "putdown", "--n-action-steps", "1", "--temporal-ensemble-coeff", "0.01")
 
@@ -108,13 +119,16 @@ class HistoryConfig:
     eval_episodes: int = 30
     eval_seed: int = 0
     device: str = "cpu"
-    # Held-out recorded episodes for the offline module errors (no noise, held-out phrasings): seed 1 is
-    # experiments/cpu_scale.py's held-out recording, so the figures compare with cpu_scale.md's.
+    # Held-out recorded episodes for the offline module errors (no noise, held-out phrasings); seed 1
+    # and these settings are those of experiments/cpu_scale.py's held-out recording.
     heldout_episodes: int = 30
     heldout_seed: int = 1
     # `ship` copies this variant's checkpoint to --ship-to with a README naming its commands (empty:
     # nothing is shipped, and `all` skips the step).
     ship_variant: str = ""
+    # `confirm` plays --ship-variant and --base on the 90 episodes of this other eval seed: the variant
+    # was chosen on --eval-seed's episodes, so those overstate it.
+    confirm_seed: int = 1
     ship_to: str = str(ROOT / "checkpoints" / "panda_small")
 
     def validate(self) -> None:
@@ -122,8 +136,10 @@ class HistoryConfig:
             raise ConfigError(f"--step must be all or one of {', '.join(STEPS)}, got {self.step!r}")
         if self.ship_variant and self.ship_variant not in self.variants:
             raise ConfigError(f"--ship-variant {self.ship_variant!r} is not among --variants {self.variants}")
-        if self.step == "ship" and not self.ship_variant:
-            raise ConfigError("--step ship needs --ship-variant, one of --variants (e.g. mix_history)")
+        if self.ship_variant and self.confirm_seed == self.eval_seed:
+            raise ConfigError(f"--confirm-seed must differ from --eval-seed ({self.eval_seed}): the confirmation plays other layouts")
+        if self.step in ("ship", "confirm") and not self.ship_variant:
+            raise ConfigError(f"--step {self.step} needs --ship-variant, one of --variants (e.g. mix_history)")
         bad = [v for v in self.variants if v not in VARIANTS]
         if bad:
             raise ConfigError(f"unknown --variants {bad}; valid: {', '.join(VARIANTS)}")
@@ -272,6 +288,17 @@ class HistoryRun:
                       "--json", str(result)],
                      done=result)
 
+    def confirm_dir(self, variant: str) -> Path:
+        return self.out / f"eval_all_seed{self.cfg.confirm_seed}" / variant
+
+    def confirm(self) -> None:
+        c = self.cfg
+        for v in ("base", c.ship_variant):
+            out = self.confirm_dir(v)
+            cmd = eval_cmd(self.mdata, self.policy_dir(v), "panda", episodes_per_task=c.eval_episodes,
+                           seed=c.confirm_seed, workers=c.workers, device=c.device, out=out, extra=EVAL_EXTRA[2:])
+            self.run(f"confirm_{v}", cmd, done=out / "results.json", full=[x for x in cmd if x != "--resume"])
+
     @property
     def all_task_variants(self) -> list[str]:
         return [v for v in self.cfg.variants if v.startswith(("finetune", "mix"))]
@@ -298,11 +325,14 @@ class HistoryRun:
             if not path.exists():
                 missing.append(str(path))
                 continue
-            summary = json.loads(path.read_text())["summary"]
-            all_tasks[v] = {t: {k: g[k] for k in ("episodes", "successes", "success_rate", "success_ci95", "failures")}
-                            for t, g in summary["tasks"].items()}
-            all_tasks[v]["all"] = {k: summary[k] for k in ("episodes", "successes", "success_rate", "success_ci95",
-                                                           "TAR3D_cm", "EE3D_cm", "DISP_cm")}
+            all_tasks[v] = task_table(json.loads(path.read_text())["summary"])
+        confirm = {}
+        for v in ("base", self.cfg.ship_variant) if self.cfg.ship_variant else ():
+            path = self.confirm_dir(v) / "results.json"
+            if path.exists():
+                confirm[v] = task_table(json.loads(path.read_text())["summary"])
+            else:
+                missing.append(str(path))
         heldout = {}
         for v in ("base", *self.all_task_variants):
             path = self.heldout_result(v)
@@ -328,7 +358,8 @@ class HistoryRun:
                 "frames": (dataset_info(self.dagger) or {}).get("total_frames"),
                 "beta": self.cfg.dagger_beta, "seed": self.cfg.dagger_seed},
             "offsets": self.cfg.offsets, "base": self.cfg.base,
-            "policies": rows, "all_tasks": all_tasks, "heldout_module_errors": heldout, "paired": pairs, "missing": missing, "steps": steps,
+            "policies": rows, "all_tasks": all_tasks, "confirm": {"seed": self.cfg.confirm_seed, "policies": confirm},
+            "heldout_module_errors": heldout, "paired": pairs, "missing": missing, "steps": steps,
         }
 
     def report(self) -> list[Path]:
@@ -356,7 +387,12 @@ class HistoryRun:
         if SHIP_MARK in base_readme:
             raise ConfigError(f"--base {c.base} is itself a checkpoint shipped by this script; pass the checkpoint "
                               "it was fine-tuned from (its README names it)")
-        readme = checkpoint_readme(self, v, json.loads(results.read_text())["summary"], base_readme)
+        confirmed = self.confirm_dir(v) / "results.json"
+        if not confirmed.exists():
+            raise ConfigError(f"{v} was chosen on eval seed {c.eval_seed}'s episodes; play it on other layouts first "
+                              f"(--step confirm --ship-variant {v}: {confirmed} is missing)")
+        readme = checkpoint_readme(self, v, json.loads(results.read_text())["summary"], base_readme,
+                                   json.loads(confirmed.read_text())["summary"])
         tmp = dst.with_name(dst.name + ".new")
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(src, tmp)
@@ -375,6 +411,9 @@ class HistoryRun:
             elif name == "ship":
                 if self.cfg.ship_variant and not self.cfg.dry_run:
                     written += self.ship()
+            elif name == "confirm":
+                if self.cfg.ship_variant:
+                    self.confirm()
             else:
                 {"record": self.record, "label": self.label, "train": self.train, "eval": self.evaluate,
                  "heldout": self.heldout_step}[name]()
@@ -390,6 +429,26 @@ LABELS = {
     "mix_plain": "base fine-tuned with its DAgger episodes",
     "mix_history": "base fine-tuned with its DAgger episodes, state history",
 }
+
+
+def task_table(summary: dict) -> dict:
+    """Per task and over all (``all``) the success of a 90-episode results.json summary; ``all`` also
+    holds the closed-loop module errors."""
+    table = {t: {k: g[k] for k in ("episodes", "successes", "success_rate", "success_ci95", "failures")}
+             for t, g in summary["tasks"].items()}
+    table["all"] = {k: summary.get(k) for k in ("episodes", "successes", "success_rate", "success_ci95",
+                                                "TAR3D_cm", "EE3D_cm", "DISP_cm")}
+    return table
+
+
+def _task_rows(table: dict) -> list[str]:
+    rows = []
+    for v, g in table.items():
+        cells = [f"{g[t]['successes']}/{g[t]['episodes']}" for t in ("pick", "push", "putdown") if t in g]
+        lo, hi = g["all"]["success_ci95"]
+        rows.append(f"| {LABELS[v]} (`{v}`) | " + " | ".join(cells) + f" | {g['all']['successes']}/"
+                    f"{g['all']['episodes']} ({100 * g['all']['success_rate']:.1f}%, {100 * lo:.1f}–{100 * hi:.1f}%) |")
+    return rows
 
 
 def summarise(results: dict, expected_episodes: int) -> dict:
@@ -453,7 +512,13 @@ def _trained_on(dagger: dict | None) -> str:
 SHIP_MARK = "Fine-tuned by `python experiments/state_history.py"
 
 
-def checkpoint_readme(run: HistoryRun, variant: str, summary: dict, base_readme: str) -> str:
+def _success(summary: dict) -> str:
+    lo, hi = summary["success_ci95"]
+    return (f"{summary['successes']} ({100 * summary['success_rate']:.1f}%, 95% interval {100 * lo:.1f}%–{100 * hi:.1f}%); "
+            "per task: " + ", ".join(f"{t} {g['successes']}/{g['episodes']}" for t, g in summary["tasks"].items()))
+
+
+def checkpoint_readme(run: HistoryRun, variant: str, summary: dict, base_readme: str, confirmed: dict) -> str:
     """The shipped checkpoint's README: how it was fine-tuned from the base, and the base's README."""
     c, state = run.cfg, run.log.state
     names = ["record", "record_dagger", "merge", "label_mix"] if variant.startswith("mix") else ["record", "label"]
@@ -461,7 +526,6 @@ def checkpoint_readme(run: HistoryRun, variant: str, summary: dict, base_readme:
             if "command" in state.get(n, {})]
     dagger = (f" and {c.dagger_episodes} episodes of all three tasks that the base drove while the reactive expert "
               f"labelled every frame (`--beta {c.dagger_beta}`, seed {c.dagger_seed})") if variant.startswith("mix") else ""
-    lo, hi = summary["success_ci95"]
     history = (f" It keeps the robot's state history (`state_history` {c.offsets}: the state differences to "
                "0.25, 0.75, 1.5 and 3 s back enter its proprioception token).") if variant.endswith("history") else ""
     lines = [
@@ -481,10 +545,9 @@ def checkpoint_readme(run: HistoryRun, variant: str, summary: dict, base_readme:
         "",
         "    modattn-data eval --policy checkpoints/panda_small --robot panda --seed 7",
         "",
-        f"On {summary['episodes']} evaluation episodes (eval seed {c.eval_seed}, held-out phrasings) it succeeded in "
-        f"{summary['successes']} ({100 * summary['success_rate']:.1f}%, 95% interval {100 * lo:.1f}%–{100 * hi:.1f}%); "
-        "per task: " + ", ".join(f"{t} {g['successes']}/{g['episodes']}" for t, g in summary["tasks"].items())
-        + ". docs/results/state_history/state_history.md has the table.",
+        f"On {summary['episodes']} evaluation episodes (eval seed {c.eval_seed}, held-out phrasings), the ones it was "
+        f"chosen on, it succeeded in {_success(summary)}. On the {confirmed['episodes']} episodes of eval seed "
+        f"{c.confirm_seed}: {_success(confirmed)}. docs/results/state_history/state_history.md has the tables.",
         "",
     ]
     if base_readme:
@@ -528,12 +591,12 @@ def markdown(r: dict) -> str:
     if r.get("all_tasks"):
         lines += ["", "The fine-tunes on all three tasks (the shipped policy's evaluation: 30 episodes per task, eval "
                   "seed 0, temporal ensembling; docs/results/cpu_scale.md has the shipped policy's own figures):", "",
-                  "| policy | pick | push | put-down | all |", "| --- | --- | --- | --- | --- |"]
-        for v, g in r["all_tasks"].items():
-            cells = [f"{g[t]['successes']}/{g[t]['episodes']}" for t in ("pick", "push", "putdown") if t in g]
-            lo, hi = g["all"]["success_ci95"]
-            lines.append(f"| {LABELS[v]} (`{v}`) | " + " | ".join(cells) + f" | {g['all']['successes']}/"
-                         f"{g['all']['episodes']} ({100 * g['all']['success_rate']:.1f}%, {100 * lo:.1f}–{100 * hi:.1f}%) |")
+                  "| policy | pick | push | put-down | all |", "| --- | --- | --- | --- | --- |", *_task_rows(r["all_tasks"])]
+    if r.get("confirm", {}).get("policies"):
+        lines += ["", f"Confirmation (`--step confirm`): the fine-tune to ship was chosen on the episodes above, so it and "
+                  f"the base also play the 90 episodes of eval seed {r['confirm']['seed']} (other layouts and sentences):", "",
+                  "| policy | pick | push | put-down | all |", "| --- | --- | --- | --- | --- |",
+                  *_task_rows(r["confirm"]["policies"])]
     if r.get("heldout_module_errors"):
         h = r["heldout_module_errors"]
         n = next(iter(h.values()))

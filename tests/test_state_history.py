@@ -203,13 +203,17 @@ def test_ship_copies_the_fine_tune_with_a_readme_naming_its_commands_and_its_bas
                "tasks": {t: {"successes": 20, "episodes": 30} for t in ("pick", "push", "putdown")}}
     (run.eval_all_dir("mix_history")).mkdir(parents=True)
     (run.eval_all_dir("mix_history") / "results.json").write_text(json.dumps({"summary": summary}))
+    with pytest.raises(ConfigError, match="--step confirm"):  # chosen on seed 0: played on other layouts first
+        run.execute()
+    run.confirm_dir("mix_history").mkdir(parents=True)
+    (run.confirm_dir("mix_history") / "results.json").write_text(json.dumps({"summary": {**summary, "successes": 50}}))
     run.log.state["train_mix_history"] = {"command": "lerobot-train --policy.path=x", "commit": "abc1234"}
     run.log.state["merge"] = {"command": "lerobot-edit-dataset --operation.type=merge"}
     run.execute()
     assert (base / "model.safetensors").read_bytes() == b"new"
     readme = (base / "README.md").read_text()
     assert SHIP_MARK in readme and "lerobot-train --policy.path=x" in readme and "--operation.type=merge" in readme
-    assert "60 (66.7%" in readme and "pick 20/30" in readme
+    assert "60 (66.7%" in readme and "pick 20/30" in readme and "eval seed 1: 50 (" in readme
     assert "## The base checkpoint" in readme and "Trained by the base recipe." in readme
     assert run.execute() == []  # the same weights are there already
     (src / "model.safetensors").write_bytes(b"newer")
@@ -217,3 +221,9 @@ def test_ship_copies_the_fine_tune_with_a_readme_naming_its_commands_and_its_bas
         run.execute()
     with pytest.raises(ConfigError, match="--ship-variant"):
         HistoryRun(HistoryConfig(out=str(tmp_path / "x"), step="ship"))
+    with pytest.raises(ConfigError, match="--confirm-seed"):
+        HistoryRun(HistoryConfig(out=str(tmp_path / "x"), ship_variant="mix_history", confirm_seed=0))
+    confirm = HistoryRun(HistoryConfig(out=str(tmp_path / "y"), base=str(base), dry_run=True, step="confirm",
+                                       variants=["mix_history"], ship_variant="mix_history"))
+    confirm.execute()
+    assert len(confirm.commands) == 2 and all("--seed 1 " in c and "--task" not in c for c in confirm.commands)
