@@ -14,7 +14,7 @@ experiment measures what that history is worth on the put-down alone, in two set
   (``--noise dart``), the recipe of ``experiments/cpu_scale.py``'s base training, without and with
   ``--policy.state_history``;
 * ``finetune_plain`` / ``finetune_history`` — ``--base`` (default the shipped
-  ``checkpoints/panda_small``) trained on for ``--finetune-steps`` on the same demonstrations,
+  ``checkpoints/panda_small_dagger8``, the DAgger round-8 checkpoint of experiments/cpu_scale.py) trained on for ``--finetune-steps`` on the same demonstrations,
   without and with history (its encoder starts at zero: the fine-tune starts as the checkpoint);
 * ``mix_plain`` / ``mix_history`` — the same fine-tunes on the put-down demonstrations merged with
   ``--dagger-episodes`` episodes of all three tasks that ``--base`` drove while the reactive expert
@@ -55,6 +55,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import shutil
 import sys
 from dataclasses import dataclass, field
@@ -110,8 +111,9 @@ class HistoryConfig:
     batch_size: int = 32
     num_workers: int = 2
     lr: float = 1e-3
-    # The checkpoint the fine-tunes start from, also evaluated as it is.
-    base: str = str(ROOT / "checkpoints" / "panda_small")
+    # The checkpoint the fine-tunes start from, also evaluated as it is (the round-8 checkpoint of
+    # experiments/cpu_scale.py, checkpoints/panda_small until this experiment's `ship` replaced it).
+    base: str = str(ROOT / "checkpoints" / "panda_small_dagger8")
     # The mix variants' DAgger episodes (all three tasks, --base driving with probability 1 - beta).
     dagger_episodes: int = 150
     dagger_beta: float = 0.3
@@ -325,12 +327,12 @@ class HistoryRun:
             if not path.exists():
                 missing.append(str(path))
                 continue
-            all_tasks[v] = task_table(json.loads(path.read_text())["summary"])
+            all_tasks[v] = task_table(json.loads(path.read_text()))
         confirm = {}
         for v in ("base", self.cfg.ship_variant) if self.cfg.ship_variant else ():
             path = self.confirm_dir(v) / "results.json"
             if path.exists():
-                confirm[v] = task_table(json.loads(path.read_text())["summary"])
+                confirm[v] = task_table(json.loads(path.read_text()))
             else:
                 missing.append(str(path))
         heldout = {}
@@ -379,10 +381,8 @@ class HistoryRun:
         if not (src / "config.json").exists() or not results.exists():
             raise ConfigError(f"nothing to ship: {src} or {results} is missing (run --step train and --step eval "
                               f"with --variants {v})")
-        if (dst / "model.safetensors").exists() and (dst / "model.safetensors").read_bytes() == (
-                src / "model.safetensors").read_bytes():
-            logging.info("[ship] %s already holds %s, skipping", dst, src)
-            return []
+        shipped = (dst / "model.safetensors").exists() and (dst / "model.safetensors").read_bytes() == (
+            src / "model.safetensors").read_bytes()
         base_readme = (Path(c.base) / "README.md").read_text() if (Path(c.base) / "README.md").exists() else ""
         if SHIP_MARK in base_readme:
             raise ConfigError(f"--base {c.base} is itself a checkpoint shipped by this script; pass the checkpoint "
@@ -393,6 +393,9 @@ class HistoryRun:
                               f"(--step confirm --ship-variant {v}: {confirmed} is missing)")
         readme = checkpoint_readme(self, v, json.loads(results.read_text())["summary"], base_readme,
                                    json.loads(confirmed.read_text())["summary"])
+        if shipped:  # the weights are there already: the README is written again
+            (dst / "README.md").write_text(readme)
+            return [dst / "README.md"]
         tmp = dst.with_name(dst.name + ".new")
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(src, tmp)
@@ -431,13 +434,19 @@ LABELS = {
 }
 
 
-def task_table(summary: dict) -> dict:
-    """Per task and over all (``all``) the success of a 90-episode results.json summary; ``all`` also
-    holds the closed-loop module errors."""
+def task_table(results: dict) -> dict:
+    """Per task and over all (``all``) the success of a 90-episode results.json; ``all`` also holds the
+    closed-loop module errors (mean over the episodes, as the summary gives them) and the median of the
+    episodes' TAR3D (a target pushed off the table puts one episode's mean tens of cm off)."""
+    import numpy as np
+
+    summary = results["summary"]
     table = {t: {k: g[k] for k in ("episodes", "successes", "success_rate", "success_ci95", "failures")}
              for t, g in summary["tasks"].items()}
     table["all"] = {k: summary.get(k) for k in ("episodes", "successes", "success_rate", "success_ci95",
                                                 "TAR3D_cm", "EE3D_cm", "DISP_cm")}
+    tar = [e["TAR3D_cm"] for e in results["episodes"] if e.get("TAR3D_cm") is not None]
+    table["all"]["TAR3D_cm_median"] = float(np.median(tar)) if tar else None
     return table
 
 
@@ -512,6 +521,11 @@ def _trained_on(dagger: dict | None) -> str:
 SHIP_MARK = "Fine-tuned by `python experiments/state_history.py"
 
 
+def names_path(cmd: str, path: str) -> bool:
+    """Whether `cmd` names `path` itself (or a file in it), not merely a longer name that starts so."""
+    return re.search(re.escape(path) + r"(?![\w.-])", cmd) is not None
+
+
 def _success(summary: dict) -> str:
     lo, hi = summary["success_ci95"]
     return (f"{summary['successes']} ({100 * summary['success_rate']:.1f}%, 95% interval {100 * lo:.1f}%–{100 * hi:.1f}%); "
@@ -538,6 +552,9 @@ def checkpoint_readme(run: HistoryRun, variant: str, summary: dict, base_readme:
         "",
         *("    " + cmd for cmd in cmds),
         "",
+        *([f"In these commands `{shown(c.ship_to)}` is the base: they ran before this checkpoint replaced it there. "
+           f"The base is kept as `{shown(c.base)}`.", ""]
+          if Path(c.ship_to) != Path(c.base) and any(names_path(cmd, shown(c.ship_to)) for cmd in cmds) else []),
         "It plays the actions with ACT's temporal ensembling, as the base did (`n_action_steps` 1, "
         "`temporal_ensemble_coeff` 0.01).",
         "",
@@ -552,14 +569,14 @@ def checkpoint_readme(run: HistoryRun, variant: str, summary: dict, base_readme:
     ]
     if base_readme:
         body = base_readme.split("\n", 1)[1] if base_readme.startswith("# ") else base_readme
-        lines += ["## The base checkpoint", "", f"`{shown(c.base)}` before this fine-tune; its README:", "", body.strip(), ""]
+        lines += ["## The base checkpoint", "", f"`{shown(c.base)}`, as its README describes it:", "", body.strip(), ""]
     return "\n".join(lines)
 
 
 def markdown(r: dict) -> str:
     d = r["data"]
     lines = [
-        "# Put-down with and without proprioceptive history",
+        "# Put-down: proprioceptive history, and a fine-tune that keeps pick and push",
         "",
         f"Written by `{r['written_by']}` (commit {r['commit']}, {r['machine']}).",
         f"Demonstrations: {d['episodes']} put-down episodes ({d['frames']} frames, 128 px, `--noise dart`, seed "
@@ -590,7 +607,7 @@ def markdown(r: dict) -> str:
                          f"only by `{b}` {c['only_second']}, by neither {c['neither']}")
     if r.get("all_tasks"):
         lines += ["", "The fine-tunes on all three tasks (the shipped policy's evaluation: 30 episodes per task, eval "
-                  "seed 0, temporal ensembling; docs/results/cpu_scale.md has the shipped policy's own figures):", "",
+                  "seed 0, temporal ensembling; docs/results/cpu_scale.md has the base's figures on these episodes):", "",
                   "| policy | pick | push | put-down | all |", "| --- | --- | --- | --- | --- |", *_task_rows(r["all_tasks"])]
     if r.get("confirm", {}).get("policies"):
         lines += ["", f"Confirmation (`--step confirm`): the fine-tune to ship was chosen on the episodes above, so it and "
@@ -601,15 +618,21 @@ def markdown(r: dict) -> str:
         h = r["heldout_module_errors"]
         n = next(iter(h.values()))
         lines += ["", f"Module errors (cm) on {n['episodes']} held-out recorded episodes of all three tasks ({n['frames']} "
-                  "frames; `--step heldout`: no noise, held-out phrasings, seed 1, the held-out recording of "
-                  "experiments/cpu_scale.py) against the same errors in closed loop (the 90-episode evaluation above):", "",
-                  "| policy | TAR3D held-out | TAR3D closed loop | EE3D held-out | EE3D closed loop | DISP held-out | DISP closed loop |",
-                  "| --- | --- | --- | --- | --- | --- | --- |"]
+                  "frames; `--step heldout`: no noise, held-out phrasings, seed 1: the seed and settings of "
+                  "experiments/cpu_scale.py's held-out recording) against the same errors in closed loop: the mean "
+                  "over the 90 episodes of eval seed 0 (above) and, for TAR3D, the median episode on eval seeds 0 "
+                  f"and {r['confirm']['seed']} (one target pushed off the table puts an episode tens of cm off):", "",
+                  "| policy | TAR3D held-out | TAR3D closed loop | median, seed 0 | median, seed "
+                  f"{r['confirm']['seed']} | EE3D held-out | EE3D closed loop | DISP held-out | DISP closed loop |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        fmt = lambda x: "—" if x is None else f"{x:.2f}"  # noqa: E731
         for v, g in h.items():
             closed = r.get("all_tasks", {}).get(v, {}).get("all", {})
-            cells = []
-            for m in ("TAR3D_cm", "EE3D_cm", "DISP_cm"):
-                cells += [f"{g[m]:.2f}", "—" if closed.get(m) is None else f"{closed[m]:.2f}"]
+            other = r["confirm"]["policies"].get(v, {}).get("all", {})
+            cells = [fmt(g["TAR3D_cm"]), fmt(closed.get("TAR3D_cm")), fmt(closed.get("TAR3D_cm_median")),
+                     fmt(other.get("TAR3D_cm_median"))]
+            for m in ("EE3D_cm", "DISP_cm"):
+                cells += [fmt(g[m]), fmt(closed.get(m))]
             lines.append(f"| {LABELS[v]} (`{v}`) | " + " | ".join(cells) + " |")
     if r["missing"]:
         lines += ["", "Not run yet: " + ", ".join(f"`{m}`" for m in r["missing"])]

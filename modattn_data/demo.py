@@ -27,7 +27,8 @@ logger = logging.getLogger("modattn.demo")
 
 ROBOT = "panda"
 REPO_ID = "modattn/demo_panda"
-# The policy the repository ships (experiments/cpu_scale.py trained it); the demo evaluates it on the
+# The policy the repository ships (experiments/cpu_scale.py trained it, experiments/state_history.py
+# fine-tuned it; its README.md says how); the demo evaluates it on the
 # same episodes as its own tiny policy.
 SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "checkpoints" / "panda_small"
 
@@ -148,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     if shipped is not None:
         lo, hi = shipped["success_ci95"]
         lines.append(
-            f"- shipped policy ({SHIPPED_POLICY.relative_to(SHIPPED_POLICY.parents[1])}, trained by experiments/cpu_scale.py) on the same "
+            f"- shipped policy ({SHIPPED_POLICY.relative_to(SHIPPED_POLICY.parents[1])}; its README.md says how it was trained) on the same "
             f"{shipped['episodes']} episodes: success {100 * shipped['success_rate']:.0f}% (95% interval "
             f"{100 * lo:.0f}-{100 * hi:.0f}%); module errors TAR3D {fmt(shipped.get('TAR3D_cm'), ' cm')}, "
             f"EE3D {fmt(shipped.get('EE3D_cm'), ' cm')}, DISP {fmt(shipped.get('DISP_cm'), ' cm')}"
@@ -157,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "A demo this small (a few dozen demonstrations, minutes of CPU training) shows the path working end to",
         "end; it is not expected to succeed at the tasks. The shipped policy shows what the full recipe gives",
-        "(docs/results/cpu_scale.md; a few episodes give a wide interval).",
+        "(docs/results/state_history/state_history.md; a few episodes give a wide interval).",
         "",
         "step times: " + ", ".join(f"{k} {v:.0f}s" for k, v in step.times.items()) + f"; total {time.time() - t_start:.0f}s",
     ]

@@ -183,7 +183,11 @@ def test_ship_copies_the_fine_tune_with_a_readme_naming_its_commands_and_its_bas
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from experiments.state_history import SHIP_MARK, HistoryConfig, HistoryRun
+    from experiments.state_history import SHIP_MARK, HistoryConfig, HistoryRun, names_path
+
+    assert names_path("--policy.path=checkpoints/panda_small --x", "checkpoints/panda_small")
+    assert names_path("--policy checkpoints/panda_small", "checkpoints/panda_small")
+    assert not names_path("--policy checkpoints/panda_small_dagger8 --x", "checkpoints/panda_small")
 
     base = tmp_path / "base"
     base.mkdir()
@@ -215,10 +219,23 @@ def test_ship_copies_the_fine_tune_with_a_readme_naming_its_commands_and_its_bas
     assert SHIP_MARK in readme and "lerobot-train --policy.path=x" in readme and "--operation.type=merge" in readme
     assert "60 (66.7%" in readme and "pick 20/30" in readme and "eval seed 1: 50 (" in readme
     assert "## The base checkpoint" in readme and "Trained by the base recipe." in readme
-    assert run.execute() == []  # the same weights are there already
-    (src / "model.safetensors").write_bytes(b"newer")
-    with pytest.raises(ConfigError, match="itself a checkpoint shipped"):  # the base is now the shipped one
+    assert "is the base: they ran before" not in readme  # base and ship_to are one folder here
+    with pytest.raises(ConfigError, match="itself a checkpoint shipped"):  # one folder: the base is now the shipped one
         run.execute()
+    # shipped next to the base it keeps: a second ship writes the README again; commands that named the
+    # shipping folder (run while it held the base) are said to mean the base
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    for name in ("config.json", "model.safetensors"):
+        (kept / name).write_bytes(b"old")
+    (kept / "README.md").write_text("# panda_small: base\n\nTrained by the base recipe.\n")
+    beside = HistoryRun(HistoryConfig(out=str(tmp_path / "run"), base=str(kept), ship_to=str(base),
+                                      variants=["mix_history"], ship_variant="mix_history", step="ship"))
+    beside.log.state["train_mix_history"] = {"command": f"lerobot-train --policy.path={base} --steps=2", "commit": "abc"}
+    assert beside.execute() == [base / "README.md"]
+    again = (base / "README.md").read_text()
+    assert f"In these commands `{base}` is the base" in again and f"kept as `{kept}`" in again
+    assert beside.execute() == [base / "README.md"] and (base / "README.md").read_text() == again
     with pytest.raises(ConfigError, match="--ship-variant"):
         HistoryRun(HistoryConfig(out=str(tmp_path / "x"), step="ship"))
     with pytest.raises(ConfigError, match="--confirm-seed"):
