@@ -349,7 +349,8 @@ class HistoryRun:
                 pairs[f"{a} vs {b}"] = paired(episodes[a], episodes[b])
         steps = shown_steps(self.log.state, set(self.log.state))
         return {
-            "written_by": "python experiments/state_history.py --step report",
+            "written_by": "python experiments/state_history.py --step report"
+                          + (f" --ship-variant {self.cfg.ship_variant}" if self.cfg.ship_variant else ""),
             "commit": git_commit(), "machine": machine(),
             "data": {"root": str(self.data.relative_to(ROOT)) if self.data.is_relative_to(ROOT) else str(self.data),
                      "episodes": (dataset_info(self.data) or {}).get("total_episodes"),
@@ -359,7 +360,7 @@ class HistoryRun:
                 "episodes": (dataset_info(self.dagger) or {}).get("total_episodes"),
                 "frames": (dataset_info(self.dagger) or {}).get("total_frames"),
                 "beta": self.cfg.dagger_beta, "seed": self.cfg.dagger_seed},
-            "offsets": self.cfg.offsets, "base": self.cfg.base,
+            "offsets": self.cfg.offsets, "base": self.cfg.base, "ship_to": self.cfg.ship_to,
             "policies": rows, "all_tasks": all_tasks, "confirm": {"seed": self.cfg.confirm_seed, "policies": confirm},
             "heldout_module_errors": heldout, "paired": pairs, "missing": missing, "steps": steps,
         }
@@ -510,6 +511,14 @@ def _lengths(e: dict | None) -> str:
             f"longest {e['max']}) against the evaluation's cap of {MAX_STEPS['putdown']}")
 
 
+def _old_name(r: dict) -> str:
+    """Where commands that ran before `ship` name the base by the folder `ship` has since filled."""
+    old = shown(r.get("ship_to", ""))
+    if not old or Path(r["ship_to"]) == Path(r["base"]) or not any(names_path(s["shown"], old) for s in r["steps"].values()):
+        return ""
+    return f" (the commands below that ran before the `ship` step name it `{old}`, its folder then)"
+
+
 def _trained_on(dagger: dict | None) -> str:
     if not dagger:
         return "The trainings saw put-down demonstrations only."
@@ -580,7 +589,8 @@ def markdown(r: dict) -> str:
         "",
         f"Written by `{r['written_by']}` (commit {r['commit']}, {r['machine']}).",
         f"Demonstrations: {d['episodes']} put-down episodes ({d['frames']} frames, 128 px, `--noise dart`, seed "
-        f"{d['seed']}){_lengths(d.get('episode_length'))}. History offsets: {r['offsets']} frames (20 Hz). Base checkpoint: `{Path(r['base']).name}`.",
+        f"{d['seed']}){_lengths(d.get('episode_length'))}. History offsets: {r['offsets']} frames (20 Hz). Base checkpoint: "
+        f"`{shown(r['base'])}`" + _old_name(r) + ".",
         "Every policy plays the same put-down episodes (new layouts, held-out phrasings, eval seed 0) with temporal "
         "ensembling. " + _trained_on(r.get("dagger")),
         "",
