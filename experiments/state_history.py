@@ -8,14 +8,16 @@ The put-down turns the held target a quarter turn from its start yaw, then sets 
 (`modattn_data.sim.experts.PutDownExpert`). Once the target is lifted, how much of the turn is done
 is not in the current frame: the grasp yaw was chosen from the start pose, and a cube turned 90 deg
 looks as it did. The joints of earlier frames say it (`modattn_train.state_history`). This
-experiment measures what that history is worth on the put-down alone, in two settings:
+experiment measures what that history is worth, on put-down data alone and with episodes of all
+three tasks added, and it made the shipped ``checkpoints/panda_small`` (``--step ship``):
 
 * ``plain`` / ``history`` — ModAttn trained from scratch on ``--episodes`` put-down demonstrations
   (``--noise dart``), the recipe of ``experiments/cpu_scale.py``'s base training, without and with
   ``--policy.state_history``;
-* ``finetune_plain`` / ``finetune_history`` — ``--base`` (default the shipped
-  ``checkpoints/panda_small_dagger8``, the DAgger round-8 checkpoint of experiments/cpu_scale.py) trained on for ``--finetune-steps`` on the same demonstrations,
-  without and with history (its encoder starts at zero: the fine-tune starts as the checkpoint);
+* ``finetune_plain`` / ``finetune_history`` — ``--base`` (default ``checkpoints/panda_small_dagger8``,
+  the DAgger round-8 checkpoint of experiments/cpu_scale.py) trained on for ``--finetune-steps`` on
+  the same demonstrations, without and with history (its encoder starts at zero: the fine-tune
+  starts as the checkpoint);
 * ``mix_plain`` / ``mix_history`` — the same fine-tunes on the put-down demonstrations merged with
   ``--dagger-episodes`` episodes of all three tasks that ``--base`` drove while the reactive expert
   labelled every frame (``record --policy --beta``, seed ``--dagger-seed``): a put-down fine-tune
@@ -25,8 +27,8 @@ experiment measures what that history is worth on the put-down alone, in two set
 Every policy plays the same ``--eval-episodes`` put-down episodes (new layouts, held-out phrasings,
 seed ``--eval-seed``) with temporal ensembling (``--n-action-steps 1 --temporal-ensemble-coeff
 0.01``, as the shipped policy). The fine-tunes also play ``--eval-episodes`` episodes of each of the
-three tasks, as the shipped policy's evaluation does: what training on put-down alone does to
-pick and push.
+three tasks, as experiments/cpu_scale.py's evaluation does: what training on put-down alone does
+to pick and push.
 
 Steps (``--step``: record, label, train, eval, heldout, confirm, report, ship or all; ``record`` and
 ``label`` also record the DAgger episodes, merge them into the demonstrations (``lerobot-edit-dataset
@@ -375,7 +377,7 @@ class HistoryRun:
 
     def ship(self) -> list[Path]:
         """Copy `--ship-variant`'s checkpoint to `--ship-to` with a README: the fine-tune's commands, its
-        90-episode evaluation, and the base checkpoint's own README below them (its lineage)."""
+        two 90-episode evaluations, and the base checkpoint's own README below them (its lineage)."""
         c, v = self.cfg, self.cfg.ship_variant
         src, dst = self.policy_dir(v), Path(c.ship_to)
         results = self.eval_all_dir(v) / "results.json"
@@ -616,7 +618,7 @@ def markdown(r: dict) -> str:
             lines.append(f"* `{a}` vs `{b}`: won by both {c['both']}, only by `{a}` {c['only_first']}, "
                          f"only by `{b}` {c['only_second']}, by neither {c['neither']}")
     if r.get("all_tasks"):
-        lines += ["", "The fine-tunes on all three tasks (the shipped policy's evaluation: 30 episodes per task, eval "
+        lines += ["", "The fine-tunes on all three tasks (experiments/cpu_scale.py's evaluation: 30 episodes per task, eval "
                   "seed 0, temporal ensembling; docs/results/cpu_scale.md has the base's figures on these episodes):", "",
                   "| policy | pick | push | put-down | all |", "| --- | --- | --- | --- | --- |", *_task_rows(r["all_tasks"])]
     if r.get("confirm", {}).get("policies"):
