@@ -181,24 +181,29 @@ class HistoryRun:
         self.log.run(name, cmd, done, env, full)
 
     # -- the steps -------------------------------------------------------------------------------
+    def record_cmd(self, root: Path, task: str, episodes: int, seed: int, *extra: str) -> list[str]:
+        c = self.cfg
+        return [self.mdata, "record", "--robot", "panda", "--task", task, "--episodes", str(episodes),
+                "--root", str(root), "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
+                "--workers", str(c.workers), "--seed", str(seed), *extra, "--quiet"]
+
+    def resumed_record(self, name: str, root: Path, cmd: list[str], done: Path | None) -> None:
+        """Run `cmd`, as `--resume` where an earlier run left shards or episodes in `root`."""
+        started = root.exists() or Path(str(root) + ".shards").exists()
+        self.run(name, cmd + ["--resume"] if started else cmd, done, full=cmd)
+
     def record(self) -> None:
         c = self.cfg
-        cmd = [self.mdata, "record", "--robot", "panda", "--task", "putdown", "--episodes", str(c.episodes),
-               "--root", str(self.data), "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
-               "--workers", str(c.workers), "--seed", str(c.seed), "--noise", "dart", "--quiet"]
-        started = self.data.exists() or Path(str(self.data) + ".shards").exists()
         done = self.data / "meta" / "info.json"
         if done.exists() and json.loads(done.read_text())["total_episodes"] < c.episodes:
             done = None
-        self.run("record", cmd + ["--resume"] if started else cmd, done, full=cmd)
+        self.resumed_record("record", self.data,
+                            self.record_cmd(self.data, "putdown", c.episodes, c.seed, "--noise", "dart"), done)
         if self.mixing:
-            cmd = [self.mdata, "record", "--robot", "panda", "--task", "all", "--episodes", str(c.dagger_episodes),
-                   "--root", str(self.dagger), "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
-                   "--workers", str(c.workers), "--seed", str(c.dagger_seed), "--policy", c.base,
-                   "--beta", str(c.dagger_beta), "--quiet"]
-            started = self.dagger.exists() or Path(str(self.dagger) + ".shards").exists()
-            self.run("record_dagger", cmd + ["--resume"] if started else cmd,
-                     done=self.dagger / "meta" / "info.json", full=cmd)
+            self.resumed_record("record_dagger", self.dagger,
+                                self.record_cmd(self.dagger, "all", c.dagger_episodes, c.dagger_seed, "--policy", c.base,
+                                                "--beta", str(c.dagger_beta)),
+                                self.dagger / "meta" / "info.json")
 
     @property
     def mixing(self) -> bool:
@@ -254,19 +259,18 @@ class HistoryRun:
     def eval_dir(self, variant: str) -> Path:
         return self.out / "eval" / variant
 
-    def evaluate(self) -> None:
+    def eval_step(self, name: str, variant: str, out: Path, seed: int, extra: tuple[str, ...]) -> None:
+        """`modattn-data eval` of `variant` into `out` (resumed where an earlier run left episodes)."""
         c = self.cfg
-        for v in ("base", *c.variants):
-            out = self.eval_dir(v)
-            cmd = eval_cmd(self.mdata, self.policy_dir(v), "panda", episodes_per_task=c.eval_episodes,
-                           seed=c.eval_seed, workers=c.workers, device=c.device, out=out, extra=EVAL_EXTRA)
-            full = [x for x in cmd if x != "--resume"]
-            self.run(f"eval_{v}", cmd, done=out / "results.json", full=full)
+        cmd = eval_cmd(self.mdata, self.policy_dir(variant), "panda", episodes_per_task=c.eval_episodes, seed=seed,
+                       workers=c.workers, device=c.device, out=out, extra=extra)
+        self.run(name, cmd, done=out / "results.json", full=[x for x in cmd if x != "--resume"])
+
+    def evaluate(self) -> None:
+        for v in ("base", *self.cfg.variants):
+            self.eval_step(f"eval_{v}", v, self.eval_dir(v), self.cfg.eval_seed, EVAL_EXTRA)
         for v in self.all_task_variants:  # what a put-down fine-tune does to pick and push
-            out = self.eval_all_dir(v)
-            cmd = eval_cmd(self.mdata, self.policy_dir(v), "panda", episodes_per_task=c.eval_episodes,
-                           seed=c.eval_seed, workers=c.workers, device=c.device, out=out, extra=EVAL_EXTRA[2:])
-            self.run(f"eval_all_{v}", cmd, done=out / "results.json", full=[x for x in cmd if x != "--resume"])
+            self.eval_step(f"eval_all_{v}", v, self.eval_all_dir(v), self.cfg.eval_seed, EVAL_EXTRA[2:])
 
     def heldout_result(self, variant: str) -> Path:
         return self.out / "heldout" / f"{variant}.json"
@@ -275,17 +279,13 @@ class HistoryRun:
         """The module errors of the base and of the fine-tunes on held-out recorded episodes of all three
         tasks: the offline figure their closed-loop TAR3D is held against."""
         c = self.cfg
-        self.run("heldout_record", [self.mdata, "record", "--robot", "panda", "--task", "all",
-                                    "--episodes", str(c.heldout_episodes), "--root", str(self.heldout),
-                                    "--repo-id", REPO_ID, "--camera-size", str(c.camera_size), "--workers", str(c.workers),
-                                    "--seed", str(c.heldout_seed), "--instructions", "eval", "--quiet"],
+        self.run("heldout_record", self.record_cmd(self.heldout, "all", c.heldout_episodes, c.heldout_seed,
+                                                   "--instructions", "eval"),
                  done=self.heldout / "meta" / "info.json")
         self.run("heldout_label", [self.mdata, "label", "--root", str(self.heldout), "--out", str(self.heldout_labeled)],
                  done=self.heldout_labeled / "meta" / "info.json")
         for v in ("base", *self.all_task_variants):
             result = self.heldout_result(v)
-            if not self.cfg.dry_run:
-                result.parent.mkdir(parents=True, exist_ok=True)
             self.run(f"heldout_module_errors_{v}",
                      [sys.executable, "-m", "modattn_data.eval.module_errors", "--policy", str(self.policy_dir(v)),
                       "--root", str(self.heldout_labeled), "--repo-id", REPO_ID, "--last-fraction", "1",
@@ -296,12 +296,8 @@ class HistoryRun:
         return self.out / f"eval_all_seed{self.cfg.confirm_seed}" / variant
 
     def confirm(self) -> None:
-        c = self.cfg
-        for v in ("base", c.ship_variant):
-            out = self.confirm_dir(v)
-            cmd = eval_cmd(self.mdata, self.policy_dir(v), "panda", episodes_per_task=c.eval_episodes,
-                           seed=c.confirm_seed, workers=c.workers, device=c.device, out=out, extra=EVAL_EXTRA[2:])
-            self.run(f"confirm_{v}", cmd, done=out / "results.json", full=[x for x in cmd if x != "--resume"])
+        for v in ("base", self.cfg.ship_variant):
+            self.eval_step(f"confirm_{v}", v, self.confirm_dir(v), self.cfg.confirm_seed, EVAL_EXTRA[2:])
 
     @property
     def all_task_variants(self) -> list[str]:

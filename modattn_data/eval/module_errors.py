@@ -210,6 +210,7 @@ def module_errors(cfg: ModuleErrorsConfig) -> dict:
     result = {"policy": str(cfg.policy), "dataset": str(cfg.root), "episodes": cfg.episodes,
               **evaluate(policy, pre, post, ds, cfg.batch_size)}
     if cfg.json:
+        Path(cfg.json).parent.mkdir(parents=True, exist_ok=True)
         Path(cfg.json).write_text(json.dumps(result, indent=2) + "\n")
     return result
 
