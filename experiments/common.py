@@ -1,4 +1,4 @@
-"""What the experiment scripts (cpu_scale, compare, transfer) share.
+"""What the experiment scripts (cpu_scale, compare, transfer, state_history, recipes) share.
 
 * the figures they report: `TASKS`, `MODULES`;
 * the options of compare.py and transfer.py that mean the same in both: `ScaledConfig`;
@@ -9,7 +9,8 @@
   keeps ``<out>/steps.json`` — per step its full command line, environment, wall time, end time and
   commit, a continued step's `--resume` command beside it;
 * what their reports read and print: `dataset_info()`, `check_results()` (a results.json, refused
-  when it is of another evaluation), `shown_steps()`, `shown()`, `machine()`, `git_commit()`.
+  when it is of another evaluation), `task_table()` (its success per task), `paired()` (two
+  evaluations episode by episode), `shown_steps()`, `shown()`, `machine()`, `git_commit()`.
 """
 
 from __future__ import annotations
@@ -237,3 +238,28 @@ def git_commit() -> str | None:
         return commit + ("+uncommitted changes" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return None
+
+
+def task_table(results: dict) -> dict:
+    """Per task and over all (``all``) the success of a 90-episode results.json; ``all`` also holds the
+    closed-loop module errors (mean over the episodes, as the summary gives them) and the median of the
+    episodes' TAR3D (a target pushed off the table puts one episode's mean tens of cm off)."""
+    import numpy as np
+
+    summary = results["summary"]
+    table = {t: {k: g[k] for k in ("episodes", "successes", "success_rate", "success_ci95", "failures")}
+             for t, g in summary["tasks"].items()}
+    table["all"] = {k: summary.get(k) for k in ("episodes", "successes", "success_rate", "success_ci95",
+                                                "TAR3D_cm", "EE3D_cm", "DISP_cm")}
+    tar = [e["TAR3D_cm"] for e in results["episodes"] if e.get("TAR3D_cm") is not None]
+    table["all"]["TAR3D_cm_median"] = float(np.median(tar)) if tar else None
+    return table
+
+
+def paired(a: list[dict], b: list[dict]) -> dict:
+    """Episode by episode (the same layouts and sentences): how many only `a` won, only `b`, both, neither."""
+    if [e["seed"] for e in a] != [e["seed"] for e in b]:
+        raise ConfigError("the two evaluations played other episodes: evaluate both with the same --eval-seed")
+    won = [(bool(x["success"]), bool(y["success"])) for x, y in zip(a, b, strict=True)]
+    return {"only_first": sum(x and not y for x, y in won), "only_second": sum(y and not x for x, y in won),
+            "both": sum(x and y for x, y in won), "neither": sum(not x and not y for x, y in won)}

@@ -73,9 +73,11 @@ from experiments.common import (  # noqa: E402
     eval_cmd,
     git_commit,
     machine,
+    paired,
     resume_train_cmd,
     shown,
     shown_steps,
+    task_table,
     tracking_off,
 )
 from modattn_data.cli import echo, run_command  # noqa: E402
@@ -433,22 +435,6 @@ LABELS = {
 }
 
 
-def task_table(results: dict) -> dict:
-    """Per task and over all (``all``) the success of a 90-episode results.json; ``all`` also holds the
-    closed-loop module errors (mean over the episodes, as the summary gives them) and the median of the
-    episodes' TAR3D (a target pushed off the table puts one episode's mean tens of cm off)."""
-    import numpy as np
-
-    summary = results["summary"]
-    table = {t: {k: g[k] for k in ("episodes", "successes", "success_rate", "success_ci95", "failures")}
-             for t, g in summary["tasks"].items()}
-    table["all"] = {k: summary.get(k) for k in ("episodes", "successes", "success_rate", "success_ci95",
-                                                "TAR3D_cm", "EE3D_cm", "DISP_cm")}
-    tar = [e["TAR3D_cm"] for e in results["episodes"] if e.get("TAR3D_cm") is not None]
-    table["all"]["TAR3D_cm_median"] = float(np.median(tar)) if tar else None
-    return table
-
-
 def _task_rows(table: dict) -> list[str]:
     rows = []
     for v, g in table.items():
@@ -491,15 +477,6 @@ def episode_lengths(root: Path) -> dict | None:
         return None
     lengths = pd.concat([pd.read_parquet(f, columns=["length"]) for f in files])["length"].to_numpy()
     return {"median": float(np.median(lengths)), "p90": float(np.percentile(lengths, 90)), "max": int(lengths.max())}
-
-
-def paired(a: list[dict], b: list[dict]) -> dict:
-    """Episode by episode (the same layouts and sentences): how many only `a` won, only `b`, both, neither."""
-    if [e["seed"] for e in a] != [e["seed"] for e in b]:
-        raise ConfigError("the two evaluations played other episodes: evaluate both with the same --eval-seed")
-    won = [(bool(x["success"]), bool(y["success"])) for x, y in zip(a, b, strict=True)]
-    return {"only_first": sum(x and not y for x, y in won), "only_second": sum(y and not x for x, y in won),
-            "both": sum(x and y for x, y in won), "neither": sum(not x and not y for x, y in won)}
 
 
 def _lengths(e: dict | None) -> str:
