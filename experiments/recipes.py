@@ -61,6 +61,7 @@ from experiments.common import (  # noqa: E402
     tracking_off,
 )
 from modattn_data.cli import echo, run_command  # noqa: E402
+from modattn_data.contract import DRIVER_POLICY, SIM_DRIVER, SIM_EPISODE_SUCCESS  # noqa: E402
 from modattn_data.config import parse_config  # noqa: E402
 from modattn_data.errors import ConfigError  # noqa: E402
 from modattn_data.runner import bin_path  # noqa: E402
@@ -321,7 +322,7 @@ class RecipesRun:
                        "camera_size": c.camera_size, "dagger_episodes": c.dagger_episodes,
                        "dagger_steps": c.dagger_steps, "dagger_beta": c.dagger_beta},
             "eval": {"episodes_per_task": c.eval_episodes_per_task, "seed": c.eval_seed, "extra": list(EVAL_EXTRA)},
-            "recipes": rows, "heldout_module_errors": heldout, "paired": pairs, "missing": missing,
+            "recipes": rows, "dagger_round": dagger_round(self.dagger), "heldout_module_errors": heldout, "paired": pairs, "missing": missing,
             "steps": shown_steps(self.log.state, set(self.log.state)),
         }
 
@@ -357,6 +358,20 @@ def episode_lengths(root: Path) -> list[int] | None:
     return [int(n) for n in table.sort_values("episode_index")["length"]]
 
 
+def dagger_round(root: Path) -> dict | None:
+    """What the DAgger round recorded: episodes, frames, in how many the task was done, and the share of
+    steps the policy drove (`sim.driver`)."""
+    import pandas as pd
+
+    files = sorted((root / "data").glob("**/*.parquet"))
+    if not files:
+        return None
+    t = pd.concat([pd.read_parquet(f, columns=["episode_index", SIM_EPISODE_SUCCESS, SIM_DRIVER]) for f in files])
+    return {"episodes": int(t["episode_index"].nunique()), "frames": len(t),
+            "done": int(t.groupby("episode_index")[SIM_EPISODE_SUCCESS].max().sum()),
+            "policy_steps": float((t[SIM_DRIVER] == DRIVER_POLICY).mean())}
+
+
 def markdown(r: dict) -> str:
     b, e = r["budget"], r["eval"]
     lines = [
@@ -390,6 +405,11 @@ def markdown(r: dict) -> str:
         lines.append(f"| {LABELS[name]} (`{name}`) | {frames} | " + " | ".join(cells)
                      + f" | {a['successes']}/{a['episodes']} ({100 * a['success_rate']:.1f}%, {100 * lo:.1f}–{100 * hi:.1f}%)"
                      f" | {fail} | {tar} |")
+    if r.get("dagger_round"):
+        d = r["dagger_round"]
+        lines += ["", f"The DAgger round of `dart_dagger`: {d['episodes']} episodes, {d['frames']} frames, the policy "
+                  f"driving {100 * d['policy_steps']:.0f}% of the steps; the task was done in {d['done']} of them "
+                  "(every episode is kept: the expert's labels on the states the policy reaches are the point)."]
     if r["paired"]:
         lines += ["", "Episode by episode (the same layouts and sentences):", ""]
         for name, p in r["paired"].items():

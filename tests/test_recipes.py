@@ -117,3 +117,17 @@ def test_the_report_compares_the_recipes_episode_by_episode(tmp_path):
     (run.eval_dir("dart") / "results.json").write_text(json.dumps(_results({"pick": 2, "push": 1, "putdown": 0}, seed=5)))
     with pytest.raises(ConfigError, match="another evaluation"):
         run.execute()
+
+
+def test_the_dagger_round_is_summarised_from_its_frames(tmp_path):
+    import pandas as pd
+
+    from experiments.recipes import dagger_round
+    from modattn_data.contract import DRIVER_EXPERT, DRIVER_POLICY, SIM_DRIVER, SIM_EPISODE_SUCCESS
+
+    assert dagger_round(tmp_path / "none") is None
+    (tmp_path / "data" / "chunk-000").mkdir(parents=True)
+    pd.DataFrame({"episode_index": [0, 0, 0, 1, 1], SIM_EPISODE_SUCCESS: [1, 1, 1, 0, 0],
+                  SIM_DRIVER: [DRIVER_POLICY, DRIVER_EXPERT, DRIVER_POLICY, DRIVER_POLICY, DRIVER_EXPERT]}
+                 ).to_parquet(tmp_path / "data" / "chunk-000" / "file-000.parquet")
+    assert dagger_round(tmp_path) == {"episodes": 2, "frames": 5, "done": 1, "policy_steps": 0.6}
