@@ -317,7 +317,7 @@ class RecipesRun:
         pairs = {f"{a} vs {b}": paired(episodes[a], episodes[b])
                  for a, b in (("dart", "reactive"), ("dart_dagger", "dart")) if a in episodes and b in episodes}
         return {
-            "written_by": "python experiments/recipes.py --step report", "commit": git_commit(), "machine": machine(),
+            "written_by": f"python experiments/recipes.py --out {shown(str(self.out))} --step report", "commit": git_commit(), "machine": machine(),
             "budget": {"episodes": c.episodes, "steps": c.steps, "batch_size": c.batch_size, "seed": c.seed,
                        "camera_size": c.camera_size, "dagger_episodes": c.dagger_episodes,
                        "dagger_steps": c.dagger_steps, "dagger_beta": c.dagger_beta},
