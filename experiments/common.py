@@ -263,3 +263,67 @@ def paired(a: list[dict], b: list[dict]) -> dict:
     won = [(bool(x["success"]), bool(y["success"])) for x, y in zip(a, b, strict=True)]
     return {"only_first": sum(x and not y for x, y in won), "only_second": sum(y and not x for x, y in won),
             "both": sum(x and y for x, y in won), "neither": sum(not x and not y for x, y in won)}
+
+
+# -- a script of steps -------------------------------------------------------------------------------
+class StepsRun:
+    """What a script of steps (state_history.py, recipes.py) does with each command: run it through
+    `StepLog`, or with ``cfg.dry_run`` only keep its line in `commands`."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        from modattn_data.runner import bin_path
+
+        self.mdata = bin_path("modattn-data")
+        self.log = StepLog(self.out)
+        self.commands: list[str] = []
+
+    def run(self, name: str, cmd: list[str], done: Path | None = None, env: dict | None = None,
+            full: list[str] | None = None) -> None:
+        if self.cfg.dry_run:
+            self.commands.append(" ".join(full or cmd))
+            return
+        self.log.run(name, cmd, done, env, full)
+
+    def resumed_record(self, name: str, root: Path, cmd: list[str], done: Path | None) -> None:
+        """Run the recording `cmd`, as `--resume` where an earlier run left shards or episodes in `root`."""
+        started = root.exists() or Path(str(root) + ".shards").exists()
+        self.run(name, cmd + ["--resume"] if started else cmd, done, full=cmd)
+
+
+def experiment_main(config_cls, run_cls, prog: str, argv: list[str] | None) -> int:
+    """A script's main: parse `config_cls` from `argv`, execute `run_cls`, say what it wrote (or, with
+    ``--dry-run``, every command)."""
+    import logging
+
+    from modattn_data.cli import echo
+    from modattn_data.config import parse_config
+
+    cfg = parse_config(config_cls, argv, prog=prog)
+    run = run_cls(cfg)
+    if not cfg.dry_run:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    for path in run.execute():
+        echo(f"wrote {path}")
+    for line in run.commands:
+        echo(line)
+    return 0
+
+
+def module_errors_cm(path: Path) -> dict:
+    """A `modattn_data.eval.module_errors --json` file in cm, with its frame and episode counts."""
+    m = json.loads(path.read_text())
+    return {"TAR3D_cm": 100 * m["TAR3D_err_m"], "EE3D_cm": 100 * m["EE3D_err_m"], "DISP_cm": 100 * m["DISP_err_m"],
+            "frames": m["frames"], "episodes": len(m["episodes"])}
+
+
+def commands_section(steps: dict, missing: list[str] = ()) -> list[str]:
+    """The end of a report: what is `missing` (not run yet), then the "Commands" table of
+    `shown_steps()`' entries: wall time, commit, command."""
+    lines = ["", "Not run yet: " + ", ".join(f"`{m}`" for m in missing)] if missing else []
+    lines += ["", "## Commands", "", "| step | wall time | commit | command |", "| --- | --- | --- | --- |"]
+    for name, s in steps.items():
+        t = f"{s['seconds'] / 60:.1f} min" if "seconds" in s else "—"
+        lines.append(f"| {name} | {t} | {s.get('commit') or '—'} | `{s['shown']}` |")
+    return lines + ["", "A step without a wall time was not run by this script: its result was already there."]

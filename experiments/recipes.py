@@ -36,7 +36,6 @@ its log in ``<out>/logs/<name>.log`` and its command line, wall time and commit 
 from __future__ import annotations
 
 import json
-import logging
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,12 +46,15 @@ sys.path.insert(0, str(ROOT))
 from experiments.common import (  # noqa: E402
     TASKS,
     TRAIN_ENV,
-    StepLog,
+    StepsRun,
     check_results,
+    commands_section,
     dataset_info,
     eval_cmd,
     git_commit,
+    experiment_main,
     machine,
+    module_errors_cm,
     paired,
     resume_train_cmd,
     shown,
@@ -60,9 +62,8 @@ from experiments.common import (  # noqa: E402
     task_table,
     tracking_off,
 )
-from modattn_data.cli import echo, run_command  # noqa: E402
+from modattn_data.cli import run_command  # noqa: E402
 from modattn_data.contract import DRIVER_POLICY, SIM_DRIVER, SIM_EPISODE_SUCCESS  # noqa: E402
-from modattn_data.config import parse_config  # noqa: E402
 from modattn_data.errors import ConfigError  # noqa: E402
 from modattn_data.runner import bin_path  # noqa: E402
 
@@ -127,11 +128,10 @@ class RecipesConfig:
             raise ConfigError(f"--dagger-beta must be in [0, 1], got {self.dagger_beta}")
 
 
-class RecipesRun:
+class RecipesRun(StepsRun):
     def __init__(self, cfg: RecipesConfig):
         cfg.validate()
-        self.cfg = cfg
-        self.out = Path(cfg.out)
+        super().__init__(cfg)
         data = self.out / "data"
         self.data = {"reactive": data / "reactive", "dart": data / "dart"}
         self.labeled = {k: data / f"{k}_labeled" for k in self.data}
@@ -140,16 +140,6 @@ class RecipesRun:
         self.merged_labeled = data / "dart_dagger_labeled"
         self.heldout = data / "heldout"
         self.heldout_labeled = data / "heldout_labeled"
-        self.mdata = bin_path("modattn-data")
-        self.log = StepLog(self.out)
-        self.commands: list[str] = []
-
-    def run(self, name: str, cmd: list[str], done: Path | None = None, env: dict | None = None,
-            full: list[str] | None = None) -> None:
-        if self.cfg.dry_run:
-            self.commands.append(" ".join(full or cmd))
-            return
-        self.log.run(name, cmd, done, env, full)
 
     def recordings(self) -> list[str]:
         """The recordings the asked recipes need (dart_dagger starts from the DART demonstrations)."""
@@ -162,17 +152,12 @@ class RecipesRun:
                 "--root", str(root), "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
                 "--workers", str(c.workers), "--seed", str(seed), *extra, "--quiet"]
 
-    def resumed_record(self, name: str, root: Path, cmd: list[str]) -> None:
-        """Run `cmd` unless `root` is a finished recording; as `--resume` where an earlier run left
-        shards or episodes there."""
-        started = root.exists() or Path(str(root) + ".shards").exists()
-        self.run(name, cmd + ["--resume"] if started else cmd, root / "meta" / "info.json", full=cmd)
-
     def record(self) -> None:
         for k in self.recordings():
             self.resumed_record(f"record_{k}", self.data[k],
                                 self.record_cmd(self.data[k], self.cfg.episodes, self.cfg.seed, "--noise",
-                                                "none" if k == "reactive" else "dart"))
+                                                "none" if k == "reactive" else "dart"),
+                                self.data[k] / "meta" / "info.json")
 
     def label(self) -> None:
         for k in self.recordings():
@@ -228,7 +213,8 @@ class RecipesRun:
                                                             self.first_episodes), first)
             self.resumed_record("record_dagger", self.dagger,
                                 self.record_cmd(self.dagger, c.dagger_episodes, c.dagger_seed, "--policy",
-                                                str(self.policy_dir("dart_dagger_1")), "--beta", str(c.dagger_beta)))
+                                                str(self.policy_dir("dart_dagger_1")), "--beta", str(c.dagger_beta)),
+                                self.dagger / "meta" / "info.json")
             self.run("merge_dagger", [bin_path("lerobot-edit-dataset"), f"--new_repo_id={REPO_ID}",
                                       f"--new_root={self.merged}", "--operation.type=merge",
                                       f"--operation.repo_ids=[{REPO_ID}, {REPO_ID}]",
@@ -309,9 +295,7 @@ class RecipesRun:
         for r in c.recipes:
             path = self.heldout_result(r)
             if path.exists():
-                m = json.loads(path.read_text())
-                heldout[r] = {"TAR3D_cm": 100 * m["TAR3D_err_m"], "EE3D_cm": 100 * m["EE3D_err_m"],
-                              "DISP_cm": 100 * m["DISP_err_m"], "frames": m["frames"], "episodes": len(m["episodes"])}
+                heldout[r] = module_errors_cm(path)
             else:
                 missing.append(shown(str(path)))
         pairs = {f"{a} vs {b}": paired(episodes[a], episodes[b])
@@ -430,26 +414,12 @@ def markdown(r: dict) -> str:
             for m in ("TAR3D_cm", "EE3D_cm", "DISP_cm"):
                 cells += [fmt(g[m]), fmt(closed.get(m))]
             lines.append(f"| {LABELS[name]} (`{name}`) | " + " | ".join(cells) + " |")
-    if r["missing"]:
-        lines += ["", "Not run yet: " + ", ".join(f"`{m}`" for m in r["missing"])]
-    lines += ["", "## Commands", "", "| step | wall time | commit | command |", "| --- | --- | --- | --- |"]
-    for name, s in r["steps"].items():
-        t = f"{s['seconds'] / 60:.1f} min" if "seconds" in s else "—"
-        lines.append(f"| {name} | {t} | {s.get('commit') or '—'} | `{s['shown']}` |")
-    lines += ["", "A step without a wall time was not run by this script: its result was already there."]
+    lines += commands_section(r["steps"], r["missing"])
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = parse_config(RecipesConfig, argv, prog="python experiments/recipes.py")
-    run = RecipesRun(cfg)
-    if not cfg.dry_run:
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
-    for path in run.execute():
-        echo(f"wrote {path}")
-    for line in run.commands:
-        echo(line)
-    return 0
+    return experiment_main(RecipesConfig, RecipesRun, "python experiments/recipes.py", argv)
 
 
 if __name__ == "__main__":

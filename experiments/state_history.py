@@ -55,7 +55,6 @@ with its Wilson 95% interval, the failure categories, and for the failed episode
 from __future__ import annotations
 
 import json
-import logging
 import math
 import re
 import shutil
@@ -68,11 +67,14 @@ sys.path.insert(0, str(ROOT))
 
 from experiments.common import (  # noqa: E402
     TRAIN_ENV,
-    StepLog,
+    StepsRun,
+    commands_section,
     dataset_info,
     eval_cmd,
+    experiment_main,
     git_commit,
     machine,
+    module_errors_cm,
     paired,
     resume_train_cmd,
     shown,
@@ -80,8 +82,7 @@ from experiments.common import (  # noqa: E402
     task_table,
     tracking_off,
 )
-from modattn_data.cli import echo, run_command  # noqa: E402
-from modattn_data.config import parse_config  # noqa: E402
+from modattn_data.cli import run_command  # noqa: E402
 from modattn_data.errors import ConfigError  # noqa: E402
 from modattn_data.eval.rollout import MAX_STEPS  # noqa: E402
 from modattn_data.eval.stats import wilson_interval  # noqa: E402
@@ -159,11 +160,10 @@ class HistoryConfig:
                 raise ConfigError(f"--base {self.base} is not a saved policy (no config.json); pass a pretrained_model folder")
 
 
-class HistoryRun:
+class HistoryRun(StepsRun):
     def __init__(self, cfg: HistoryConfig):
         cfg.validate()
-        self.cfg = cfg
-        self.out = Path(cfg.out)
+        super().__init__(cfg)
         self.data = self.out / "data" / "panda_putdown"
         self.labeled = self.out / "data" / "panda_putdown_labeled"
         self.dagger = self.out / "data" / "dagger_base"  # --base driving, all three tasks
@@ -171,16 +171,6 @@ class HistoryRun:
         self.mix_labeled = self.out / "data" / "mix_labeled"
         self.heldout = self.out / "data" / "panda_heldout"
         self.heldout_labeled = self.out / "data" / "panda_heldout_labeled"
-        self.mdata = bin_path("modattn-data")
-        self.log = StepLog(self.out)
-        self.commands: list[str] = []
-
-    def run(self, name: str, cmd: list[str], done: Path | None = None, env: dict | None = None,
-            full: list[str] | None = None) -> None:
-        if self.cfg.dry_run:
-            self.commands.append(" ".join(full or cmd))
-            return
-        self.log.run(name, cmd, done, env, full)
 
     # -- the steps -------------------------------------------------------------------------------
     def record_cmd(self, root: Path, task: str, episodes: int, seed: int, *extra: str) -> list[str]:
@@ -188,11 +178,6 @@ class HistoryRun:
         return [self.mdata, "record", "--robot", "panda", "--task", task, "--episodes", str(episodes),
                 "--root", str(root), "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
                 "--workers", str(c.workers), "--seed", str(seed), *extra, "--quiet"]
-
-    def resumed_record(self, name: str, root: Path, cmd: list[str], done: Path | None) -> None:
-        """Run `cmd`, as `--resume` where an earlier run left shards or episodes in `root`."""
-        started = root.exists() or Path(str(root) + ".shards").exists()
-        self.run(name, cmd + ["--resume"] if started else cmd, done, full=cmd)
 
     def record(self) -> None:
         c = self.cfg
@@ -339,9 +324,7 @@ class HistoryRun:
         for v in ("base", *self.all_task_variants):
             path = self.heldout_result(v)
             if path.exists():
-                m = json.loads(path.read_text())
-                heldout[v] = {"TAR3D_cm": 100 * m["TAR3D_err_m"], "EE3D_cm": 100 * m["EE3D_err_m"],
-                              "DISP_cm": 100 * m["DISP_err_m"], "frames": m["frames"], "episodes": len(m["episodes"])}
+                heldout[v] = module_errors_cm(path)
         pairs = {}
         for a, b in (("plain", "history"), ("finetune_plain", "finetune_history"), ("mix_plain", "mix_history"),
                      ("finetune_history", "mix_history")):
@@ -619,26 +602,12 @@ def markdown(r: dict) -> str:
             for m in ("EE3D_cm", "DISP_cm"):
                 cells += [fmt(g[m]), fmt(closed.get(m))]
             lines.append(f"| {LABELS[v]} (`{v}`) | " + " | ".join(cells) + " |")
-    if r["missing"]:
-        lines += ["", "Not run yet: " + ", ".join(f"`{m}`" for m in r["missing"])]
-    lines += ["", "## Commands", "", "| step | wall time | commit | command |", "| --- | --- | --- | --- |"]
-    for name, s in r["steps"].items():
-        t = f"{s['seconds'] / 60:.1f} min" if "seconds" in s else "—"
-        lines.append(f"| {name} | {t} | {s.get('commit') or '—'} | `{s['shown']}` |")
-    lines += ["", "A step without a wall time was not run by this script: its result was already there."]
+    lines += commands_section(r["steps"], r["missing"])
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = parse_config(HistoryConfig, argv, prog="python experiments/state_history.py")
-    run = HistoryRun(cfg)
-    if not cfg.dry_run:
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
-    for path in run.execute():
-        echo(f"wrote {path}")
-    for line in run.commands:
-        echo(line)
-    return 0
+    return experiment_main(HistoryConfig, HistoryRun, "python experiments/state_history.py", argv)
 
 
 if __name__ == "__main__":
