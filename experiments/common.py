@@ -10,7 +10,10 @@
   commit, a continued step's `--resume` command beside it;
 * what their reports read and print: `dataset_info()`, `check_results()` (a results.json, refused
   when it is of another evaluation), `task_table()` (its success per task), `paired()` (two
-  evaluations episode by episode), `shown_steps()`, `shown()`, `machine()`, `git_commit()`.
+  evaluations episode by episode), `module_errors_cm()`, `commands_section()` (the table of what
+  ran), `shown_steps()`, `shown()`, `machine()`, `git_commit()`;
+* a script of steps (state_history.py, recipes.py): `StepsRun` (each command run and logged, or only
+  listed with ``--dry-run``; a recording resumed where it stopped) and `experiment_main()`.
 """
 
 from __future__ import annotations

@@ -208,6 +208,10 @@ class RecipesRun(StepsRun):
             if r != "dart_dagger":
                 self.train_step(r, self.train_cmd(r, self.labeled[r], c.steps), c.steps)
                 continue
+            info = dataset_info(self.data["dart"])
+            if info is not None and info["total_episodes"] != c.episodes:  # the merge's indices assume it
+                raise ConfigError(f"{self.data['dart']} holds {info['total_episodes']} episodes, not --episodes "
+                                  f"{c.episodes}: pass --episodes {info['total_episodes']}, or another --out")
             first = c.steps - c.dagger_steps
             self.train_step("dart_dagger_1", self.train_cmd("dart_dagger_1", self.labeled["dart"], first,
                                                             self.first_episodes), first)
@@ -267,7 +271,7 @@ class RecipesRun(StepsRun):
             info = dataset_info(self.labeled[recipe])
             return None if info is None else {"episodes": info["total_episodes"], "frames": info["total_frames"],
                                               "policy_episodes": 0, "policy_frames": 0}
-        lengths = episode_lengths(self.merged_labeled)
+        lengths = lengths_by_episode(self.merged_labeled)
         if lengths is None:
             return None
         first = sum(lengths[i] for i in self.first_episodes)
@@ -331,7 +335,7 @@ class RecipesRun(StepsRun):
         return written
 
 
-def episode_lengths(root: Path) -> list[int] | None:
+def lengths_by_episode(root: Path) -> list[int] | None:
     """The length (frames) of each episode of a recording, by episode index."""
     import pandas as pd
 

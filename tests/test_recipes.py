@@ -131,3 +131,11 @@ def test_the_dagger_round_is_summarised_from_its_frames(tmp_path):
                   SIM_DRIVER: [DRIVER_POLICY, DRIVER_EXPERT, DRIVER_POLICY, DRIVER_POLICY, DRIVER_EXPERT]}
                  ).to_parquet(tmp_path / "data" / "chunk-000" / "file-000.parquet")
     assert dagger_round(tmp_path) == {"episodes": 2, "frames": 5, "done": 1, "policy_steps": 0.6}
+
+
+def test_a_dart_recording_of_another_size_is_refused_before_the_merge_indices_go_wrong(tmp_path):
+    run = RecipesRun(RecipesConfig(out=str(tmp_path / "run"), recipes=["dart_dagger"], step="train"))
+    (run.data["dart"] / "meta").mkdir(parents=True)
+    (run.data["dart"] / "meta" / "info.json").write_text(json.dumps({"total_episodes": 150, "total_frames": 9}))
+    with pytest.raises(ConfigError, match="--episodes 150"):
+        run.execute()
