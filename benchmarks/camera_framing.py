@@ -8,6 +8,7 @@ Per robot: the image rectangle (rows, columns) of the placement region's corners
 each object's width in pixels (the smaller side of its segmentation mask's bounding box, over
 `--layouts` seeded layouts: min / median / max); and over `--episodes` expert episodes (tasks cycle)
 the range of the grip site's projected position and the fraction of steps it is inside the image.
+`--camera-view` picks the camera's pose (`framed`, the default, or `wide`: modattn_data/sim/scene.py).
 Writes `<out>.json` and `<out>.md` with the command, commit and machine.
 """
 
@@ -26,12 +27,12 @@ from robosuite.utils.camera_utils import get_camera_transform_matrix, project_po
 
 from modattn_data.sim.episode import reset_episode, run_expert_episode
 from modattn_data.sim.objects import OBJECT_NAMES
-from modattn_data.sim.scene import PLACEMENT_X, PLACEMENT_Y, TABLE_TOP_Z, WORKSPACE_CAMERA, make_env
+from modattn_data.sim.scene import CAMERA_VIEWS, PLACEMENT_X, PLACEMENT_Y, TABLE_TOP_Z, WORKSPACE_CAMERA, make_env
 from modattn_data.sim.tasks import TASK_NAMES
 
 
-def measure(robot: str, size: int, episodes: int, layouts: int) -> dict:
-    env = make_env(robot, camera_size=size, camera_segmentations="instance")
+def measure(robot: str, size: int, episodes: int, layouts: int, view: str = "framed") -> dict:
+    env = make_env(robot, camera_size=size, camera_segmentations="instance", camera_view=view)
     try:
         M = get_camera_transform_matrix(env.sim, WORKSPACE_CAMERA, size, size)
 
@@ -76,17 +77,18 @@ def main(argv=None) -> int:
     p.add_argument("--camera-size", type=int, default=128)
     p.add_argument("--episodes", type=int, default=6)
     p.add_argument("--layouts", type=int, default=40)
+    p.add_argument("--camera-view", default="framed", choices=list(CAMERA_VIEWS))
     p.add_argument("--out", default="benchmarks/results/camera_framing")
     args = p.parse_args(argv)
     t0 = time.time()
-    table = {r: measure(r, args.camera_size, args.episodes, args.layouts) for r in args.robots}
+    table = {r: measure(r, args.camera_size, args.episodes, args.layouts, args.camera_view) for r in args.robots}
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
     meta = {"command": "python benchmarks/camera_framing.py " + " ".join(argv if argv is not None else sys.argv[1:]),
             "commit": commit, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs", "seconds": round(time.time() - t0),
-            "camera_size": args.camera_size}
+            "camera_size": args.camera_size, "camera_view": args.camera_view}
     with open(args.out + ".json", "w") as fh:
         json.dump({"_meta": meta, **table}, fh, indent=1)
-    lines = [f"# Workspace camera framing at {args.camera_size} px", "", f"`{meta['command']}` (commit {commit}, {meta['machine']})", "",
+    lines = [f"# Workspace camera framing at {args.camera_size} px, view `{args.camera_view}`", "", f"`{meta['command']}` (commit {commit}, {meta['machine']})", "",
              "| robot | placement region rows | columns (width) | grip site rows | columns | grip site in image | "
              + " | ".join(f"{n} px (min/median/max)" for n in OBJECT_NAMES) + " |",
              "| --- " * (6 + len(OBJECT_NAMES)) + "|"]

@@ -1,4 +1,5 @@
-"""The demonstration recipes at one budget: reactive expert, + noise injection (DART), + a DAgger round.
+"""The demonstration recipes at one budget: reactive expert, + noise injection (DART), + a DAgger round,
+and the DART demonstrations seen through the scene's earlier, wide camera view.
 
     python experiments/recipes.py --out runs/recipes                 # every step, in order
     python experiments/recipes.py --out runs/recipes --step train    # one step
@@ -17,7 +18,10 @@ What differs is where the expert's labels come from:
   train ``--steps`` - ``--dagger-steps`` steps; that checkpoint then drives ``--dagger-episodes``
   episodes (``record --policy --beta``) while the expert labels every frame; the two are merged
   (``lerobot-edit-dataset --operation.type=merge``) and training continues from the checkpoint for
-  ``--dagger-steps`` steps on those demonstrations and the DAgger episodes (``--dataset.episodes``).
+  ``--dagger-steps`` steps on those demonstrations and the DAgger episodes (``--dataset.episodes``);
+* ``dart_wide`` (only when asked: ``--recipes dart,dart_wide``) — ``dart`` recorded, evaluated and
+  held out with ``--camera-view wide``, the camera farther back where the placement region spans 53%
+  of the image width (benchmarks/results/camera_framing_wide.md): what the framed default view is worth.
 
 Each recipe's policy plays the same ``--eval-episodes-per-task`` episodes of each task (new
 layouts, held-out phrasings, seed ``--eval-seed``) with temporal ensembling, as the shipped policy
@@ -69,12 +73,15 @@ from modattn_data.runner import bin_path  # noqa: E402
 
 REPO_ID = "modattn/panda_all"
 STEPS = ("record", "label", "train", "eval", "heldout", "report")
-RECIPES = ("reactive", "dart", "dart_dagger")
+RECIPES = ("reactive", "dart", "dart_dagger", "dart_wide")
+DEFAULT_RECIPES = ("reactive", "dart", "dart_dagger")
 LABELS = {
     "reactive": "reactive expert",
     "dart": "reactive expert + DART noise",
     "dart_dagger": "reactive expert + DART noise + 1 DAgger round",
+    "dart_wide": "reactive expert + DART noise, wide camera view",
 }
+WIDE = "dart_wide"  # the recipe whose recordings and evaluation use `--camera-view wide`
 EVAL_EXTRA = ("--n-action-steps", "1", "--temporal-ensemble-coeff", "0.01")
 
 
@@ -87,7 +94,8 @@ class RecipesConfig:
     # all, or one of record, label, train, eval, heldout, report.
     step: str = "all"
     dry_run: bool = False
-    recipes: list[str] = field(default_factory=lambda: list(RECIPES))
+    # Of reactive, dart, dart_dagger, dart_wide (default: the first three).
+    recipes: list[str] = field(default_factory=lambda: list(DEFAULT_RECIPES))
     # The budget: episodes labelled by the expert, and training steps, per recipe.
     episodes: int = 200
     steps: int = 3000
@@ -133,13 +141,15 @@ class RecipesRun(StepsRun):
         cfg.validate()
         super().__init__(cfg)
         data = self.out / "data"
-        self.data = {"reactive": data / "reactive", "dart": data / "dart"}
+        self.data = {"reactive": data / "reactive", "dart": data / "dart", WIDE: data / WIDE}
         self.labeled = {k: data / f"{k}_labeled" for k in self.data}
         self.dagger = data / "dagger"  # the first dart_dagger checkpoint driving
         self.merged = data / "dart_dagger"
         self.merged_labeled = data / "dart_dagger_labeled"
         self.heldout = data / "heldout"
         self.heldout_labeled = data / "heldout_labeled"
+        self.heldout_wide = data / "heldout_wide"  # the same episodes seen by the wide view
+        self.heldout_wide_labeled = data / "heldout_wide_labeled"
 
     def recordings(self) -> list[str]:
         """The recordings the asked recipes need (dart_dagger starts from the DART demonstrations)."""
@@ -156,7 +166,7 @@ class RecipesRun(StepsRun):
         for k in self.recordings():
             self.resumed_record(f"record_{k}", self.data[k],
                                 self.record_cmd(self.data[k], self.cfg.episodes, self.cfg.seed, "--noise",
-                                                "none" if k == "reactive" else "dart"),
+                                                "none" if k == "reactive" else "dart", *camera_view(k)),
                                 self.data[k] / "meta" / "info.json")
 
     def label(self) -> None:
@@ -241,7 +251,8 @@ class RecipesRun(StepsRun):
         for r in c.recipes:
             out = self.eval_dir(r)
             cmd = eval_cmd(self.mdata, self.policy_dir(r), "panda", episodes_per_task=c.eval_episodes_per_task,
-                           seed=c.eval_seed, workers=c.workers, device=c.device, out=out, extra=EVAL_EXTRA)
+                           seed=c.eval_seed, workers=c.workers, device=c.device, out=out,
+                           extra=EVAL_EXTRA + camera_view(r))
             self.run(f"eval_{r}", cmd, done=out / "results.json", full=[x for x in cmd if x != "--resume"])
 
     def heldout_result(self, recipe: str) -> Path:
@@ -249,16 +260,23 @@ class RecipesRun(StepsRun):
 
     def heldout_step(self) -> None:
         c = self.cfg
-        self.run("heldout_record", self.record_cmd(self.heldout, c.heldout_episodes, c.heldout_seed,
-                                                   "--instructions", "eval"),
-                 done=self.heldout / "meta" / "info.json")
-        self.run("heldout_label", [self.mdata, "label", "--root", str(self.heldout), "--out", str(self.heldout_labeled)],
-                 done=self.heldout_labeled / "meta" / "info.json")
+        # the held-out episodes seen by each view the asked recipes use: name -> (recording, labelled, options)
+        views = {"heldout": (self.heldout, self.heldout_labeled, ()),
+                 "heldout_wide": (self.heldout_wide, self.heldout_wide_labeled, camera_view(WIDE))}
+        view_of = {r: "heldout_wide" if r == WIDE else "heldout" for r in c.recipes}
+        for name in (v for v in views if v in view_of.values()):
+            root, labeled, options = views[name]
+            self.run(f"{name}_record", self.record_cmd(root, c.heldout_episodes, c.heldout_seed, "--instructions", "eval",
+                                                       *options),
+                     done=root / "meta" / "info.json")
+            self.run(f"{name}_label", [self.mdata, "label", "--root", str(root), "--out", str(labeled)],
+                     done=labeled / "meta" / "info.json")
         for r in c.recipes:
             result = self.heldout_result(r)
+            labeled = views[view_of[r]][1]
             self.run(f"heldout_module_errors_{r}",
                      [sys.executable, "-m", "modattn_data.eval.module_errors", "--policy", str(self.policy_dir(r)),
-                      "--root", str(self.heldout_labeled), "--repo-id", REPO_ID, "--last-fraction", "1",
+                      "--root", str(labeled), "--repo-id", REPO_ID, "--last-fraction", "1",
                       "--json", str(result)],
                      done=result)
 
@@ -288,7 +306,7 @@ class RecipesRun(StepsRun):
             if not path.exists():
                 missing.append(shown(str(path)))
                 continue
-            check_results(path, expected, "recipe comparison")
+            check_results(path, {**expected, **({"camera_view": "wide"} if r == WIDE else {})}, "recipe comparison")
             results = json.loads(path.read_text())
             rows[r] = {**task_table(results), "data": self.training_data(r)}
             episodes[r] = results["episodes"]
@@ -303,7 +321,8 @@ class RecipesRun(StepsRun):
             else:
                 missing.append(shown(str(path)))
         pairs = {f"{a} vs {b}": paired(episodes[a], episodes[b])
-                 for a, b in (("dart", "reactive"), ("dart_dagger", "dart")) if a in episodes and b in episodes}
+                 for a, b in (("dart", "reactive"), ("dart_dagger", "dart"), ("dart", WIDE))
+                 if a in episodes and b in episodes}
         return {
             "written_by": f"python experiments/recipes.py --out {shown(str(self.out))} --step report", "commit": git_commit(), "machine": machine(),
             "budget": {"episodes": c.episodes, "steps": c.steps, "batch_size": c.batch_size, "seed": c.seed,
@@ -333,6 +352,11 @@ class RecipesRun(StepsRun):
             {"record": self.record, "label": self.label, "train": self.train, "eval": self.evaluate,
              "heldout": self.heldout_step}[name]()
         return written
+
+
+def camera_view(recipe: str) -> tuple[str, ...]:
+    """The `--camera-view` options of a recipe's recordings and evaluation (none: the default, framed)."""
+    return ("--camera-view", "wide") if recipe == WIDE else ()
 
 
 def lengths_by_episode(root: Path) -> list[int] | None:

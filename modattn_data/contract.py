@@ -20,6 +20,10 @@ INSTRUCTION_SPLITS: tuple[str, ...] = ("train", "eval", "all")
 DEFAULT_CAMERA = "workspace"
 CONTROL_FREQ = 20  # Hz: the scene's control rate and the recordings' fps
 RENDER_SAMPLES: tuple[int, ...] = (0, 2, 4, 8)  # anti-aliasing samples per pixel the scene renders with
+# Poses of the workspace camera (modattn_data.sim.scene.CAMERA_VIEWS): "framed" frames the work (the
+# default), "wide" is the earlier, farther view; a recording keeps its view in the recording metadata.
+CAMERA_VIEWS: tuple[str, ...] = ("framed", "wide")
+DEFAULT_CAMERA_VIEW = "framed"
 CAMERA_SIZE_BOUNDS = (16, 1024)  # square camera images, pixels (even: video encoding needs it)
 
 # ---------------------------------------------------------------------------------------------

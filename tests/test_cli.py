@@ -66,6 +66,8 @@ def test_command_errors_are_one_line(tmp_path, capsys):
     assert err.startswith("modattn-data calibrate: error: unknown robot 'r2d2'; valid robots: panda")
     assert cli.main(["calibrate", "--robot", "panda", "--out", str(tmp_path / "c.json")]) == 2
     assert "give exactly one source: --sim" in capsys.readouterr().err
+    assert cli.main(["calibrate", "--sim", "--robot", "panda", "--camera-view", "top", "--out", str(tmp_path / "c.json")]) == 2
+    assert "unknown --camera-view 'top'; valid views: framed, wide" in capsys.readouterr().err
     assert cli.main(["render", "--policy", str(tmp_path / "nope"), "--root", str(tmp_path), "--out", "v.mp4"]) == 2
     assert "modattn-data render: error: --policy" in capsys.readouterr().err
     assert cli.main(["render", "--policy", str(tmp_path), "--root", str(tmp_path), "--out", "v.mp4"]) == 2
@@ -101,3 +103,12 @@ def test_module_errors_config(tmp_path):
     assert cfg.episodes == [18, 19]
     with pytest.raises(ConfigError, match=r"--episodes \[25\] are not in"):
         ModuleErrorsConfig(policy=ckpt, root=tmp_path, episodes=[3, 25]).validate()
+    # a checkpoint of another robot (Kinova3: 7 joints + gripper) on a 6-joint arm's recording
+    from types import SimpleNamespace
+
+    from modattn_data.eval.module_errors import check_state_size
+
+    config = SimpleNamespace(input_features={"observation.state": SimpleNamespace(shape=(8,))})
+    check_state_size(config, {"observation.state": {"shape": [8]}}, tmp_path)
+    with pytest.raises(ConfigError, match="expects a 8-long observation.state, but .* has 7"):
+        check_state_size(config, {"observation.state": {"shape": [7]}}, tmp_path)

@@ -152,6 +152,17 @@ def test_eval_overrides_the_checkpoints_action_execution(checkpoint, tmp_path, c
     assert "needs n_action_steps=1" in err and "add --n-action-steps 1" in err
 
 
+def test_eval_plays_the_camera_view_it_is_given(checkpoint, tmp_path, capsys):
+    out = tmp_path / "wide"
+    argv = ["eval", "--policy", str(checkpoint), "--robot", "panda", "--episodes", "1", "--max-steps", "3",
+            "--out", str(out), "--quiet"]
+    assert modattn_data([*argv, "--camera-view", "wide"]) == 0
+    assert json.loads((out / "results.json").read_text())["summary"]["camera_view"] == "wide"
+    capsys.readouterr()
+    assert modattn_data([*argv, "--resume"]) == 2  # the episodes were played with another view
+    assert "it differs in camera_view" in capsys.readouterr().err
+
+
 def test_eval_refuses_a_policy_of_another_robot(checkpoint, capsys):
     assert modattn_data(["eval", "--policy", str(checkpoint), "--robot", "ur5e", "--episodes", "1"]) == 2
     assert "trained on another robot" in capsys.readouterr().err
@@ -171,6 +182,8 @@ def test_eval_bad_inputs(tmp_path, capsys):
     assert "--video-size must be an even number" in capsys.readouterr().err
     assert modattn_data(["eval", "--policy", str(tmp_path), "--workers", "0"]) == 2
     assert "--workers must be >= 1" in capsys.readouterr().err
+    assert modattn_data(["eval", "--policy", str(tmp_path), "--camera-view", "top"]) == 2
+    assert "unknown --camera-view 'top'; valid views: framed, wide" in capsys.readouterr().err
 
 
 def test_lerobot_eval_runs_the_scene(checkpoint, tmp_path):
@@ -203,6 +216,9 @@ def test_env_config_rejects_bad_names():
         ModAttnEnvConfig(task="stack")
     with pytest.raises(ValueError, match="render_samples must be one of"):
         ModAttnEnvConfig(render_samples=3)
+    with pytest.raises(ValueError, match="camera_view must be one of framed, wide"):
+        ModAttnEnvConfig(camera_view="top")
+    assert ModAttnEnvConfig(camera_view="wide").gym_kwargs["camera_view"] == "wide"
     cfg = ModAttnEnvConfig(robot="ur5e", camera_size=64)
     assert cfg.features["agent_pos"].shape == (7,)
     assert cfg.features_map["pixels/workspace"] == "observation.images.workspace"

@@ -67,6 +67,29 @@ def test_one_recipe_records_only_what_it_needs(tmp_path):
     assert len(run.commands) == 1 and "reactive_labeled" in run.commands[0]
 
 
+def test_the_wide_view_recipe_records_plays_and_holds_out_with_the_wide_camera(tmp_path):
+    assert "dart_wide" not in RecipesConfig().recipes  # only when asked
+    run = _dry(tmp_path, recipes=["dart", "dart_wide"], episodes=20, steps=30, dagger_episodes=8, dagger_steps=10)
+    wide = [c for c in run.commands if "dart_wide" in c or "heldout_wide" in c]
+    framed = [c for c in run.commands if c not in wide]
+    kinds = [" record ", " label ", "lerobot-train", " eval ", "module_errors"]
+    assert all(any(k in c for c in wide) for k in kinds)
+    assert any(" record " in c and "data/heldout_wide " in c for c in wide)
+    # the view is an option of the scene (recordings, evaluation), not of labelling or training
+    for c in wide:
+        assert ("--camera-view wide" in c) == (" record " in c or " eval " in c), c
+    assert not any("--camera-view" in c for c in framed)
+    # the same budget and episodes as dart's
+    train = {_option(c, "job_name"): c for c in run.commands if "lerobot-train" in c}
+    assert _option(train["recipes_dart_wide"], "steps") == _option(train["recipes_dart"], "steps") == "30"
+    records = {_option(c, "root"): c for c in run.commands if " record " in c}
+    assert {_option(c, "seed") for c in records.values() if "heldout" not in c} == {"0"}
+    assert {_option(c, "seed") for c in records.values() if "heldout" in c} == {"1"}
+    # each policy's held-out errors on the recording of its own view
+    errors = {_option(c, "json").rsplit("/", 1)[-1]: _option(c, "root") for c in run.commands if "module_errors" in c}
+    assert errors["dart.json"].endswith("data/heldout_labeled") and errors["dart_wide.json"].endswith("data/heldout_wide_labeled")
+
+
 @pytest.mark.parametrize("kw, match", [
     ({"recipes": ["old_experts"]}, "--recipes"),
     ({"dagger_episodes": 200}, "--dagger-episodes"),

@@ -132,6 +132,21 @@ def test_render_settings_reach_the_model():
         make_env("panda", camera_size=32, render_samples=3)
 
 
+def test_the_camera_view_moves_the_camera_and_its_calibration():
+    from modattn_data.label.calibrate import sim_calibration
+    from modattn_data.sim.scene import CAMERA_VIEWS
+
+    framed, wide = (sim_calibration("panda", camera_size=64, camera_view=v) for v in ("framed", "wide"))
+    # the pose moves by the views' difference, and the wider field of view means a shorter focal length
+    moved = np.linalg.norm(np.array(CAMERA_VIEWS["wide"].pos) - CAMERA_VIEWS["framed"].pos)
+    assert np.linalg.norm(np.asarray(wide.T_base_cam)[:3, 3] - np.asarray(framed.T_base_cam)[:3, 3]) == pytest.approx(moved)
+    assert wide.fx < framed.fx and wide.fx == pytest.approx(32 / np.tan(np.radians(50 / 2)), rel=1e-3)
+    with pytest.raises(ValueError, match="camera_view must be one of framed, wide"):
+        make_env("panda", camera_size=32, camera_view="top")
+    with pytest.raises(ConfigError, match="unknown --camera-view 'top'; valid views: framed, wide"):
+        record(_cfg(Path("/nonexistent/never"), camera_view="top"))
+
+
 def test_camera_sees_the_table_upright():
     env = make_env("panda", camera_size=64)
     env.layout_rng = np.random.default_rng(0)
@@ -423,6 +438,7 @@ def test_resume_refuses_other_settings_and_says_which(reference):
         (dict(render_samples=4), "render: dataset has {'samples': 0"),
         (dict(video_codec="libsvtav1"), "video_codec: dataset has 'h264', this run asks for 'libsvtav1'"),
         (dict(noise="dart"), "noise: dataset has None, this run asks for {'pos_std': 0.01"),
+        (dict(camera_view="wide"), "camera_view: dataset has 'framed', this run asks for 'wide'"),
     ]:
         with pytest.raises(ConfigError, match="cannot resume") as e:
             record(_cfg(reference, episodes=4, resume=True, **change))

@@ -46,7 +46,7 @@ Output folder (``--out``, default ``<policy>/eval/<robot>``):
       tasks: {task: {episodes, successes, success_rate, success_ci95, failures,
                      TAR3D_cm, EE3D_cm, DISP_cm, LANG_acc}}          each task evaluated
       policy, robot, seed, instructions, episodes_per_task (both None when not used), max_steps,
-      render_samples, device, action_execution: {n_action_steps, temporal_ensemble_coeff}, seconds
+      render_samples, camera_view, device, action_execution: {n_action_steps, temporal_ensemble_coeff}, seconds
       run: {argv, git_commit, git_dirty, machine: {platform, python, cpu_count}}
       instructions_file: {path, sha256, entries, repeats}            with --instructions-file
       per_instruction: [{task, target, instruction, lines, episodes, successes, success_rate,
@@ -77,6 +77,7 @@ from tqdm import tqdm
 
 from modattn_data.cli import echo
 from modattn_data.config import parse_config
+from modattn_data.contract import DEFAULT_CAMERA_VIEW
 from modattn_data.errors import ConfigError
 from modattn_data.eval.failures import FAILURE_CATEGORIES
 from modattn_data.eval.rollout import EvalEpisode, Rollout, draw_eval_episode, file_episode
@@ -128,6 +129,9 @@ class EvalConfig:
     # Anti-aliasing samples per pixel (0, 2, 4, 8); use what the training data was recorded with
     # (`render.samples` of the recording metadata in the dataset's meta/info.json, see docs/data_contract.md).
     render_samples: int = 0
+    # Pose of the workspace camera, framed or wide: use the view the training data was recorded with
+    # (`camera_view` of the recording metadata; recordings without it used framed).
+    camera_view: str = DEFAULT_CAMERA_VIEW
     # Action execution, overriding the checkpoint's (for policies with these options, e.g. ModAttn, ACT):
     # actions of each predicted chunk played before predicting again, and ACT's temporal ensembling
     # coefficient (needs --n-action-steps 1).
@@ -149,7 +153,8 @@ class EvalConfig:
         if self.episodes_per_task is not None and self.episodes_per_task < 1:
             raise ConfigError(f"--episodes-per-task must be >= 1, got {self.episodes_per_task}")
         self._check_language_files()
-        self.robot = check_scene_options(self.robot, self.task, self.n_episodes, self.instructions, self.render_samples)
+        self.robot = check_scene_options(self.robot, self.task, self.n_episodes, self.instructions, self.render_samples,
+                                         self.camera_view)
         if self.video and (self.video_size < 64 or self.video_size % 2):
             raise ConfigError(f"--video-size must be an even number of pixels >= 64, got {self.video_size}")
 
@@ -376,7 +381,8 @@ class _Evaluator:
         self.policy, self.pre, self.post = load_policy(cfg.policy, cfg.device, cfg.action_overrides)
         self.cams, size = _camera_setup(self.policy)
         with llvmpipe_threads(threads):
-            self.env = make_env(cfg.robot, camera_size=size, cameras=tuple(self.cams), render_samples=cfg.render_samples)
+            self.env = make_env(cfg.robot, camera_size=size, cameras=tuple(self.cams), render_samples=cfg.render_samples,
+                                camera_view=cfg.camera_view)
         n_state = self.policy.config.input_features["observation.state"].shape[0]
         if n_state != len(self.env.arm_joint_names()) + 1:
             self.env.close()
@@ -440,6 +446,7 @@ def _plan_record(cfg: EvalConfig, episodes: list[EvalEpisode]) -> dict:
         "policy": str(folder.resolve()), "policy_files": files, "robot": cfg.robot, "device": cfg.device,
         "max_steps": cfg.max_steps, "render_samples": cfg.render_samples, "action_overrides": cfg.action_overrides,
         "episodes": [[e.task, e.target, e.instruction, e.layout_seed] for e in episodes],
+        **({"camera_view": cfg.camera_view} if cfg.camera_view != DEFAULT_CAMERA_VIEW else {}),
     }
 
 
@@ -451,7 +458,7 @@ def _prepare_output(cfg: EvalConfig, episodes: list[EvalEpisode]) -> dict[int, d
     done: dict[int, dict] = {}
     if cfg.resume and plan_file.is_file():
         old = json.loads(plan_file.read_text())
-        diff = [k for k in plan if old.get(k) != plan[k]]
+        diff = sorted(k for k in {*plan, *old} if old.get(k) != plan.get(k))
         if diff:
             raise ConfigError(f"--resume: {folder} holds episodes of another evaluation (it differs in "
                               f"{', '.join(diff)}); drop --resume to start over, or choose another --out")
@@ -526,7 +533,7 @@ def evaluate(cfg: EvalConfig, argv: list[str] | None = None) -> dict:
     summary.update(
         policy=cfg.policy, robot=cfg.robot, seed=cfg.seed, instructions=None if cfg._lines else cfg.instructions,
         episodes_per_task=None if cfg.episodes is not None or cfg._lines else cfg.per_task,
-        max_steps=cfg.max_steps, render_samples=cfg.render_samples, device=cfg.device,
+        max_steps=cfg.max_steps, render_samples=cfg.render_samples, camera_view=cfg.camera_view, device=cfg.device,
         action_execution={k: getattr(config, k, None) for k in ("n_action_steps", "temporal_ensemble_coeff")},
         workers=cfg.workers, seconds=round(time.time() - t0, 1), resumed_episodes=len(done), run=run_info(argv),
     )

@@ -20,7 +20,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from modattn_data.contract import INSTRUCTION_SPLITS
+from modattn_data.contract import CAMERA_VIEWS, DEFAULT_CAMERA_VIEW, INSTRUCTION_SPLITS
 from modattn_data.errors import ConfigError
 from modattn_data.eval.rollout import MAX_STEPS, Rollout, draw_eval_episode
 from modattn_data.sim.robots import robot_info
@@ -43,6 +43,7 @@ class ModAttnGymEnv(gym.Env):
         render_mode: str = "rgb_array",
         max_steps: int | None = None,
         render_samples: int = 0,
+        camera_view: str = DEFAULT_CAMERA_VIEW,
     ):
         from modattn_data.sim.scene import make_env
 
@@ -64,7 +65,10 @@ class ModAttnGymEnv(gym.Env):
         self._max_episode_steps = max_steps or max(MAX_STEPS[t] for t in self.tasks)
         self._seed = seed
         self._episode = 0
-        self.env = make_env(info.name, camera_size=camera_size, cameras=self.cameras, render_samples=render_samples)
+        if camera_view not in CAMERA_VIEWS:
+            raise ConfigError(f"unknown camera view {camera_view!r}; valid: {', '.join(CAMERA_VIEWS)}")
+        self.env = make_env(info.name, camera_size=camera_size, cameras=self.cameras, render_samples=render_samples,
+                            camera_view=camera_view)
         n_state = len(self.env.arm_joint_names()) + 1
         img = gym.spaces.Box(0, 255, (camera_size, camera_size, 3), np.uint8)
         self.observation_space = gym.spaces.Dict(

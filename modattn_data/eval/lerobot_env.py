@@ -20,7 +20,14 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from modattn_data.contract import CAMERA_SIZE_BOUNDS, INSTRUCTION_SPLITS, RENDER_SAMPLES, TASK_NAMES
+from modattn_data.contract import (
+    CAMERA_SIZE_BOUNDS,
+    CAMERA_VIEWS,
+    DEFAULT_CAMERA_VIEW,
+    INSTRUCTION_SPLITS,
+    RENDER_SAMPLES,
+    TASK_NAMES,
+)
 from modattn_data.errors import ConfigError
 from modattn_data.sim.robots import ROBOTS, robot_info
 
@@ -51,6 +58,8 @@ class ModAttnEnvConfig(EnvConfig):
     episode_length: int | None = None
     # anti-aliasing samples per pixel; what the training data was recorded with (0 unless changed)
     render_samples: int = 0
+    # pose of the workspace camera (framed or wide); what the training data was recorded with
+    camera_view: str = DEFAULT_CAMERA_VIEW
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -66,6 +75,8 @@ class ModAttnEnvConfig(EnvConfig):
             raise ConfigError(f"--env.instructions must be one of {', '.join(INSTRUCTION_SPLITS)}, got {self.instructions!r}")
         if self.render_samples not in RENDER_SAMPLES:
             raise ConfigError(f"--env.render_samples must be one of {RENDER_SAMPLES}, got {self.render_samples}")
+        if self.camera_view not in CAMERA_VIEWS:
+            raise ConfigError(f"--env.camera_view must be one of {', '.join(CAMERA_VIEWS)}, got {self.camera_view!r}")
         lo, hi = CAMERA_SIZE_BOUNDS
         if not lo <= self.camera_size <= hi:
             raise ConfigError(f"--env.camera_size must be between {lo} and {hi} pixels, got {self.camera_size}")
@@ -98,4 +109,5 @@ class ModAttnEnvConfig(EnvConfig):
             "seed": self.seed,
             "max_steps": self.episode_length,
             "render_samples": self.render_samples,
+            "camera_view": self.camera_view,
         }

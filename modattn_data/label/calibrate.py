@@ -30,6 +30,7 @@ import numpy as np
 
 from modattn_data.cli import echo
 from modattn_data.config import parse_config
+from modattn_data.contract import DEFAULT_CAMERA_VIEW
 from modattn_data.errors import ConfigError
 from modattn_data.label.calibration import CalibrationError, CameraCalibration
 
@@ -114,8 +115,10 @@ def calibration_from_sim(sim, camera: str, width: int, height: int, robot: str) 
     )
 
 
-def sim_calibration(robot: str, camera: str = "workspace", camera_size: int = 224) -> CameraCalibration:
-    """Build the simulated scene for `robot` and return the calibration of its camera `camera`."""
+def sim_calibration(robot: str, camera: str = "workspace", camera_size: int = 224,
+                    camera_view: str = DEFAULT_CAMERA_VIEW) -> CameraCalibration:
+    """Build the simulated scene for `robot` (workspace camera in the pose `camera_view`) and return
+    the calibration of its camera `camera`."""
     from modattn_data.sim.robots import robot_info
     from modattn_data.sim.scene import make_env
 
@@ -125,7 +128,8 @@ def sim_calibration(robot: str, camera: str = "workspace", camera_size: int = 22
         raise ConfigError(str(e)) from None
     # No rendering needed: camera matrices come from the model.
     env = make_env(
-        info.name, camera_size=camera_size, cameras=(), use_camera_obs=False, has_offscreen_renderer=False
+        info.name, camera_size=camera_size, cameras=(), use_camera_obs=False, has_offscreen_renderer=False,
+        camera_view=camera_view,
     )
     try:
         env.reset()
@@ -490,6 +494,8 @@ class CalibrateConfig:
     sim: bool = False
     # --sim: square image size in pixels (default 224).
     camera_size: int | None = None
+    # --sim: pose of the workspace camera, framed or wide (default framed).
+    camera_view: str | None = None
     # Folder of checkerboard images of a real camera.
     images: Path | None = None
     # --images: INNER corners of the checkerboard, COLSxROWS (e.g. 9x6).
@@ -536,11 +542,18 @@ class CalibrateConfig:
                     raise ConfigError(f"--{flag.replace('_', '-')} is for --images; --sim reads the simulated camera")
             if self.camera_size is None:
                 self.camera_size = 224
+            if self.camera_view is None:
+                self.camera_view = DEFAULT_CAMERA_VIEW
+            from modattn_data.sim.options import check_camera_view
+
+            check_camera_view(self.camera_view)
             if not 16 <= self.camera_size <= 2048:
                 raise ConfigError(f"--camera-size must be between 16 and 2048 pixels, got {self.camera_size}")
             return
         if self.camera_size is not None:
             raise ConfigError("--camera-size is for --sim; with --images the image size is that of the images")
+        if self.camera_view is not None:
+            raise ConfigError("--camera-view is for --sim; with --images the pose is the real camera's")
         if self.board is None or self.square is None:
             raise ConfigError("--images needs --board COLSxROWS (inner corners, e.g. 9x6) and --square METERS (e.g. 0.025)")
         if self.board_pose is not None and self.robot_poses is not None:
@@ -558,7 +571,7 @@ class CalibrateConfig:
 def run_sim(cfg: CalibrateConfig) -> CameraCalibration:
     """Write the simulated camera's calibration to `cfg.out`."""
     cfg.validate()
-    calib = sim_calibration(cfg.robot, cfg.camera, cfg.camera_size)
+    calib = sim_calibration(cfg.robot, cfg.camera, cfg.camera_size, cfg.camera_view)
     calib.save(cfg.out)
     return calib
 

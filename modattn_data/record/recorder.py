@@ -69,6 +69,7 @@ from modattn_data.contract import (
     ACTION_YAW_RANGE,
     CAMERA_SIZE_BOUNDS,
     CONTROL_FREQ,
+    DEFAULT_CAMERA_VIEW,
     DRIVER_EXPERT,
     RUNS_FILE,
     GRIPPER_STATE_NAME,
@@ -142,6 +143,9 @@ class RecordConfig:
     cameras: list[str] = field(default_factory=lambda: ["workspace"])
     # Anti-aliasing samples per pixel of the camera images (0, 2, 4, 8); 0 renders fastest on a CPU.
     render_samples: int = 0
+    # Pose of the workspace camera: framed (the default: the placement region fills most of the
+    # image) or wide (the scene's earlier, farther view); see modattn_data/sim/scene.py.
+    camera_view: str = DEFAULT_CAMERA_VIEW
     # Video codec of the camera streams: h264 (fast to encode and decode) or libsvtav1 (LeRobot's
     # default, smaller files); see modattn_data/record/video_codecs.py.
     video_codec: str = DEFAULT_VIDEO_CODEC
@@ -179,7 +183,8 @@ class RecordConfig:
     quiet: bool = False
 
     def validate(self) -> None:
-        self.robot = check_scene_options(self.robot, self.task, self.episodes, self.instructions, self.render_samples)
+        self.robot = check_scene_options(self.robot, self.task, self.episodes, self.instructions, self.render_samples,
+                                         self.camera_view)
         NoiseSpec.parse(self.noise)  # refuses a bad --noise before anything runs
         if not 0.0 <= self.beta <= 1.0:
             raise ConfigError(f"--beta must be in [0, 1] (the probability that the expert drives a step), got {self.beta}")
@@ -341,7 +346,7 @@ class EpisodeRecorder:
         self.cfg, self.threads = cfg, threads
         with llvmpipe_threads(threads):
             self.env = make_env(cfg.robot, camera_size=cfg.camera_size, cameras=tuple(cfg.cameras),
-                                render_samples=cfg.render_samples)
+                                render_samples=cfg.render_samples, camera_view=cfg.camera_view)
             self.env.reset()
         self.joint_names = self.env.arm_joint_names()
         self.features = with_feature_meta(
@@ -371,6 +376,7 @@ class EpisodeRecorder:
             "grip_site": robot.gripper["right"].important_sites["grip_site"],
             "cameras": list(cfg.cameras),
             "camera_size": [cfg.camera_size, cfg.camera_size],
+            "camera_view": cfg.camera_view,
             "render": cfg.render_meta,
             "video_codec": cfg.video_codec,
             "fps": int(env.control_freq),
@@ -718,6 +724,7 @@ def _dataset_settings(cfg: RecordConfig) -> dict:
         "robot": cfg.robot,
         "cameras": list(cfg.cameras),
         "camera_size": [cfg.camera_size, cfg.camera_size],
+        "camera_view": cfg.camera_view,
         "render": cfg.render_meta,
         "video_codec": cfg.video_codec,
         "fps": CONTROL_FREQ,
@@ -757,8 +764,10 @@ def _check_compatible(cfg: RecordConfig, root: Path, recording: dict | None, pla
     problems = []
     if recording is not None:
         for key, new in _dataset_settings(cfg).items():
-            if recording.get(key) != new:
-                problems.append(f"{key}: dataset has {recording.get(key)!r}, this run asks for {new!r}")
+            # a recording that does not name its view is from before the option, made with the framed view
+            old = recording.get(key, DEFAULT_CAMERA_VIEW if key == "camera_view" else None)
+            if old != new:
+                problems.append(f"{key}: dataset has {old!r}, this run asks for {new!r}")
     if plan is not None and "params" not in plan:
         params = cfg.run_params  # an interrupted recording of an earlier version: nothing to compare
     else:

@@ -26,7 +26,8 @@ from robosuite.models.tasks import ManipulationTask
 from robosuite.robots import register_robot_class
 from robosuite.utils import transform_utils as T
 
-from modattn_data.contract import CONTROL_FREQ, RENDER_SAMPLES
+from modattn_data.contract import CAMERA_VIEWS as CAMERA_VIEW_NAMES
+from modattn_data.contract import CONTROL_FREQ, DEFAULT_CAMERA_VIEW, RENDER_SAMPLES
 from modattn_data.contract import DEFAULT_CAMERA as WORKSPACE_CAMERA
 from modattn_data.sim.objects import OBJECT_NAMES, make_objects
 from modattn_data.sim.robots import supported_robot
@@ -42,13 +43,30 @@ TABLE_TOP_Z = 0.8
 PLACEMENT_X = (-0.17, 0.10)
 PLACEMENT_Y = (-0.24, 0.24)
 MIN_GAP = 0.035  # free space between two objects' footprints, metres
-# Camera in front of the table, looking back at the robot and steeply down on the workspace. It frames
-# the work: at 128 px the placement region spans about 77% of the image width (rows 45-95), every
-# expert's grip-site path stays inside the image, and the red cube is 9-14 px wide
-# (`benchmarks/camera_framing.py`).
-WORKSPACE_CAMERA_POS = np.array([0.30, 0.0, 1.75])
-WORKSPACE_CAMERA_LOOKAT = np.array([-0.04, 0.0, 0.86])
-WORKSPACE_CAMERA_FOVY = 36.0
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """A pose of the workspace camera: where it is, the point it looks at (world frame, metres) and
+    its vertical field of view (degrees)."""
+
+    pos: tuple[float, float, float]
+    lookat: tuple[float, float, float]
+    fovy: float
+
+
+# The workspace camera's views (`--camera-view`). "framed" (the default): in front of the table,
+# looking back at the robot and steeply down on the workspace. It frames the work: at 128 px the
+# placement region spans about 77% of the image width (rows 45-95), every expert's grip-site path
+# stays inside the image, and the red cube is 9-14 px wide (`benchmarks/camera_framing.py`).
+# "wide": the view the scene had before, farther back and lower with a wider field of view: at 128 px
+# the placement region spans 53% of the image width (rows 62-86) and the red cube is 3-9 px wide
+# (`benchmarks/camera_framing.py --camera-view wide`); kept to measure what the framing is worth.
+CAMERA_VIEWS: dict[str, CameraView] = {
+    "framed": CameraView(pos=(0.30, 0.0, 1.75), lookat=(-0.04, 0.0, 0.86), fovy=36.0),
+    "wide": CameraView(pos=(0.75, 0.0, 1.55), lookat=(-0.12, 0.0, 0.82), fovy=50.0),
+}
+assert tuple(CAMERA_VIEWS) == CAMERA_VIEW_NAMES
 # Multisample anti-aliasing of camera images. MuJoCo's default is 4; without a GPU, Mesa's llvmpipe
 # then spends most of a frame on the 4 samples per pixel and spreads it over every core, so one
 # recording process fills the machine. 0 renders a 224 px frame ~1.8x faster on one core
@@ -184,10 +202,13 @@ class ModAttnTableEnv(ManipulationEnv):
     """Table-top scene with six objects; the layout is drawn from `self.layout_rng`."""
 
     def __init__(self, robots, camera_names=(WORKSPACE_CAMERA,), camera_size: int = 224,
-                 render_samples: int = DEFAULT_RENDER_SAMPLES, **kwargs):
+                 render_samples: int = DEFAULT_RENDER_SAMPLES, camera_view: str = DEFAULT_CAMERA_VIEW, **kwargs):
         if render_samples not in RENDER_SAMPLES:
             raise ValueError(f"render_samples must be one of {RENDER_SAMPLES}, got {render_samples}")
+        if camera_view not in CAMERA_VIEWS:
+            raise ValueError(f"camera_view must be one of {', '.join(CAMERA_VIEWS)}, got {camera_view!r}")
         self.render_samples = render_samples
+        self.camera_view = camera_view
         self.objects = make_objects()
         self.layout_rng = np.random.default_rng(0)
         self.layout: list[ObjectPlacement] = []
@@ -218,11 +239,12 @@ class ModAttnTableEnv(ManipulationEnv):
         )
         arena.set_origin([0, 0, 0])
         _drop_floor_reflection(arena)
+        view = CAMERA_VIEWS[self.camera_view]
         arena.set_camera(
             camera_name=WORKSPACE_CAMERA,
-            pos=WORKSPACE_CAMERA_POS,
-            quat=look_at_quat(WORKSPACE_CAMERA_POS, WORKSPACE_CAMERA_LOOKAT),
-            camera_attribs={"fovy": str(WORKSPACE_CAMERA_FOVY)},
+            pos=np.array(view.pos),
+            quat=look_at_quat(np.array(view.pos), np.array(view.lookat)),
+            camera_attribs={"fovy": str(view.fovy)},
         )
         self.model = ManipulationTask(
             mujoco_arena=arena,
@@ -411,9 +433,11 @@ def make_env(
     camera_size: int = 224,
     cameras: tuple[str, ...] = (WORKSPACE_CAMERA,),
     render_samples: int = DEFAULT_RENDER_SAMPLES,
+    camera_view: str = DEFAULT_CAMERA_VIEW,
     **kwargs,
 ) -> ModAttnTableEnv:
-    """Build the scene for a robot given by its short name (see `modattn_data.sim.robots.ROBOTS`)."""
+    """Build the scene for a robot given by its short name (see `modattn_data.sim.robots.ROBOTS`),
+    with the workspace camera in the pose `camera_view` (a key of `CAMERA_VIEWS`)."""
     info = supported_robot(robot)
     if camera_size < 16 or camera_size > 2048:
         raise ValueError(f"camera size must be between 16 and 2048 pixels, got {camera_size}")
@@ -424,6 +448,7 @@ def make_env(
         camera_names=tuple(cameras),
         camera_size=camera_size,
         render_samples=render_samples,
+        camera_view=camera_view,
         **kwargs,
     )
     logger.debug("built %s scene (robosuite %s)", info.robosuite_name, robosuite.__version__)
