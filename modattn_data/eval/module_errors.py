@@ -189,6 +189,15 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
     return result
 
 
+def check_state_size(config, features: dict, root: Path) -> None:
+    """Refuse a dataset whose observation.state has another size than the policy's (another robot)."""
+    want = config.input_features["observation.state"].shape[0]
+    have = features["observation.state"]["shape"][0]
+    if want != have:
+        raise ConfigError(f"the policy expects a {want}-long observation.state, but {root} has {have} (joints + "
+                          "gripper): it was trained on another robot; fine-tune it on this robot's data first")
+
+
 def normaliser_stats(pre) -> dict:
     """The stats of the normaliser step of a policy's preprocessor (those it was trained with)."""
     from lerobot.processor import NormalizerProcessorStep
@@ -204,6 +213,7 @@ def module_errors(cfg: ModuleErrorsConfig) -> dict:
     cfg.validate()
     policy, pre, post = load_policy_and_processors(cfg.policy)
     ds = episode_frames(cfg.root, cfg.episodes, chunk=policy.config.chunk_size, repo_id=cfg.repo_id)
+    check_state_size(policy.config, ds.meta.features, cfg.root)
     if getattr(policy.config, "state_history", None):
         # the past states of the held-out frames, normalised as the checkpoint's preprocessor does
         policy.attach_past_states(cfg.root, normaliser_stats(pre))
