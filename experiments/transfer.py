@@ -842,14 +842,21 @@ def write_report(data: dict, results_dir: Path) -> tuple[Path, Path, Path]:
     methods = list(dict.fromkeys(p["method"] for p in data["points"]))
     reinit = ("the joint encoder (PROPRIO) re-initialised (`--policy.reinit_modules=[\"PROPRIO\"]`)" if tr["reinit"]
               else "the source's joint encoder kept where the joint counts match (`--keep-proprio`)")
+    if src["episodes"] is None and cfg.get("source_modattn"):  # fine-tunes of given checkpoints, no source recording
+        given = ", ".join(f"{name} `{shown(cfg[key])}`" for name, key in (("ModAttn", "source_modattn"), ("BC-Z", "source_bcz"))
+                          if cfg.get(key))
+        source = (f"Source: the given {robot_title(cfg['source'])} checkpoints {given} (the README next to each names "
+                  "the recording and training that made it).")
+    else:
+        source = (f"Source: {_n(src['episodes'])} {robot_title(cfg['source'])} demonstrations ({_n(src['frames'])} frames, "
+                  f"{tr['image_size']} px, `--noise {cfg['noise']}`, seed {src['seed']}); ModAttn and BC-Z, {tr['preset']} "
+                  f"preset, {tr['source_steps']} steps of batch {tr['batch_size']}, cosine schedule from lr {tr['lr']}.")
     lines = [
         f"# Transfer: {robot_title(cfg['source'])} → {', '.join(robot_title(r) for r in cfg['targets'])}",
         "",
         f"Written by `{data['invocation']}` (commit {data['commit']}, {data['machine']}).",
         "",
-        f"Source: {_n(src['episodes'])} {robot_title(cfg['source'])} demonstrations ({_n(src['frames'])} frames, "
-        f"{tr['image_size']} px, `--noise {cfg['noise']}`, seed {src['seed']}); ModAttn and BC-Z, {tr['preset']} preset, "
-        f"{tr['source_steps']} steps of batch {tr['batch_size']}, cosine schedule from lr {tr['lr']}.",
+        source,
         f"Fine-tuning ({tr['finetune_steps']} steps, lr {tr['finetune_lr']}) on the first k demonstrations of each target "
         f"robot: ModAttn with {', '.join(tr['frozen_modattn'])} frozen; BC-Z with every tensor trained; both with {reinit}. "
         f"From scratch: ModAttn on the same k demonstrations, {tr['scratch_steps']} steps.",
