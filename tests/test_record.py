@@ -427,6 +427,30 @@ def test_resume_after_a_kill_between_shards(reference, tmp_path):
     assert_same_episodes(reference, root)
 
 
+def test_a_killed_worker_ends_the_recording_with_what_to_do(reference, tmp_path):
+    """A worker of the pool killed on its own (the out-of-memory killer) would leave the pool waiting
+    forever; the recording ends instead, names the shard, and --resume records the rest."""
+    root = tmp_path / "oom"
+    pid_file = shards_dir(root) / "pids" / "00001.json"
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    proc = subprocess.Popen(_cli(root, 2), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None and not pid_file.exists():
+            time.sleep(0.2)
+        os.kill(json.loads(pid_file.read_text())["pid"], signal.SIGKILL)  # shard 1's worker alone
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 2, err
+    assert "the process recording shard 1 (episodes 1..2, pid" in err and "rerun the same command with --resume" in err
+    record(_cfg(root, workers=2, resume=True))
+    assert_same_episodes(reference, root)
+
+
 def test_resume_refuses_other_settings_and_says_which(reference):
     with pytest.raises(ConfigError, match="already holds a dataset; pass --resume"):
         record(_cfg(reference, episodes=4))

@@ -19,6 +19,7 @@ While recording, `<root>.shards/` holds:
     rank_00003/episode_000123/   one finalised LeRobot dataset per finished episode of shard 3
     shard_00003/                 shard 3, once all its episodes exist (they are aggregated into it)
     progress/00003.json          shard 3's counts this run (episodes, failed attempts, frames)
+    pids/00003.json              the process recording shard 3 (local runs; `_WorkerWatch`)
 
 Resume. A finished shard is skipped (datatrove's completion record, or its `shard_` dataset).
 Inside a shard every episode is its own small dataset, written under `.tmp` and renamed once
@@ -48,6 +49,7 @@ import json
 import logging
 import os
 import shutil
+import signal
 import sys
 import threading
 import time
@@ -106,6 +108,7 @@ logger = logging.getLogger(__name__)
 
 MAX_ATTEMPTS = 20  # expert attempts (layouts) per episode before the recording gives up
 PROGRESS_POLL_S = 0.5
+WATCH_POLL_S = 1.0  # how often a local run checks that its shards' processes are alive
 ENCODER_QUEUE_FRAMES = 10_000  # frames an episode may queue for the video encoder (8 min at 20 Hz)
 ENDINGS = ("done", "step_cap", "no_sound_action")  # how an episode ended (see `dagger.run_dagger_episode`)
 EPISODE_COUNTS_FILE = "meta/modattn_episode.json"  # an episode dataset's counts, while it waits in its shard
@@ -636,6 +639,17 @@ class RecordShard(PipelineStep):
         shards = shards_dir(Path(self.cfg.root))
         if _is_dataset(_shard_dataset(shards, rank)):
             return
+        pid_file = _pid_file(shards, rank)
+        pid_file.parent.mkdir(parents=True, exist_ok=True)
+        pid_file.write_text(json.dumps({"pid": os.getpid()}))
+        try:
+            self._record(shards, rank, world_size)
+        except BaseException:
+            pid_file.with_suffix(".failed").touch()  # an error the executor reports: the watch stands down
+            raise
+        pid_file.unlink(missing_ok=True)
+
+    def _record(self, shards: Path, rank: int, world_size: int) -> None:
         episodes = shard_episodes(self.first, self.last, rank, world_size)
         todo = [i for i in episodes if not _is_dataset(_episode_dir(shards, rank, i))]
         progress = shards / "progress" / f"{rank:05d}.json"
@@ -850,6 +864,84 @@ def write_slurm_scripts(shards_executor, aggregate_executor) -> list[Path]:
     return paths
 
 
+def _pid_file(shards: Path, rank: int) -> Path:
+    return shards / "pids" / f"{rank:05d}.json"
+
+
+def _process_ended(pid: int) -> bool:
+    """Whether process `pid` is gone (or a zombie not yet reaped)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state == "Z"
+
+
+class _WorkerWatch:
+    """Watches the processes that record a local run's shards (`--workers` > 1). A worker of a
+    `multiprocessing` pool that is killed (the out-of-memory killer, `kill -9`) never returns its
+    task, and the pool that datatrove's `LocalPipelineExecutor` waits on waits for it forever; so when
+    the process of an unfinished shard is gone, this interrupts the main thread (`record` then says
+    which shard died and that --resume goes on). Each shard writes its pid to `pids/<rank>.json` and
+    removes it when it is done; one that fails with an error leaves `<rank>.failed`, and the watch
+    stands down (datatrove raises that error)."""
+
+    def __init__(self, shards: Path, plan: dict):
+        self.shards, self.plan = shards, plan
+        self.died: tuple[int, int] | None = None
+        shutil.rmtree(shards / "pids", ignore_errors=True)  # the pids of an earlier run
+        self.stop = threading.Event()
+        self.main, self.previous = None, None
+        self.thread = threading.Thread(target=self._loop, daemon=True, name="modattn-worker-watch")
+
+    def check(self) -> tuple[int, int] | None:
+        """(rank, pid) of a shard whose process ended before the shard was done, else None."""
+        pids = self.shards / "pids"
+        if any(pids.glob("*.failed")):
+            return None
+        for path in sorted(pids.glob("*.json")):
+            try:
+                rank, pid = int(path.stem), json.loads(path.read_text())["pid"]
+            except (OSError, ValueError, KeyError):  # being written or removed: the next poll reads it
+                continue
+            if _process_ended(pid) and path.exists() and not any(pids.glob("*.failed")):
+                return rank, pid
+        return None
+
+    def _loop(self) -> None:
+        while not self.stop.wait(WATCH_POLL_S):
+            if (died := self.check()) is not None and not self.stop.is_set():
+                self.died = died
+                signal.pthread_kill(self.main, signal.SIGINT)  # the main thread, blocked in the pool's wait
+                return
+
+    def _on_sigint(self, signum, frame):
+        if self.died is None:  # the user's Ctrl-C, not the watch's: it stands down
+            self.stop.set()
+        raise KeyboardInterrupt
+
+    def __enter__(self):
+        # one shard runs in this process; and only the main thread can be interrupted by a signal
+        if self.plan["tasks"] > 1 and threading.current_thread() is threading.main_thread():
+            self.main = threading.get_ident()
+            self.previous = signal.signal(signal.SIGINT, self._on_sigint)
+            self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        if self.thread.is_alive():
+            self.thread.join()
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)
+
+
 class _ProgressBar:
     """tqdm bar (episodes done of N, success rate, frames/s), read from what the shards write."""
 
@@ -955,10 +1047,19 @@ def record(cfg: RecordConfig) -> Path:
         logger.info("submitted; the dataset appears at %s when the aggregation job ends", root)
         return root
     t0 = time.time()
+    watch = _WorkerWatch(shards, plan)
     try:
-        with _ProgressBar(cfg, plan):
+        with _ProgressBar(cfg, plan), watch:
             shards_executor.run()
     except KeyboardInterrupt:
+        if watch.died is not None:
+            rank, pid = watch.died
+            eps = shard_episodes(plan["first"], plan["last"], rank, plan["tasks"])
+            raise ModAttnError(
+                f"the process recording shard {rank} (episodes {eps.start}..{eps.stop - 1}, pid {pid}) ended without "
+                "finishing: it was killed (the kernel's out-of-memory killer, `kill -9`; `dmesg` tells); the other "
+                f"shards were stopped. Every finished episode is kept in {shards}: rerun the same command with --resume "
+                "to record the rest (fewer --workers need less memory)") from None
         logger.warning("interrupted: finished episodes are kept in %s; rerun with --resume to continue", shards)
         raise
     aggregate_executor.run()
