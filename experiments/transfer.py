@@ -95,6 +95,9 @@ device                cpu                            cuda
 Both scales: cosine schedule from lr ``--lr`` (``--finetune-lr`` for the fine-tunes), images shifted
 at random by up to ``--augment-shift`` of their side and ``--n-action-steps`` actions of each chunk
 played per prediction (set at the source and scratch trainings; a fine-tune keeps its source's).
+The evaluations play those chunks; ``--eval-ensemble-coeff 0.01`` plays every evaluated policy's
+actions with ACT's temporal ensembling instead (into ``…_ensemble0.01`` evaluation folders; what it
+changed on Panda: docs/results/README.md, transfer section).
 The paper does not give its step counts or evaluation sizes; the paper scale's are this script's
 choice.
 
@@ -150,7 +153,8 @@ LIST_OPTIONS = ("targets", "demos", "methods")
 # this run's only where the earlier run had these settings too (workers and paths may differ).
 POINT_SETTINGS = ("scale", "source", "noise", "camera_size", "episodes", "seed", "target_seed", "steps", "finetune_steps",
                   "scratch_steps", "batch_size", "lr", "finetune_lr", "curriculum_max_steps", "augment_shift",
-                  "n_action_steps", "keep_proprio", "train_seed", "eval_seed", "eval_episodes_per_task", "max_steps")
+                  "n_action_steps", "keep_proprio", "train_seed", "eval_seed", "eval_episodes_per_task", "max_steps",
+                  "eval_ensemble_coeff")
 
 # Rates measured on 2 otherwise idle CPU cores at the cpu scale (the Panda run of
 # `python experiments/compare.py --out runs/compare`, its steps.json), for --dry-run's estimate.
@@ -215,6 +219,10 @@ class TransferConfig(ScaledConfig):
     target_seed: int = 1  # the target recordings'
     train_seed: int = 0  # lerobot-train --seed
     eval_seed: int = 0
+    # Play the evaluated policies' actions with ACT's temporal ensembling at this coefficient
+    # (`modattn-data eval --n-action-steps 1 --temporal-ensemble-coeff X`; 0.01 is what
+    # checkpoints/panda_small ships with) instead of the chunks each checkpoint was trained with.
+    eval_ensemble_coeff: float | None = None
     finetune_lr: float | None = None  # default: --lr
     # Fine-tune from these source checkpoints (pretrained_model folders trained on --source) instead
     # of training them; e.g. checkpoints/kinova3_modattn_small and checkpoints/kinova3_bcz_small.
@@ -264,6 +272,9 @@ class TransferConfig(ScaledConfig):
                                                "eval_episodes_per_task")}, 1)
         check_at_least({"num_workers": filled["num_workers"]}, 0)
         check_at_least({k: getattr(self, k) for k in ("workers", "eval_workers", "max_steps")}, 1)
+        if self.eval_ensemble_coeff is not None and not self.eval_ensemble_coeff >= 0:
+            raise ConfigError(f"--eval-ensemble-coeff must be >= 0 (ACT's temporal ensembling weight), "
+                              f"got {self.eval_ensemble_coeff}")
         for name in ("lr", "finetune_lr"):
             value = getattr(self, name)
             if value is not None and not value > 0:
@@ -393,9 +404,14 @@ class Transfer:
         return self.train_dir(robot, method, demos) / "checkpoints" / f"{steps:06d}" / "pretrained_model"
 
     def eval_dir(self, robot: str, method: str, demos: int | None = None) -> Path:
+        """<out>/eval/<robot>/<method>[/k<demos>], with ``_ensemble<coeff>`` appended when
+        --eval-ensemble-coeff is set (so that an evaluation with the checkpoints' chunks is never
+        taken for an ensembled one, nor the other way round)."""
+        coeff = self.cfg.eval_ensemble_coeff
+        suffix = "" if coeff is None else f"_ensemble{coeff:g}"
         if method.startswith("source_"):
-            return self.out / "eval" / robot / method
-        return self.out / "eval" / robot / method / f"k{demos}"
+            return self.out / "eval" / robot / f"{method}{suffix}"
+        return self.out / "eval" / robot / method / f"k{demos}{suffix}"
 
     def results_file(self, robot: str, method: str, demos: int | None = None) -> Path:
         return self.eval_dir(robot, method, demos) / "results.json"
@@ -459,7 +475,14 @@ class Transfer:
         c = self.cfg
         return eval_cmd(self.mdata, self.checkpoint(robot, method, demos), robot,
                         episodes_per_task=c.eval_episodes_per_task, seed=c.eval_seed, workers=c.eval_workers,
-                        device=c.device, out=self.eval_dir(robot, method, demos), max_steps=c.max_steps)
+                        device=c.device, out=self.eval_dir(robot, method, demos), max_steps=c.max_steps,
+                        extra=self.execution_options())
+
+    def execution_options(self) -> tuple[str, ...]:
+        """`modattn-data eval`'s action-execution options: none (each checkpoint's own chunks) or
+        temporal ensembling with --eval-ensemble-coeff."""
+        coeff = self.cfg.eval_ensemble_coeff
+        return () if coeff is None else ("--n-action-steps", "1", "--temporal-ensemble-coeff", str(coeff))
 
     def command(self, job: Job) -> list[str]:
         """The command of `job` as of now (a resume where there is something to resume)."""
@@ -807,7 +830,8 @@ def collect(tr: Transfer) -> dict:
                      "curriculum_max_steps": c.curriculum_max_steps, "device": c.device,
                      "frozen_modattn": list(FROZEN), "reinit": [] if c.keep_proprio else [PROPRIO]},
         "evaluation": {"episodes_per_task": c.eval_episodes_per_task, "max_steps": c.max_steps,
-                       "instructions": "eval", "seed": c.eval_seed, "workers": c.eval_workers},
+                       "instructions": "eval", "seed": c.eval_seed, "workers": c.eval_workers,
+                       "ensemble_coeff": c.eval_ensemble_coeff},
         "source": source,
         "points": points,
         "steps": steps,
@@ -821,6 +845,16 @@ def _pct(x: float | None) -> str:
 def _ci(g: dict) -> str:
     lo, hi = g["success_ci95"]
     return f"{_pct(lo)}–{_pct(hi)}"
+
+
+def _execution(ev: dict, cfg: dict) -> str:
+    """How the evaluations played the predicted actions (reports without the key: the chunks)."""
+    coeff = ev.get("ensemble_coeff")
+    if coeff is None:
+        return (f"Actions: chunks of {cfg.get('n_action_steps')} played per prediction, as the source and scratch "
+                "policies were trained (a fine-tune keeps its source's).")
+    return (f"Actions: ACT's temporal ensembling of the predicted chunks (`--n-action-steps 1 --temporal-ensemble-coeff "
+            f"{coeff:g}`), for every policy.")
 
 
 def _n(x: int | None) -> str:
@@ -863,7 +897,7 @@ def write_report(data: dict, results_dir: Path) -> tuple[Path, Path, Path]:
         f"Evaluation: `modattn-data eval`, {ev['episodes_per_task']} episodes per task ({3 * ev['episodes_per_task']} per "
         f"point), new layouts, held-out phrasings, seed {ev['seed']}: on a robot every policy plays the same episodes. "
         "Intervals: Wilson score, 95%. Module errors (cm): ModAttn's TAR3D / EE3D / DISP against the simulator, mean over "
-        "the episodes (BC-Z has no modules).",
+        "the episodes (BC-Z has no modules). " + _execution(ev, cfg),
         "",
         "![success against target demonstrations](transfer.png)",
     ]

@@ -87,6 +87,15 @@ def test_dry_run_commands(tmp_path, capsys):
             assert ev[ev.index("--policy") + 1] == str(out / "train" / robot / "modattn_finetune" / f"k{k}" / "checkpoints"
                                                           / "001500" / "pretrained_model")
     assert "eval_kinova3_source_modattn" in jobs and "eval_kinova3_source_bcz" in jobs
+    for ev in (jobs["eval_kinova3_source_modattn"], jobs["eval_panda_bcz_finetune_k80"]):  # the checkpoints' own chunks
+        assert "--n-action-steps" not in ev and "--temporal-ensemble-coeff" not in ev
+
+    ens = _dry_run(capsys, "--out", str(out), "--targets", "panda", "--demos", "80", "--eval-ensemble-coeff", "0.01")
+    for name, folder in (("eval_panda_bcz_finetune_k80", out / "eval" / "panda" / "bcz_finetune" / "k80_ensemble0.01"),
+                         ("eval_kinova3_source_modattn", out / "eval" / "kinova3" / "source_modattn_ensemble0.01")):
+        ev = ens[name]
+        assert ev[ev.index("--n-action-steps") + 1] == "1" and ev[ev.index("--temporal-ensemble-coeff") + 1] == "0.01"
+        assert ev[ev.index("--out") + 1] == str(folder)  # never mistaken for an evaluation with chunks
 
     kept = _dry_run(capsys, "--out", str(out), "--keep-proprio", "--targets", "panda", "--demos", "80")
     assert _flag(kept["train_panda_modattn_finetune_k80"], "policy.reinit_modules") is None
@@ -113,6 +122,7 @@ def test_dry_run_commands(tmp_path, capsys):
     (["--scale", "gpu"], r"--scale must be one of cpu, paper"),
     (["--step", "train"], r"--step must be all or one of record, label, source, finetune, scratch, eval, report, ship"),
     (["--finetune-steps", "0"], r"--finetune-steps must be >= 1"),
+    (["--eval-ensemble-coeff", "-0.1"], r"--eval-ensemble-coeff must be >= 0"),
 ])
 def test_bad_inputs(argv, match, tmp_path):
     with pytest.raises(ConfigError, match=match):
@@ -337,6 +347,7 @@ def test_report_and_plot_from_results_files(tmp_path, capsys):
     assert "## UR5e (6 joints" in md and "## Panda (7 joints" in md and "![success against target demonstrations](transfer.png)" in md
     assert "| ModAttn, fine-tuned | 80 |" in md and "4.50 | 1.25 | 5.00" in md
     assert "The source policies on Kinova3 (reference)" in md
+    assert "Actions: chunks of 5 played per prediction" in md
     png = (res / "transfer.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     import matplotlib.image
