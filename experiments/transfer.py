@@ -851,8 +851,8 @@ def _execution(ev: dict, cfg: dict) -> str:
     """How the evaluations played the predicted actions (reports without the key: the chunks)."""
     coeff = ev.get("ensemble_coeff")
     if coeff is None:
-        return (f"Actions: chunks of {cfg.get('n_action_steps')} played per prediction, as the source and scratch "
-                "policies were trained (a fine-tune keeps its source's).")
+        return (f"Actions: each checkpoint's own chunks (`n_action_steps`: {cfg.get('n_action_steps')} for the policies "
+                "this script trains; a fine-tune keeps its source's).")
     return (f"Actions: ACT's temporal ensembling of the predicted chunks (`--n-action-steps 1 --temporal-ensemble-coeff "
             f"{coeff:g}`), for every policy.")
 

@@ -347,7 +347,7 @@ def test_report_and_plot_from_results_files(tmp_path, capsys):
     assert "## UR5e (6 joints" in md and "## Panda (7 joints" in md and "![success against target demonstrations](transfer.png)" in md
     assert "| ModAttn, fine-tuned | 80 |" in md and "4.50 | 1.25 | 5.00" in md
     assert "The source policies on Kinova3 (reference)" in md
-    assert "Actions: chunks of 5 played per prediction" in md
+    assert "Actions: each checkpoint's own chunks (`n_action_steps`: 5 for the policies" in md
     png = (res / "transfer.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     import matplotlib.image
