@@ -403,15 +403,24 @@ class Transfer:
         steps = self.steps_of(method)
         return self.train_dir(robot, method, demos) / "checkpoints" / f"{steps:06d}" / "pretrained_model"
 
-    def eval_dir(self, robot: str, method: str, demos: int | None = None) -> Path:
-        """<out>/eval/<robot>/<method>[/k<demos>], with ``_ensemble<coeff>`` appended when
-        --eval-ensemble-coeff is set (so that an evaluation with the checkpoints' chunks is never
-        taken for an ensembled one, nor the other way round)."""
+    def execution_suffix(self) -> str:
+        """``_ensemble<coeff>`` when --eval-ensemble-coeff is set, else nothing: appended to each
+        evaluation's folder and step name, so that an evaluation with the checkpoints' chunks is
+        never taken for an ensembled one (nor its log and step record overwritten by one)."""
         coeff = self.cfg.eval_ensemble_coeff
-        suffix = "" if coeff is None else f"_ensemble{coeff:g}"
+        return "" if coeff is None else f"_ensemble{coeff:g}"
+
+    def eval_dir(self, robot: str, method: str, demos: int | None = None) -> Path:
+        """<out>/eval/<robot>/<method>[/k<demos>] and the execution suffix."""
         if method.startswith("source_"):
-            return self.out / "eval" / robot / f"{method}{suffix}"
-        return self.out / "eval" / robot / method / f"k{demos}{suffix}"
+            return self.out / "eval" / robot / f"{method}{self.execution_suffix()}"
+        return self.out / "eval" / robot / method / f"k{demos}{self.execution_suffix()}"
+
+    def eval_step(self, robot: str, method: str, demos: int | None = None) -> str:
+        """The evaluation's step name (steps.json, its log): eval_<robot>_<method>[_k<demos>] and the
+        execution suffix."""
+        k = "" if demos is None else f"_k{demos}"
+        return f"eval_{robot}_{method}{k}{self.execution_suffix()}"
 
     def results_file(self, robot: str, method: str, demos: int | None = None) -> Path:
         return self.eval_dir(robot, method, demos) / "results.json"
@@ -511,7 +520,8 @@ class Transfer:
             jobs += [Job("source", f"train_{m}", self.checkpoint(c.source, m) / "config.json", c.source, m, env=TRAIN_ENV)
                      for m in trained]
         if step in ("all", "eval") and c.eval_source:
-            jobs += [Job("eval", f"eval_{c.source}_{m}", self.results_file(c.source, m), c.source, m) for m in sources]
+            jobs += [Job("eval", self.eval_step(c.source, m), self.results_file(c.source, m), c.source, m)
+                     for m in sources]
         for robot in c.targets:
             for k in c.demos:
                 for m in c.methods:
@@ -520,7 +530,7 @@ class Transfer:
                         jobs.append(Job(kind, f"train_{robot}_{m}_k{k}", self.checkpoint(robot, m, k) / "config.json",
                                         robot, m, k, env=TRAIN_ENV))
                 if step in ("all", "eval"):
-                    jobs += [Job("eval", f"eval_{robot}_{m}_k{k}", self.results_file(robot, m, k), robot, m, k)
+                    jobs += [Job("eval", self.eval_step(robot, m, k), self.results_file(robot, m, k), robot, m, k)
                              for m in c.methods]
         return jobs
 
@@ -657,7 +667,7 @@ class Transfer:
             lines += [f"On {s['episodes']} {robot} evaluation episodes (eval seed {c.eval_seed}, held-out phrasings) it "
                       f"succeeded in {s['successes']} ({_pct(s['success_rate'])}, 95% interval {_pct(lo)}–{_pct(hi)}); "
                       "per task: " + ", ".join(f"{t} {g['successes']}/{g['episodes']}" for t, g in s["tasks"].items())
-                      + f"; by (commit {commit(f'eval_{c.source}_{method}')}):", "", "    " + cmd(f"eval_{c.source}_{method}"), ""]
+                      + f"; by (commit {commit(self.eval_step(c.source, method))}):", "", "    " + cmd(self.eval_step(c.source, method)), ""]
         return "\n".join(lines)
 
     def _check_inputs(self, job: Job) -> None:

@@ -91,8 +91,10 @@ def test_dry_run_commands(tmp_path, capsys):
         assert "--n-action-steps" not in ev and "--temporal-ensemble-coeff" not in ev
 
     ens = _dry_run(capsys, "--out", str(out), "--targets", "panda", "--demos", "80", "--eval-ensemble-coeff", "0.01")
-    for name, folder in (("eval_panda_bcz_finetune_k80", out / "eval" / "panda" / "bcz_finetune" / "k80_ensemble0.01"),
-                         ("eval_kinova3_source_modattn", out / "eval" / "kinova3" / "source_modattn_ensemble0.01")):
+    # their own step names too: an ensembled evaluation never overwrites a chunked one's log and step record
+    assert "eval_panda_bcz_finetune_k80" not in ens and "eval_kinova3_source_modattn" not in ens
+    for name, folder in (("eval_panda_bcz_finetune_k80_ensemble0.01", out / "eval" / "panda" / "bcz_finetune" / "k80_ensemble0.01"),
+                         ("eval_kinova3_source_modattn_ensemble0.01", out / "eval" / "kinova3" / "source_modattn_ensemble0.01")):
         ev = ens[name]
         assert ev[ev.index("--n-action-steps") + 1] == "1" and ev[ev.index("--temporal-ensemble-coeff") + 1] == "0.01"
         assert ev[ev.index("--out") + 1] == str(folder)  # never mistaken for an evaluation with chunks
