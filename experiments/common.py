@@ -10,8 +10,8 @@
   commit, a continued step's `--resume` command beside it;
 * what their reports read and print: `dataset_info()`, `check_results()` (a results.json, refused
   when it is of another evaluation), `task_table()` (its success per task), `paired()` (two
-  evaluations episode by episode), `module_errors_cm()`, `commands_section()` (the table of what
-  ran), `shown_steps()`, `shown()`, `machine()`, `git_commit()`;
+  evaluations episode by episode) and `sign_test()` (its discordant pairs), `module_errors_cm()`,
+  `commands_section()` (the table of what ran), `shown_steps()`, `shown()`, `machine()`, `git_commit()`;
 * a script of steps (state_history.py, recipes.py): `StepsRun` (each command run and logged, or only
   listed with ``--dry-run``; a recording resumed where it stopped) and `experiment_main()`.
 """
@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import re
@@ -266,6 +267,17 @@ def paired(a: list[dict], b: list[dict]) -> dict:
     won = [(bool(x["success"]), bool(y["success"])) for x, y in zip(a, b, strict=True)]
     return {"only_first": sum(x and not y for x, y in won), "only_second": sum(y and not x for x, y in won),
             "both": sum(x and y for x, y in won), "neither": sum(not x and not y for x, y in won)}
+
+
+def sign_test(only_first: int, only_second: int) -> float:
+    """Two-sided exact sign test (McNemar's exact test) on the discordant pairs of `paired()`: the
+    probability, were both equally likely to win an episode the other loses, of a split at least this
+    uneven."""
+    n = only_first + only_second
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(only_first, only_second) + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
 
 
 # -- a script of steps -------------------------------------------------------------------------------

@@ -24,8 +24,9 @@ check).
 Each condition's `modattn-data eval` writes ``<out>/<condition>/results.json``, its output goes to
 ``<out>/logs/<condition>.log``; a condition whose results exist is skipped. Then
 ``docs/results/language.md`` and ``.json`` (``--results`` folder): commands, commit, machine, the
-success of each condition with its Wilson 95% interval (overall and per task), and the per-sentence
-table of the free-form file.
+success of each condition with its Wilson 95% interval (overall and per task) and its closed-loop
+TAR3D, the synonyms condition against the templates one episode by episode (the same episodes; an
+exact sign test on those won in one only), and the per-sentence table of the free-form file.
 """
 
 from __future__ import annotations
@@ -126,19 +127,56 @@ def commands(cfg: LanguageConfig, out: Path) -> dict[str, list[str]]:
 def collect(cfg: LanguageConfig, cmds: dict[str, list[str]], out: Path) -> dict:
     from experiments.common import git_commit, machine
 
-    conditions = {}
+    conditions, episodes = {}, {}
     for c in CONDITIONS:
-        s = json.loads((out / c / "results.json").read_text())["summary"]
+        res = json.loads((out / c / "results.json").read_text())
+        s, episodes[c] = res["summary"], sorted(res["episodes"], key=lambda e: e["index"])
         conditions[c] = {
             "command": shlex.join(cmds[c]),
             **{k: s[k] for k in ("episodes", "successes", "success_rate", "success_ci95", "failures", "seconds")},
-            "LANG_acc": s.get("LANG_acc"),
+            "LANG_acc": s.get("LANG_acc"), "TAR3D_cm": s.get("TAR3D_cm"),
             "tasks": {t: {k: g[k] for k in ("episodes", "successes", "success_rate", "success_ci95")}
                       for t, g in s["tasks"].items()},
             **{k: s[k] for k in ("instructions_file", "per_instruction", "synonyms") if k in s},
         }
     return {"policy": str(cfg.policy), "robot": cfg.robot, "seed": cfg.seed, "scale": cfg.scale,
-            "commit": git_commit(), "machine": machine(), "conditions": conditions}
+            "commit": git_commit(), "machine": machine(), "conditions": conditions,
+            "templates_vs_synonyms": paired_synonyms(episodes["templates"], episodes["synonyms"])}
+
+
+def _mean(values: list[float | None]) -> float | None:
+    kept = [v for v in values if v is not None]
+    return sum(kept) / len(kept) if kept else None
+
+
+def paired_synonyms(templates: list[dict], synonyms: list[dict]) -> dict:
+    """The synonyms condition against the templates one, episode by episode (results.json episodes in
+    index order): the same layouts, tasks and sentences but for the target's name. Per task and
+    overall: `paired()`'s counts (first: templates) and the sign test's p; over the episodes won with
+    the template and lost with the synonym, the mean closed-loop TAR3D (cm) of each and in how many
+    LANG named the target in every step with the synonym."""
+    from experiments.common import paired, sign_test
+
+    for a, b in zip(templates, synonyms, strict=True):
+        if (a["task"], a["target"]) != (b["task"], b["target"]):
+            raise ConfigError(f"episode {a['index']}: templates played {a['task']} {a['target']}, synonyms "
+                              f"{b['task']} {b['target']}: evaluate both with the same --seed and episodes")
+    groups = {t: [i for i, e in enumerate(templates) if e["task"] == t] for t in TASKS}
+    groups = {"all": list(range(len(templates))), **{t: idx for t, idx in groups.items() if idx}}
+    table = {}
+    for g, idx in groups.items():
+        counts = paired([templates[i] for i in idx], [synonyms[i] for i in idx])
+        table[g] = {**counts, "sign_test_p": sign_test(counts["only_first"], counts["only_second"])}
+    lost = [i for i, (a, b) in enumerate(zip(templates, synonyms)) if a["success"] and not b["success"]]
+    table["lost_with_synonym"] = {
+        "episodes": len(lost),
+        "TAR3D_cm_templates": _mean([templates[i].get("TAR3D_cm") for i in lost]),
+        "TAR3D_cm_synonyms": _mean([synonyms[i].get("TAR3D_cm") for i in lost]),
+        "LANG_every_step": sum(synonyms[i].get("LANG_acc") == 1.0 for i in lost),
+        "failures": {f: sum(synonyms[i]["failure"] == f for i in lost)
+                     for f in sorted({synonyms[i]["failure"] for i in lost})},
+    }
+    return table
 
 
 def _pct(x: float | None) -> str:
@@ -147,6 +185,10 @@ def _pct(x: float | None) -> str:
 
 def _ci(g: dict) -> str:
     return f"{_pct(g['success_ci95'][0])}–{_pct(g['success_ci95'][1])}"
+
+
+def _cm(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.2f}"
 
 
 def write_report(data: dict, results_dir: Path) -> tuple[Path, Path]:
@@ -162,15 +204,34 @@ def write_report(data: dict, results_dir: Path) -> tuple[Path, Path]:
         f"Written by `python experiments/language.py --scale {data['scale']}` (commit {data['commit']}, {data['machine']}); "
         f"policy `{data['policy']}`, robot {data['robot']}, seed {data['seed']}.",
         "",
-        "| condition | instructions | success | 95% interval | LANG accuracy | " + " | ".join(TASKS) + " |",
-        "| --- | --- | --- | --- | --- | " + " | ".join("---" for _ in TASKS) + " |",
+        "| condition | instructions | success | 95% interval | LANG accuracy | TAR3D (cm) | " + " | ".join(TASKS) + " |",
+        "| --- | --- | --- | --- | --- | --- | " + " | ".join("---" for _ in TASKS) + " |",
     ]
     for c, g in conds.items():
         per_task = [f"{g['tasks'][t]['successes']}/{g['tasks'][t]['episodes']}" if t in g["tasks"] else "–" for t in TASKS]
         lines.append(f"| {c} | {titles[c]} | {g['successes']}/{g['episodes']} ({_pct(g['success_rate'])}) | {_ci(g)} | "
-                     f"{_pct(g.get('LANG_acc'))} | " + " | ".join(per_task) + " |")
-    lines += ["", "Intervals: Wilson score, 95%. LANG accuracy: the fraction of steps the LANG module names the target.",
-              "", "## Commands", ""]
+                     f"{_pct(g.get('LANG_acc'))} | {_cm(g.get('TAR3D_cm'))} | " + " | ".join(per_task) + " |")
+    lines += ["", "Intervals: Wilson score, 95%. LANG accuracy: the fraction of steps the LANG module names the target. "
+              "TAR3D: the target's 3-D position estimate against the simulator in closed loop, mean over the episodes."]
+    pair = data.get("templates_vs_synonyms")
+    if pair:
+        lost = pair["lost_with_synonym"]
+        lines += ["", "## Templates against synonyms, episode by episode", "",
+                  "The synonyms condition plays the templates condition's episodes (layouts, tasks, sentences) with the "
+                  "target named by a synonym. Sign test: two-sided exact, on the episodes won in one condition only.", "",
+                  "| episodes | won in both | only with the template | only with the synonym | in neither | sign test p |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for g, c in pair.items():
+            if g != "lost_with_synonym":
+                lines.append(f"| {g} | {c['both']} | {c['only_first']} | {c['only_second']} | {c['neither']} | "
+                             f"{c['sign_test_p']:.3f} |")
+        if lost["episodes"]:
+            kinds = ", ".join(f"{k} {v}" for k, v in lost["failures"].items())
+            lines += ["", f"Won with the template, lost with the synonym: {lost['episodes']} episodes ({kinds}); "
+                      f"their mean TAR3D {_cm(lost['TAR3D_cm_synonyms'])} cm with the synonym against "
+                      f"{_cm(lost['TAR3D_cm_templates'])} cm with the template; LANG named the target in every step "
+                      f"of {lost['LANG_every_step']} of them with the synonym."]
+    lines += ["", "## Commands", ""]
     lines += [f"* {c}: `{g['command']}`" for c, g in conds.items()]
     files = [(k, conds[c].get(k)) for c, k in (("free_form", "instructions_file"), ("synonyms", "synonyms"))]
     lines += ["", "## Input files", ""]

@@ -13,6 +13,7 @@ import pytest
 from test_eval import checkpoint  # noqa: F401  (the tiny trained policy)
 
 from modattn_data.cli import main as modattn_data
+from modattn_data.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "experiments" / "data"
@@ -250,6 +251,31 @@ def test_language_experiment_refuses_bad_options(capsys):
     assert "--policy is required" in capsys.readouterr().err
 
 
+def test_language_experiment_pairs_synonyms_with_templates():
+    from experiments.common import sign_test
+
+    lang = _language_module()
+
+    def ep(i, task, won, tar, lang_acc=1.0, failure=None):
+        return {"index": i, "seed": 100 + i, "task": task, "target": "cube", "success": won, "TAR3D_cm": tar,
+                "LANG_acc": lang_acc, "failure": None if won else failure or "grasp_failed"}
+
+    templates = [ep(0, "pick", True, 1.0), ep(1, "pick", True, 2.0), ep(2, "push", False, 4.0), ep(3, "push", True, 1.0)]
+    synonyms = [ep(0, "pick", False, 5.0, failure="wrong_object"), ep(1, "pick", True, 2.0),
+                ep(2, "push", True, 3.0), ep(3, "push", False, 9.0, lang_acc=0.5)]
+    t = lang.paired_synonyms(templates, synonyms)
+    assert t["all"] == {"only_first": 2, "only_second": 1, "both": 1, "neither": 0, "sign_test_p": 1.0}
+    assert t["pick"]["only_first"] == 1 and t["push"]["only_second"] == 1 and "putdown" not in t
+    lost = t["lost_with_synonym"]
+    assert lost["episodes"] == 2 and lost["TAR3D_cm_templates"] == 1.0 and lost["TAR3D_cm_synonyms"] == 7.0
+    assert lost["LANG_every_step"] == 1 and lost["failures"] == {"grasp_failed": 1, "wrong_object": 1}
+    with pytest.raises(ConfigError, match="same --seed"):
+        lang.paired_synonyms(templates, [{**synonyms[0], "target": "bread"}, *synonyms[1:]])
+    # exact two-sided sign test: 0 of 5 discordant pairs one way is 2 / 32; 4 against 15 is p = 0.0192
+    assert sign_test(0, 0) == 1.0 and sign_test(5, 0) == pytest.approx(2 / 32) and sign_test(3, 3) == 1.0
+    assert sign_test(15, 4) == pytest.approx(0.019211, abs=1e-6)
+
+
 @pytest.mark.slow
 def test_language_experiment_tiny_run(checkpoint, tmp_path):  # noqa: F811
     lang = _language_module()
@@ -264,4 +290,7 @@ def test_language_experiment_tiny_run(checkpoint, tmp_path):  # noqa: F811
     assert [r["instruction"] for r in conds["free_form"]["per_instruction"]] == ["Lift the red block.", "Push the loaf."]
     md = (results / "language.md").read_text()
     assert "| free_form |" in md and "| 1 | pick | cube | Lift the red block. |" in md and "sha256" in md
+    pair = data["templates_vs_synonyms"]["all"]
+    assert sum(pair[k] for k in ("both", "only_first", "only_second", "neither")) == 3
+    assert "## Templates against synonyms, episode by episode" in md and "| all |" in md
     assert data["machine"] and "--synonyms" in conds["synonyms"]["command"]
