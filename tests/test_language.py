@@ -13,7 +13,7 @@ import pytest
 from test_eval import checkpoint  # noqa: F401  (the tiny trained policy)
 
 from modattn_data.cli import main as modattn_data
-from modattn_data.errors import ConfigError
+from modattn_data.errors import ConfigError, DatasetError
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "experiments" / "data"
@@ -126,6 +126,53 @@ def test_synonyms_replace_the_template_phrase_only():
         assert with_syn.instruction.lower() == low.replace(f" {used}", f" {with_syn.synonym}", 1)
     # an object without synonyms keeps its phrase
     assert draw_eval_episode(3, 0, TASKS, "eval", {}).instruction == draw_eval_episode(3, 0, TASKS, "eval").instruction
+
+
+def test_rename_object_matches_the_generator():
+    import numpy as np
+    import torch
+
+    from modattn_data.eval.module_errors import synonym_renamer
+    from modattn_data.sim.instructions import phrasings_in_split, rename_object, render
+
+    for seed in range(60):
+        task, target = TASKS[seed % 3], ("cube", "coke", "pepsi", "milk", "bottle", "bread")[seed % 6]
+        options = phrasings_in_split(task, target, "all")
+        p = options[seed % len(options)]
+        plain = render(p, np.random.default_rng(seed))
+        assert rename_object(plain, target, "Cola Tin") == render(p, np.random.default_rng(seed), object_phrase="Cola Tin")
+    assert rename_object("PICK UP THE GREEN GLASS BOTTLE!", "bottle", "green flask") == "PICK UP THE GREEN FLASK!"
+    with pytest.raises(ValueError, match="none of its template phrases"):
+        rename_object("Lift the thing.", "cube", "red block")
+    names = ["cube", "bread"]
+    rename = synonym_renamer({"cube": ("red block", "scarlet box"), "bread": ()}, names)
+    got = rename(["pick up the red cube", "push the bread", "pick up the red cube", "move it"],
+                 torch.tensor([0, 0, 1, 2]), torch.tensor([0, 1, 0, -1]))
+    assert got == ["pick up the red block", "push the bread", "pick up the scarlet box", "move it"]
+    with pytest.raises(DatasetError, match="episode 3: .*templates"):
+        rename(["Lift the thing."], torch.tensor([3]), torch.tensor([0]))
+
+
+@pytest.mark.slow
+def test_module_errors_name_the_target_by_a_synonym(checkpoint, tmp_path, captured_tasks):  # noqa: F811
+    from modattn_data.eval.language import read_synonyms_file
+    from modattn_data.eval.module_errors import main as module_errors
+    from modattn_data.sim.instructions import rename_object
+
+    lab = checkpoint.parents[3] / "lab"  # the fixture's labelled recording: one pick episode
+    f = DATA / "object_synonyms.tsv"
+    base = ["--policy", str(checkpoint), "--root", str(lab), "--repo-id", "local/lab", "--episodes", "0"]
+    assert module_errors([*base, "--json", str(tmp_path / "plain.json")]) == 0
+    plain = list(captured_tasks)
+    assert module_errors([*base, "--synonyms", str(f), "--json", str(tmp_path / "syn.json")]) == 0
+    renamed = captured_tasks[len(plain):]
+    res = json.loads((tmp_path / "syn.json").read_text())
+    (target,) = res["per_target"]
+    first = read_synonyms_file(str(f))[target][0]  # episode 0: the target's first synonym
+    assert len(set(plain)) == 1 and renamed == [rename_object(plain[0], target, first)] * len(plain)
+    assert renamed[0] != plain[0]
+    assert res["synonyms"]["sha256"] == hashlib.sha256(f.read_bytes()).hexdigest() and res["synonyms"]["entries"] == 18
+    assert res["frames"] == json.loads((tmp_path / "plain.json").read_text())["frames"]
 
 
 def test_eval_refuses_options_that_clash_with_the_file(tmp_path, capsys):

@@ -1,7 +1,7 @@
 """Held-out module errors of a trained ModAttn checkpoint on a labelled dataset.
 
     python -m modattn_data.eval.module_errors --policy CKPT --root DATASET [--episodes 36 37 ...]
-        [--last-fraction 0.1] [--batch-size 32] [--repo-id ID] [--json OUT]
+        [--last-fraction 0.1] [--batch-size 32] [--repo-id ID] [--synonyms FILE] [--json OUT]
 
 Per frame (frames with ``label.valid``; 2-D metrics only where the point is visible):
 TAR3D / EE3D / DISP error (Euclidean, metres), LANG accuracy (only frames whose
@@ -10,6 +10,12 @@ it out), TAR2D / EE2D attention peak on the labelled patch (argmax of the head-a
 attention == the label's patch), and the controller's error of the first goal position of the
 chunk (metres). The target modules' figures are
 also given per target object (``per_target``).
+
+``--synonyms FILE`` (``object<TAB>synonym`` lines, as `modattn-data eval --synonyms`) evaluates the
+same frames with each instruction naming its target by a synonym in place of the template's object
+phrase (`modattn_data.sim.instructions.rename_object`); an episode uses its target's synonym number
+``episode_index mod count``. Frames with no known target keep their sentence. Run once without and
+once with it to see what a new name does to LANG and to the target modules on recorded frames.
 """
 
 from __future__ import annotations
@@ -46,6 +52,8 @@ class ModuleErrorsConfig:
     # Without --episodes: the last fraction of the episodes (held out from training).
     last_fraction: float = 0.1
     batch_size: int = 32
+    # object<TAB>synonym lines: name each frame's target by a synonym in its instruction.
+    synonyms: Path | None = None
     # Also write the result (JSON) here.
     json: Path | None = None
 
@@ -67,6 +75,8 @@ class ModuleErrorsConfig:
             raise ConfigError(f"--episodes {bad} are not in {self.root} (it has episodes 0-{n - 1})")
         if not self.episodes:
             self.episodes = list(range(n - max(1, round(n * self.last_fraction)), n))
+        if self.synonyms is not None and not Path(self.synonyms).is_file():
+            raise ConfigError(f"--synonyms {self.synonyms}: no such file (object<TAB>synonym lines)")
 
 
 def check_checkpoint(path: Path) -> None:
@@ -119,8 +129,30 @@ def class_target_mask(valid: torch.Tensor, target: torch.Tensor) -> torch.Tensor
     return valid & (target.reshape(valid.shape) >= 0)
 
 
+def synonym_renamer(synonyms: dict[str, tuple[str, ...]], names: list[str]):
+    """fn(sentences, episode_index (B,), target_index (B,)) -> the sentences with each known target
+    named by its synonym number ``episode mod count`` (`rename_object`); objects without synonyms
+    and frames without a known target keep theirs."""
+    from modattn_data.sim.instructions import rename_object
+
+    def rename(sentences: list[str], episodes: torch.Tensor, targets: torch.Tensor) -> list[str]:
+        out = []
+        for sentence, ep, t in zip(sentences, episodes.tolist(), targets.tolist(), strict=True):
+            syns = synonyms.get(names[t], ()) if 0 <= t < len(names) else ()
+            try:
+                out.append(rename_object(sentence, names[t], syns[ep % len(syns)]) if syns else sentence)
+            except ValueError as e:
+                raise DatasetError(f"episode {ep}: {e}; --synonyms needs instructions made by the recorder's "
+                                   "templates") from e
+        return out
+
+    return rename
+
+
 @torch.no_grad()
-def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
+def evaluate(policy, pre, post, dataset, batch_size: int = 32, rename=None) -> dict:
+    """The module errors of `policy` on `dataset` (see the module doc); `rename`, when given, is
+    `synonym_renamer()`'s function, applied to each batch's instructions."""
     policy.eval()
     cfg = policy.config
     g = cfg.grid_size
@@ -151,13 +183,17 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32) -> dict:
         for key in dataset.meta.camera_keys:  # as lerobot-train does before its preprocessor
             if key in raw and raw[key].dtype == torch.uint8:
                 raw[key] = raw[key].to(torch.float32) / 255.0
+        b = raw["index"].shape[0]
+        if "label.target_index" in labels:
+            target_of = labels["label.target_index"].reshape(b).long()
+        if rename is not None:
+            if target_of is None:
+                raise DatasetError("--synonyms needs label.target_index: label the dataset with `modattn-data label`")
+            raw["task"] = rename(list(raw["task"]), raw["episode_index"].reshape(b), target_of)
         batch = pre({k: v for k, v in raw.items() if not k.startswith("label.")})
         out = policy._encode(batch)
         mods = policy.module_outputs(out)
-        b = raw["index"].shape[0]
         valid = labels["label.valid"].reshape(b) > 0.5 if "label.valid" in labels else torch.ones(b, dtype=torch.bool)
-        if "label.target_index" in labels:
-            target_of = labels["label.target_index"].reshape(b).long()
         for m in policy.spec.modules:
             if m.target in cfg.class_targets:
                 tgt = labels[m.target].reshape(b)
@@ -217,8 +253,15 @@ def module_errors(cfg: ModuleErrorsConfig) -> dict:
     if getattr(policy.config, "state_history", None):
         # the past states of the held-out frames, normalised as the checkpoint's preprocessor does
         policy.attach_past_states(cfg.root, normaliser_stats(pre))
-    result = {"policy": str(cfg.policy), "dataset": str(cfg.root), "episodes": cfg.episodes,
-              **evaluate(policy, pre, post, ds, cfg.batch_size)}
+    rename, extra = None, {}
+    if cfg.synonyms is not None:
+        from modattn_data.eval.language import file_record, read_synonyms_file
+
+        synonyms = read_synonyms_file(str(cfg.synonyms))
+        rename = synonym_renamer(synonyms, list(policy.config.target_names or []))
+        extra["synonyms"] = file_record(str(cfg.synonyms), sum(map(len, synonyms.values())))
+    result = {"policy": str(cfg.policy), "dataset": str(cfg.root), "episodes": cfg.episodes, **extra,
+              **evaluate(policy, pre, post, ds, cfg.batch_size, rename)}
     if cfg.json:
         Path(cfg.json).parent.mkdir(parents=True, exist_ok=True)
         Path(cfg.json).write_text(json.dumps(result, indent=2) + "\n")

@@ -125,3 +125,28 @@ def generate(task: str, target: str, rng: np.random.Generator, split: str = "tra
     replaces the phrasing's object phrase (see `render`)."""
     options = phrasings_in_split(task, target, split)
     return render(options[rng.integers(len(options))], rng, paraphrase, object_phrase)
+
+
+def rename_object(sentence: str, target: str, object_phrase: str) -> str:
+    """`sentence`, a generated instruction about `target`, with its object named by `object_phrase`
+    (a synonym) instead of the template's "<adj> <noun>" — what `render(..., object_phrase=...)`
+    would have written for the same draws: the longest template phrase of `target` in the sentence
+    (whole words, any case) is replaced, in the sentence's casing (all upper, all lower, or as given).
+    Raises ValueError when the sentence names `target` by none of its template phrases."""
+    import re
+
+    if target not in NOUN_PHRASES:
+        raise ValueError(f"unknown object {target!r}; valid objects: {', '.join(OBJECT_NAMES)}")
+    adjs, nouns = NOUN_PHRASES[target]
+    phrases = sorted({noun_phrase(Phrasing("", a, n)) for a in adjs for n in nouns}, key=len, reverse=True)
+    for phrase in phrases:
+        match = re.search(rf"(?<!\w){re.escape(phrase)}(?!\w)", sentence, flags=re.IGNORECASE)
+        if match:
+            break
+    else:
+        raise ValueError(f"{sentence!r} names {target} by none of its template phrases ({', '.join(phrases)})")
+    if sentence.isupper():
+        object_phrase = object_phrase.upper()
+    elif sentence == sentence.lower():
+        object_phrase = object_phrase.lower()
+    return sentence[:match.start()] + object_phrase + sentence[match.end():]
