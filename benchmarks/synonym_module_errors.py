@@ -34,7 +34,7 @@ from modattn_data.eval.module_errors import ModuleErrorsConfig, module_errors  #
 from modattn_data.runner import bin_path  # noqa: E402
 
 METRICS = (("LANG_acc", "LANG accuracy", "pct"), ("TAR2D_attn_peak_acc", "TAR2D attention peak on the target", "pct"),
-           ("TAR2D_err_uv", "TAR2D uv error", "uv"), ("TAR3D_err_m", "TAR3D error (cm)", "cm"))
+           ("TAR2D_err_uv", "TAR2D uv error (image fractions)", "uv"), ("TAR3D_err_m", "TAR3D error (cm)", "cm"))
 
 
 def recording_commands(args: argparse.Namespace, data: Path) -> list[list[str]]:
@@ -96,7 +96,7 @@ def main() -> int:
              "| module figure | recorded sentences | target named by a synonym |", "| --- | --- | --- |"]
     lines += [f"| {title} | {fmt(rec.get(k), kind)} | {fmt(syn.get(k), kind)} |" for k, title, kind in METRICS]
     lines += ["", "Per target object (the recorded sentences → a synonym):", "",
-              "| object | frames | TAR2D attention peak | TAR2D uv error | TAR3D error (cm) |", "| --- | --- | --- | --- | --- |"]
+              "| object | frames | TAR2D attention peak | TAR2D uv error (image fractions) | TAR3D error (cm) |", "| --- | --- | --- | --- | --- |"]
     for obj, r in rec.get("per_target", {}).items():
         s = syn["per_target"].get(obj, {})
         cells = [f"{fmt(r.get(k), kind)} → {fmt(s.get(k), kind)}" for k, _, kind in METRICS[1:]]
