@@ -6,7 +6,8 @@ named by a synonym.
         --episodes 30 --seed 1 --data runs/synonym_heldout --out benchmarks/results/synonym_module_errors
 
 Records `--episodes` episodes of all three tasks with the held-out phrasings (`modattn-data record
---instructions eval`; skipped when `--data` already holds the recording) and labels them, then runs
+--instructions eval`) and labels them, unless `--data` holds the recording that these options make
+(its commands are kept in `<data>/recording.json`; another recording there is refused), then runs
 `python -m modattn_data.eval.module_errors` on every frame twice: with the recorded sentences, and
 with `--synonyms FILE` (each sentence's template object phrase replaced by one of the target's
 synonyms). In closed loop a synonym changes what the policy does next, and so the frames it sees;
@@ -72,10 +73,15 @@ def main() -> int:
     t0 = time.time()
     data = Path(args.data)
     cmds = recording_commands(args, data)
-    lab = data / "labeled"
+    lab, made_by = data / "labeled", data / "recording.json"
+    wanted = [shlex.join(c) for c in cmds]
     if not (lab / "meta" / "info.json").is_file():
         for cmd in cmds:
             subprocess.run(cmd, check=True)
+        made_by.write_text(json.dumps(wanted, indent=2) + "\n")
+    elif not made_by.is_file() or json.loads(made_by.read_text()) != wanted:
+        ap.error(f"--data {data} holds a recording this script did not make with these options "
+                 f"(its commands are in {made_by}); pass another --data or delete that folder")
     conditions = {}
     for name, synonyms in (("recorded", None), ("synonyms", args.synonyms)):
         cfg = ModuleErrorsConfig(policy=Path(args.policy), root=lab, last_fraction=1.0,
@@ -85,7 +91,7 @@ def main() -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     command = shlex.join(["python", "benchmarks/synonym_module_errors.py", *sys.argv[1:]])
     meta = {"command": command, "commit": git_commit(), "machine": machine(), "seconds": round(time.time() - t0),
-            "recording": [shlex.join(c) for c in cmds], "policy": args.policy, "conditions": conditions}
+            "recording": wanted, "policy": args.policy, "conditions": conditions}
     out.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
 
     rec, syn = conditions["recorded"], conditions["synonyms"]
