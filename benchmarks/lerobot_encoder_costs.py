@@ -6,7 +6,7 @@ LeRobot's `_CameraEncoderThread` (lerobot/datasets/video_utils.py) runs in a thr
 process and, per frame: converts the array to a PIL image and a `av.VideoFrame`, encodes it, and
 updates `RunningQuantileStats` with a downsampled copy. This script times each of those steps on
 frames rendered in the scene, with LeRobot's own functions, in the main thread, plus two
-alternatives for the conversion and the statistics (what docs/upstream/streaming_encoder.md
+alternatives for the conversion and the statistics (what docs/upstream/streaming_encoder_stats.md
 proposes). Results: benchmarks/results/lerobot_encoder_costs.{json,md}.
 """
 
