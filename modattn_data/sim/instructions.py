@@ -13,6 +13,7 @@ be used to test generalisation to unseen wordings (`--instructions eval` when re
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,8 +134,6 @@ def rename_object(sentence: str, target: str, object_phrase: str) -> str:
     would have written for the same draws: the longest template phrase of `target` in the sentence
     (whole words, any case) is replaced, in the sentence's casing (all upper, all lower, or as given).
     Raises ValueError when the sentence names `target` by none of its template phrases."""
-    import re
-
     if target not in NOUN_PHRASES:
         raise ValueError(f"unknown object {target!r}; valid objects: {', '.join(OBJECT_NAMES)}")
     adjs, nouns = NOUN_PHRASES[target]
