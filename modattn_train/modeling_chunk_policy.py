@@ -1,6 +1,7 @@
 """`ChunkPolicy`: the behaviour ModAttn and the BC-Z baseline share (configured by
 `configuration_chunk_policy.ChunkPolicyConfig`): the frozen sentence encoder, the camera image at the
-preset's size, colour jitter in pixel units, the action queue or ACT-style temporal ensembling, and
+preset's size, colour jitter in pixel units, object names swapped in training sentences
+(`instruction_augment`), the action queue or ACT-style temporal ensembling, and
 loading a checkpoint onto another robot, where tensors whose shape changed, or named in
 ``reinit_modules``, keep their fresh initialisation.
 """
@@ -20,6 +21,7 @@ from modattn_data.errors import ConfigError
 
 from .augment import pixel_units
 from .configuration_chunk_policy import ChunkPolicyConfig
+from .instruction_augment import NameSwap
 from .text_encoder import SentenceEncoder
 
 logger = logging.getLogger(__name__)
@@ -51,6 +53,9 @@ class ChunkPolicy:
         if config.augment_colour > 0 and self._image_stats is None:
             logger.warning("augment_colour is set but there are no dataset stats for %s: colour jitter is off",
                            config.camera_key)
+        self._name_swap = None
+        if config.augment_names and config.augment_names_prob > 0:
+            self._name_swap = NameSwap(config.augment_names, config.augment_names_prob)
         self._ensembler = None
         if config.temporal_ensemble_coeff is not None:
             from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
@@ -148,8 +153,9 @@ class ChunkPolicy:
 
     def _inputs(self, batch: dict, image: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """The network's inputs from a preprocessed batch: the image (B, 3, image_size, image_size) (the
-        batch's camera image, or `image` in its place), the instructions' sentence embeddings (B, E) and
-        the state (B, P), on the image's device and dtype."""
+        batch's camera image, or `image` in its place), the instructions' sentence embeddings (B, E) (in
+        training, of the sentences with their object names maybe swapped: ``augment_names``) and the
+        state (B, P), on the image's device and dtype."""
         img = self._image(batch) if image is None else image
         state = batch[OBS_STATE]
         if state.dim() == 3:  # (B, T, P) with n_obs_steps = 1
@@ -159,6 +165,8 @@ class ChunkPolicy:
             raise KeyError("the batch has no 'task' (the language instruction)")
         if isinstance(task, str):
             task = [task] * img.shape[0]
+        if self.training and self._name_swap is not None:
+            task = self._name_swap(list(task))
         lang = self._text()(list(task)).to(device=img.device, dtype=img.dtype)
         return img, lang, state.to(img.dtype)
 

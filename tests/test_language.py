@@ -341,3 +341,65 @@ def test_language_experiment_tiny_run(checkpoint, tmp_path):  # noqa: F811
     assert sum(pair[k] for k in ("both", "only_first", "only_second", "neither")) == 3
     assert "## Templates against synonyms, episode by episode" in md and "| all |" in md
     assert data["machine"] and "--synonyms" in conds["synonyms"]["command"]
+
+
+# -- training-time name augmentation -----------------------------------------------------------------
+
+def _words(text: str) -> set[str]:
+    import re
+
+    return set(re.findall(r"\w+", text.lower()))
+
+
+def test_training_names_leave_the_test_synonyms_unseen():
+    """experiments/data/object_names_train.tsv lists every template phrase of each object (what is
+    found and swapped) and new names none of whose words outside the templates' is in the synonym
+    test or the free-form sentences."""
+    from modattn_data.eval.language import read_instructions_file, read_synonyms_file
+    from modattn_data.sim.instructions import NOUN_PHRASES, Phrasing, noun_phrase
+    from modattn_train.instruction_augment import read_names_file
+
+    groups = read_names_file(str(DATA / "object_names_train.tsv"))
+    assert set(groups) == set(NOUN_PHRASES)
+    templates = set()
+    for obj, (adjs, nouns) in NOUN_PHRASES.items():
+        own = {noun_phrase(Phrasing("", a, n)) for a in adjs for n in nouns}
+        assert own <= set(groups[obj]), obj
+        templates |= own
+    template_words = set().union(*map(_words, templates))
+    new = [n for names in groups.values() for n in names if n not in templates]
+    assert len(new) >= 4 * len(groups)
+    new_words = set().union(*map(_words, new)) - template_words
+    synonyms = read_synonyms_file(str(DATA / "object_synonyms.tsv"))
+    test_words = set().union(*(_words(s) for syns in synonyms.values() for s in syns))
+    free_words = set().union(*(_words(line.sentence) for line in
+                               read_instructions_file(str(DATA / "free_form_instructions.tsv"))))
+    assert new_words and not new_words & test_words and not new_words & free_words
+    assert not {s.lower() for syns in synonyms.values() for s in syns} & {n.lower() for n in new}
+
+
+def test_name_swap_keeps_the_object_and_the_casing(tmp_path):
+    from modattn_train.instruction_augment import NameSwap, read_names_file
+
+    swap = NameSwap({"coke": ["red can", "cherry can"], "pepsi": ["pepsi coke can", "navy can"],
+                     "bottle": ["bottle", "green vessel"]}, prob=0.5)
+    assert swap.swap("Pick up the red can!", 0.1, 0.0) == "Pick up the cherry can!"
+    assert swap.swap("PICK UP THE RED CAN!", 0.1, 0.0) == "PICK UP THE CHERRY CAN!"
+    assert swap.swap("push the pepsi coke can", 0.1, 0.9) == "push the navy can"  # the longest name wins
+    assert swap.swap("Pick up the red can!", 0.7, 0.0) == "Pick up the red can!"  # draw >= prob: kept
+    assert swap.swap("grab the bottles", 0.0, 0.0) == "grab the bottles"  # whole words only
+    assert swap.swap("lift the milk", 0.0, 0.0) == "lift the milk"  # no listed object
+    import torch
+
+    torch.manual_seed(0)
+    always = NameSwap({"coke": ["red can", "cherry can"]}, prob=1.0)
+    assert always(["pick the red can", "pick the cherry can", "push it"]) == [
+        "pick the cherry can", "pick the red can", "push it"]
+    with pytest.raises(ConfigError, match="fewer than two names"):
+        NameSwap({"coke": ["red can"]}, prob=0.5)
+    with pytest.raises(ConfigError, match="names both coke and pepsi"):
+        read_names_file(str(_write(tmp_path / "twice.tsv", ["coke\tred can", "coke\tcan", "pepsi\tcan", "pepsi\tnavy can"])))
+    with pytest.raises(ConfigError, match="expected 2 tab-separated columns object<TAB>name"):
+        read_names_file(str(_write(tmp_path / "bad.tsv", ["coke red can"])))
+    with pytest.raises(ConfigError, match="augment_names_prob"):
+        NameSwap({"coke": ["red can", "cherry can"]}, prob=1.5)

@@ -479,3 +479,37 @@ def test_object_names_come_from_the_recording(ds7):
 
     policy, _, _ = _policy(ds7)
     assert policy.config.target_names == list(NAMES)
+
+
+def test_name_augmentation_swaps_training_sentences_only(ds7, tmp_path):
+    """--policy.augment_names_file: in training the sentence encoder receives the sentences with their
+    object renamed; at inference the recorded ones; the checkpoint carries the names."""
+    names = tmp_path / "names.tsv"
+    names.write_text("# synthetic objects\ncube\tred cube\ncube\tcrimson toy\npepsi\tblue pepsi\npepsi\tnavy can\n"
+                     "bottle\tgreen bottle\nbottle\tolive vessel\n")
+    policy, pre, _ = _policy(ds7, augment_names_file=str(names), augment_names_prob=1.0)
+    encoder, seen = policy._text(), []
+    encode = encoder.forward
+    encoder.forward = lambda sentences: (seen.append(list(sentences)), encode(sentences))[1]
+    batch = pre(_batch(ds7, 24))
+    recorded = list(batch["task"])
+    renamed = {"red cube": "crimson toy", "blue pepsi": "navy can", "green bottle": "olive vessel"}
+    expected = []
+    for s in recorded:
+        old = next(n for n in renamed if n in s)
+        expected.append(s.replace(old, renamed[old]))
+    policy.train()
+    loss, _ = policy.forward(batch)
+    assert torch.isfinite(loss) and seen[-1] == expected and len(set(recorded)) == 3
+    policy.eval()
+    policy.predict_action_chunk(batch)
+    assert seen[-1] == recorded
+    policy.save_pretrained(tmp_path / "ckpt")
+    names.unlink()  # the checkpoint is self-contained
+    loaded = ModAttnPolicy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config.augment_names == {"cube": ["red cube", "crimson toy"], "pepsi": ["blue pepsi", "navy can"],
+                                           "bottle": ["green bottle", "olive vessel"]}
+    assert loaded._name_swap is not None and loaded._name_swap.prob == 1.0
+    assert _policy(ds7, augment_names=loaded.config.augment_names, augment_names_prob=0.0)[0]._name_swap is None
+    with pytest.raises(ValueError, match="no such file"):
+        ModAttnConfig(device="cpu", augment_names_file=str(names))

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from modattn_data.errors import ConfigError
+from modattn_data.phrases import tsv_rows
 from modattn_data.sim.objects import OBJECT_INFO, OBJECT_NAMES
 from modattn_data.sim.tasks import TASK_NAMES
 
@@ -61,33 +62,11 @@ def resolve_object(name: str, where: str) -> str:
     return short
 
 
-def _rows(path: str, option: str, columns: int, layout: str) -> list[tuple[int, list[str]]]:
-    """(line number, fields) of each non-blank, non-comment line, each with `columns` fields."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"{option} {p}: no such file; give a tab-separated file of lines {layout}")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as e:
-        raise ConfigError(f"{option} {p} is not UTF-8 text ({e.reason} at byte {e.start}); save it as UTF-8") from None
-    rows = []
-    for number, raw in enumerate(text.splitlines(), start=1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        fields = [f.strip() for f in raw.rstrip("\r\n").split("\t")]
-        if len(fields) != columns or not all(fields):
-            got = f"{len(fields)} tab-separated columns" if len(fields) != columns else "an empty column"
-            raise ConfigError(f"{option} {p} line {number}: expected {columns} tab-separated columns {layout}, got {got}: {raw!r}")
-        rows.append((number, fields))
-    return rows
-
-
 def read_instructions_file(path: str) -> list[InstructionLine]:
     """The episodes of an instructions file, in file order (see the module doc)."""
     layout = "task<TAB>target object<TAB>sentence"
     out = []
-    for number, (task, target, sentence) in _rows(path, "--instructions-file", 3, layout):
+    for number, (task, target, sentence) in tsv_rows(path, "--instructions-file", 3, layout):
         where = f"--instructions-file {path} line {number}"
         if task not in TASK_NAMES:
             raise ConfigError(f"{where}: unknown task {task!r}; valid tasks: {', '.join(TASK_NAMES)}")
@@ -101,7 +80,7 @@ def read_synonyms_file(path: str) -> dict[str, tuple[str, ...]]:
     """{short object name: its synonyms, in file order, duplicates dropped} for every object;
     warns (logging) for the objects the file gives no synonym, which keep their template phrase."""
     found: dict[str, list[str]] = {n: [] for n in OBJECT_NAMES}
-    for number, (obj, synonym) in _rows(path, "--synonyms", 2, "object<TAB>synonym"):
+    for number, (obj, synonym) in tsv_rows(path, "--synonyms", 2, "object<TAB>synonym"):
         name = resolve_object(obj, f"--synonyms {path} line {number}")
         if synonym not in found[name]:
             found[name].append(synonym)

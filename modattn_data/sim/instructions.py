@@ -13,12 +13,12 @@ be used to test generalisation to unseen wordings (`--instructions eval` when re
 from __future__ import annotations
 
 import hashlib
-import re
 from dataclasses import dataclass
 
 import numpy as np
 
 from modattn_data.contract import INSTRUCTION_SPLITS
+from modattn_data.phrases import find_phrase, replace_span
 from modattn_data.sim.objects import OBJECT_NAMES
 
 VERBS: dict[str, tuple[str, ...]] = {
@@ -137,15 +137,9 @@ def rename_object(sentence: str, target: str, object_phrase: str) -> str:
     if target not in NOUN_PHRASES:
         raise ValueError(f"unknown object {target!r}; valid objects: {', '.join(OBJECT_NAMES)}")
     adjs, nouns = NOUN_PHRASES[target]
-    phrases = sorted({noun_phrase(Phrasing("", a, n)) for a in adjs for n in nouns}, key=len, reverse=True)
-    for phrase in phrases:
-        match = re.search(rf"(?<!\w){re.escape(phrase)}(?!\w)", sentence, flags=re.IGNORECASE)
-        if match:
-            break
-    else:
-        raise ValueError(f"{sentence!r} names {target} by none of its template phrases ({', '.join(phrases)})")
-    if sentence.isupper():
-        object_phrase = object_phrase.upper()
-    elif sentence == sentence.lower():
-        object_phrase = object_phrase.lower()
-    return sentence[:match.start()] + object_phrase + sentence[match.end():]
+    phrases = {noun_phrase(Phrasing("", a, n)) for a in adjs for n in nouns}
+    match = find_phrase(sentence, phrases)
+    if match is None:
+        raise ValueError(f"{sentence!r} names {target} by none of its template phrases "
+                         f"({', '.join(sorted(phrases, key=len, reverse=True))})")
+    return replace_span(sentence, match, object_phrase)

@@ -1,0 +1,363 @@
+"""Synonyms of object names: does training on more names per object help? Panda, small preset.
+
+    python experiments/name_augmentation.py --out runs/names             # every step
+    python experiments/name_augmentation.py --dry-run                    # the commands
+    python experiments/name_augmentation.py --step report                # the tables from what ran
+
+The shipped policy loses episodes when its target is named by a synonym it never saw, although LANG
+still names the right object: the target is then placed worse (docs/results/language.md). This
+experiment fine-tunes ``--base`` (default ``checkpoints/panda_small``) twice on the same data, the same
+steps and the same seed, the two differing in one option:
+
+* ``plain`` — the fine-tune as the shipped checkpoint was made (experiments/state_history.py's
+  ``mix_plain``): ``--episodes`` new demonstrations of all three tasks (``--noise dart``) merged with
+  ``--dagger-episodes`` episodes that ``--base`` drove while the reactive expert labelled every frame;
+* ``names`` — the same with ``--policy.augment_names_file`` (default
+  experiments/data/object_names_train.tsv, ``--names-prob``): in training each sentence's object name
+  is swapped for another name of that object (`modattn_train.instruction_augment`). None of the file's
+  new names shares a word outside the templates' with the synonym test or the free-form sentences, so
+  both tests stay unseen;
+* ``base`` — with ``--variants base,...``, ``--base`` itself.
+
+Each variant plays experiments/language.py's three conditions (templates, free-form, synonyms; ``--scale
+paper``: 90 episodes each) on each of ``--eval-seeds``, and its offline module errors on
+``--heldout-episodes`` held-out recorded episodes, as recorded and with the target named by a synonym
+(`modattn_data.eval.module_errors --synonyms`). The report pairs ``names`` with ``plain`` episode by
+episode in every condition (the same layouts and sentences; an exact sign test on the episodes one
+of them won alone), per seed and pooled.
+
+Steps (``--step``: record, label, train, heldout, eval, report or all) are real commands, each logged
+to ``<out>/logs/<name>.log`` with its command line, wall time and commit in ``<out>/steps.json``; a
+step whose result exists is skipped, an interrupted one continues (``record --resume``,
+``lerobot-train --resume``, ``modattn-data eval --resume``). The report writes
+``name_augmentation.md`` and ``.json`` in ``--results``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from experiments.common import (  # noqa: E402
+    TRAIN_ENV,
+    StepsRun,
+    commands_section,
+    dataset_info,
+    experiment_main,
+    git_commit,
+    machine,
+    module_errors_cm,
+    paired,
+    resume_train_cmd,
+    shown_steps,
+    sign_test,
+    tracking_off,
+)
+from experiments.language import CONDITIONS  # noqa: E402
+from modattn_data.cli import run_command  # noqa: E402
+from modattn_data.errors import ConfigError  # noqa: E402
+from modattn_data.runner import bin_path  # noqa: E402
+
+REPO_ID = "modattn/panda_all"
+STEPS = ("record", "label", "train", "heldout", "eval", "report")
+VARIANTS = ("base", "plain", "names")
+DATA = ROOT / "experiments" / "data"
+
+
+@dataclass
+class NamesConfig:
+    """Fine-tunes with and without name augmentation (see the module doc)."""
+
+    out: str = str(ROOT / "runs" / "names")
+    results: str = str(ROOT / "docs" / "results" / "name_augmentation")
+    step: str = "all"
+    dry_run: bool = False
+    base: str = str(ROOT / "checkpoints" / "panda_small")
+    variants: list[str] = field(default_factory=lambda: ["plain", "names"])
+    names_file: str = str(DATA / "object_names_train.tsv")
+    names_prob: float = 0.5
+    # New demonstrations (all three tasks, --noise dart) and episodes --base drives (beta: the expert's share).
+    episodes: int = 150
+    seed: int = 310
+    dagger_episodes: int = 150
+    dagger_beta: float = 0.3
+    dagger_seed: int = 110
+    camera_size: int = 128
+    workers: int = 2
+    finetune_steps: int = 2000
+    batch_size: int = 32
+    num_workers: int = 2
+    lr: float = 1e-3
+    device: str = "cpu"
+    # experiments/language.py's scale and the evaluation seeds each variant plays.
+    scale: str = "paper"
+    eval_seeds: list[int] = field(default_factory=lambda: [0, 1])
+    synonyms: str = str(DATA / "object_synonyms.tsv")
+    # Held-out recorded episodes for the offline module errors (experiments/cpu_scale.py's settings).
+    heldout_episodes: int = 30
+    heldout_seed: int = 1
+
+    def validate(self) -> None:
+        if self.step not in ("all", *STEPS):
+            raise ConfigError(f"--step must be all or one of {', '.join(STEPS)}, got {self.step!r}")
+        bad = [v for v in self.variants if v not in VARIANTS]
+        if bad or not self.variants:
+            raise ConfigError(f"unknown --variants {bad or '[]'}; valid: {', '.join(VARIANTS)}")
+        for name in ("episodes", "dagger_episodes", "finetune_steps", "batch_size", "heldout_episodes"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.names_prob <= 1.0:
+            raise ConfigError(f"--names-prob must be in (0, 1], got {self.names_prob}")
+        if not 0.0 <= self.dagger_beta <= 1.0:
+            raise ConfigError(f"--dagger-beta must be in [0, 1], got {self.dagger_beta}")
+        if not self.eval_seeds:
+            raise ConfigError("--eval-seeds needs at least one seed, e.g. [0,1]")
+        if not (Path(self.base) / "config.json").exists():
+            raise ConfigError(f"--base {self.base} is not a saved policy (no config.json); pass a pretrained_model folder")
+        for option, path in (("--names-file", self.names_file), ("--synonyms", self.synonyms)):
+            if not Path(path).is_file():
+                raise ConfigError(f"{option} {path}: no such file")
+
+
+class NamesRun(StepsRun):
+    def __init__(self, cfg: NamesConfig):
+        cfg.validate()
+        super().__init__(cfg)
+        data = self.out / "data"
+        self.demos, self.dagger = data / "demos", data / "dagger"
+        self.mix, self.mix_labeled = data / "mix", data / "mix_labeled"
+        self.heldout, self.heldout_labeled = data / "heldout", data / "heldout_labeled"
+
+    # -- the steps -------------------------------------------------------------------------------
+    def record_cmd(self, root: Path, episodes: int, seed: int, *extra: str) -> list[str]:
+        c = self.cfg
+        return [self.mdata, "record", "--robot", "panda", "--task", "all", "--episodes", str(episodes),
+                "--root", str(root), "--repo-id", REPO_ID, "--camera-size", str(c.camera_size),
+                "--workers", str(c.workers), "--seed", str(seed), *extra, "--quiet"]
+
+    def record(self) -> None:
+        c = self.cfg
+        self.resumed_record("record_dagger", self.dagger,
+                            self.record_cmd(self.dagger, c.dagger_episodes, c.dagger_seed, "--policy", str(c.base),
+                                            "--beta", str(c.dagger_beta)),
+                            self.dagger / "meta" / "info.json")
+        self.resumed_record("record", self.demos, self.record_cmd(self.demos, c.episodes, c.seed, "--noise", "dart"),
+                            self.demos / "meta" / "info.json")
+
+    def label(self) -> None:
+        self.run("merge", [bin_path("lerobot-edit-dataset"), f"--new_repo_id={REPO_ID}", f"--new_root={self.mix}",
+                           "--operation.type=merge", f"--operation.repo_ids=[{REPO_ID}, {REPO_ID}]",
+                           f"--operation.roots=[{self.demos}, {self.dagger}]"],
+                 done=self.mix / "meta" / "info.json")
+        self.run("label", [self.mdata, "label", "--root", str(self.mix), "--out", str(self.mix_labeled)],
+                 done=self.mix_labeled / "meta" / "info.json")
+
+    def train_dir(self, variant: str) -> Path:
+        return self.out / "train" / variant
+
+    def policy_dir(self, variant: str) -> Path:
+        if variant == "base":
+            return Path(self.cfg.base)
+        return self.train_dir(variant) / "checkpoints" / "last" / "pretrained_model"
+
+    def train_cmd(self, variant: str) -> list[str]:
+        c, steps = self.cfg, self.cfg.finetune_steps
+        cmd = [bin_path("lerobot-train"), f"--policy.path={c.base}", f"--dataset.repo_id={REPO_ID}",
+               f"--dataset.root={self.mix_labeled}", "--dataset.video_backend=pyav", f"--policy.device={c.device}",
+               "--policy.push_to_hub=false", tracking_off(), "--policy.scheduler=cosine",
+               f"--policy.optimizer_lr={c.lr}", f"--steps={steps}", f"--batch_size={c.batch_size}",
+               f"--num_workers={c.num_workers}", f"--save_freq={min(1000, steps)}",
+               f"--log_freq={max(1, min(100, steps // 20))}", "--seed=0", f"--output_dir={self.train_dir(variant)}",
+               f"--job_name=name_augmentation_{variant}"]
+        if variant == "names":
+            cmd += [f"--policy.augment_names_file={c.names_file}", f"--policy.augment_names_prob={c.names_prob}"]
+        return cmd
+
+    @property
+    def trained(self) -> list[str]:
+        return [v for v in self.cfg.variants if v != "base"]
+
+    def train(self) -> None:
+        steps = self.cfg.finetune_steps
+        for v in self.trained:
+            full, out_dir = self.train_cmd(v), self.train_dir(v)
+            done = out_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "config.json"
+            self.run(f"train_{v}", resume_train_cmd(out_dir, steps, bin_path("lerobot-train")) or full,
+                     done=done, env=TRAIN_ENV, full=full)
+
+    def language_dir(self, variant: str, seed: int) -> Path:
+        return self.out / "language" / f"{variant}_seed{seed}"
+
+    def evaluate(self) -> None:
+        c = self.cfg
+        for seed in c.eval_seeds:
+            for v in c.variants:
+                out = self.language_dir(v, seed)
+                self.run(f"language_{v}_seed{seed}",
+                         [sys.executable, str(ROOT / "experiments" / "language.py"), "--policy", str(self.policy_dir(v)),
+                          "--out", str(out), "--results", str(out), "--scale", c.scale, "--seed", str(seed),
+                          "--synonyms", c.synonyms, "--workers", str(c.workers), "--device", c.device],
+                         done=out / "language.json")
+
+    def heldout_result(self, variant: str, synonyms: bool) -> Path:
+        return self.out / "heldout" / f"{variant}{'_synonyms' if synonyms else ''}.json"
+
+    def heldout_step(self) -> None:
+        c = self.cfg
+        self.run("heldout_record", self.record_cmd(self.heldout, c.heldout_episodes, c.heldout_seed,
+                                                   "--instructions", "eval"),
+                 done=self.heldout / "meta" / "info.json")
+        self.run("heldout_label", [self.mdata, "label", "--root", str(self.heldout), "--out", str(self.heldout_labeled)],
+                 done=self.heldout_labeled / "meta" / "info.json")
+        for v in c.variants:
+            for syn in (False, True):
+                result = self.heldout_result(v, syn)
+                self.run(f"heldout_module_errors_{v}{'_synonyms' if syn else ''}",
+                         [sys.executable, "-m", "modattn_data.eval.module_errors", "--policy", str(self.policy_dir(v)),
+                          "--root", str(self.heldout_labeled), "--repo-id", REPO_ID, "--last-fraction", "1",
+                          *(["--synonyms", c.synonyms] if syn else []), "--json", str(result)],
+                         done=result)
+
+    # -- the report ------------------------------------------------------------------------------
+    def collect(self) -> dict:
+        c = self.cfg
+        lang, episodes, missing = {}, {}, []
+        for seed in c.eval_seeds:
+            for v in c.variants:
+                path = self.language_dir(v, seed) / "language.json"
+                if not path.exists():
+                    missing.append(f"language_{v}_seed{seed}")
+                    continue
+                lang[f"{v}_seed{seed}"] = json.loads(path.read_text())
+                for cond in CONDITIONS:
+                    res = json.loads((self.language_dir(v, seed) / cond / "results.json").read_text())
+                    episodes[(v, seed, cond)] = sorted(res["episodes"], key=lambda e: e["index"])
+        pairs = {}
+        if {"plain", "names"} <= set(c.variants):
+            for cond in CONDITIONS:
+                per_seed = {}
+                for seed in c.eval_seeds:
+                    if ("plain", seed, cond) in episodes and ("names", seed, cond) in episodes:
+                        per_seed[seed] = paired(episodes[("plain", seed, cond)], episodes[("names", seed, cond)])
+                if per_seed:
+                    pooled = {k: sum(p[k] for p in per_seed.values()) for k in next(iter(per_seed.values()))}
+                    pairs[cond] = {**{f"seed{s}": {**p, "sign_test_p": sign_test(p["only_first"], p["only_second"])}
+                                      for s, p in per_seed.items()},
+                                   "pooled": {**pooled, "sign_test_p": sign_test(pooled["only_first"], pooled["only_second"])}}
+        heldout = {}
+        for v in c.variants:
+            for syn in (False, True):
+                path = self.heldout_result(v, syn)
+                if path.exists():
+                    heldout[f"{v}{'_synonyms' if syn else ''}"] = module_errors_cm(path)
+                else:
+                    missing.append(path.stem)
+        info = {k: dataset_info(p) for k, p in (("demos", self.demos), ("dagger", self.dagger))}
+        return {
+            "written_by": "python experiments/name_augmentation.py " + " ".join(sys.argv[1:]),
+            "commit": git_commit(), "machine": machine(), "base": c.base, "names_file": c.names_file,
+            "names_prob": c.names_prob, "scale": c.scale, "eval_seeds": c.eval_seeds,
+            "data": {k: {"episodes": i["total_episodes"], "frames": i["total_frames"]} if i else None
+                     for k, i in info.items()},
+            "language": {k: {"conditions": {cond: {x: g[x] for x in ("episodes", "successes", "success_rate",
+                                                                      "success_ci95", "LANG_acc", "TAR3D_cm", "tasks")}
+                                                 for cond, g in d["conditions"].items()},
+                             "templates_vs_synonyms": d["templates_vs_synonyms"]}
+                         for k, d in lang.items()},
+            "names_vs_plain": pairs, "heldout_module_errors": heldout, "missing": missing,
+            "steps": shown_steps(self.log.state, self.log.state.keys()),
+        }
+
+    def report(self) -> list[Path]:
+        data = self.collect()
+        results = Path(self.cfg.results)
+        results.mkdir(parents=True, exist_ok=True)
+        js, md = results / "name_augmentation.json", results / "name_augmentation.md"
+        js.write_text(json.dumps(data, indent=2) + "\n")
+        md.write_text(markdown(data) + "\n")
+        return [md, js]
+
+    def execute(self) -> list[Path]:
+        todo = STEPS if self.cfg.step == "all" else (self.cfg.step,)
+        written: list[Path] = []
+        for name in todo:
+            if name == "report":
+                if not self.cfg.dry_run:
+                    written += self.report()
+            else:
+                {"record": self.record, "label": self.label, "train": self.train, "eval": self.evaluate,
+                 "heldout": self.heldout_step}[name]()
+        return written
+
+
+LABELS = {"base": "the base checkpoint", "plain": "fine-tuned", "names": "fine-tuned, names swapped in training"}
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
+def _cm(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.2f}"
+
+
+def markdown(r: dict) -> str:
+    lines = ["# Object names: fine-tuning with and without name augmentation", "",
+             f"Written by `{r['written_by'].strip()}` (commit {r['commit']}, {r['machine']}). Base: `{r['base']}`; "
+             f"names file `{r['names_file']}` (swap probability {r['names_prob']}). Fine-tune data: "
+             + ", ".join(f"{k} {d['episodes']} episodes ({d['frames']} frames)" for k, d in r["data"].items() if d)
+             + ".", "",
+             "## Closed loop", "",
+             "Each policy plays experiments/language.py's conditions (the same episodes for every policy on a seed). "
+             "Success with its Wilson 95% interval; LANG: the fraction of steps LANG names the target; TAR3D: closed-loop "
+             "mean (cm).", "",
+             "| policy | seed | condition | success | 95% interval | LANG | TAR3D (cm) | pick | push | putdown |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for key, d in r["language"].items():
+        variant, seed = key.rsplit("_seed", 1)
+        for cond, g in d["conditions"].items():
+            tasks = [f"{g['tasks'][t]['successes']}/{g['tasks'][t]['episodes']}" if t in g["tasks"] else "–"
+                     for t in ("pick", "push", "putdown")]
+            lo, hi = g["success_ci95"]
+            lines.append(f"| {variant} ({LABELS[variant]}) | {seed} | {cond} | {g['successes']}/{g['episodes']} "
+                         f"({_pct(g['success_rate'])}) | {_pct(lo)}–{_pct(hi)} | {_pct(g['LANG_acc'])} | "
+                         f"{_cm(g['TAR3D_cm'])} | " + " | ".join(tasks) + " |")
+    if r["language"]:
+        lines += ["", "Synonyms against templates within each policy (paired episodes; sign test on the discordant ones):", "",
+                  "| policy | seed | only with the template | only with the synonym | sign test p |", "| --- | --- | --- | --- | --- |"]
+        for key, d in r["language"].items():
+            variant, seed = key.rsplit("_seed", 1)
+            a = d["templates_vs_synonyms"]["all"]
+            lines.append(f"| {variant} | {seed} | {a['only_first']} | {a['only_second']} | {a['sign_test_p']:.3f} |")
+    if r["names_vs_plain"]:
+        lines += ["", "## names against plain, episode by episode", "",
+                  "The same episodes and sentences; sign test: two-sided exact, on the episodes one policy won alone.", "",
+                  "| condition | seeds | won by both | only plain | only names | by neither | sign test p |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for cond, per in r["names_vs_plain"].items():
+            for s, p in per.items():
+                lines.append(f"| {cond} | {s} | {p['both']} | {p['only_first']} | {p['only_second']} | {p['neither']} | "
+                             f"{p['sign_test_p']:.3f} |")
+    if r["heldout_module_errors"]:
+        lines += ["", "## Offline module errors on held-out recorded episodes", "",
+                  "`python -m modattn_data.eval.module_errors` on the same frames, the sentence as recorded and with the "
+                  "target named by a synonym (`--synonyms`).", "",
+                  "| policy | sentence | frames | TAR3D (cm) | EE3D (cm) | DISP (cm) |", "| --- | --- | --- | --- | --- | --- |"]
+        for key, m in r["heldout_module_errors"].items():
+            variant, _, syn = key.partition("_")
+            lines.append(f"| {variant} | {'synonym' if syn else 'as recorded'} | {m['frames']} | {_cm(m['TAR3D_cm'])} | "
+                         f"{_cm(m['EE3D_cm'])} | {_cm(m['DISP_cm'])} |")
+    return "\n".join(lines + commands_section(r["steps"], r["missing"]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return experiment_main(NamesConfig, NamesRun, "python experiments/name_augmentation.py", argv)
+
+
+if __name__ == "__main__":
+    sys.exit(run_command("python experiments/name_augmentation.py", main))
