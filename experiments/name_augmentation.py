@@ -256,7 +256,7 @@ class NamesRun(StepsRun):
                 if path.exists():
                     heldout[f"{v}{'_synonyms' if syn else ''}"] = module_errors_cm(path)
                 else:
-                    missing.append(path.stem)
+                    missing.append(f"heldout_module_errors_{path.stem}")
         info = {k: dataset_info(p) for k, p in (("demos", self.demos), ("dagger", self.dagger))}
         return {
             "written_by": "python experiments/name_augmentation.py " + " ".join(sys.argv[1:]),

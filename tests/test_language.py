@@ -403,3 +403,57 @@ def test_name_swap_keeps_the_object_and_the_casing(tmp_path):
         read_names_file(str(_write(tmp_path / "bad.tsv", ["coke red can"])))
     with pytest.raises(ConfigError, match="augment_names_prob"):
         NameSwap({"coke": ["red can", "cherry can"]}, prob=1.5)
+
+
+def test_the_name_augmentation_experiment_pairs_names_with_plain(tmp_path):
+    sys.path.insert(0, str(ROOT))
+    from experiments.language import CONDITIONS
+    from experiments.name_augmentation import NamesConfig, NamesRun
+
+    base = tmp_path / "base"
+    base.mkdir()
+    (base / "config.json").write_text("{}")
+    cfg = NamesConfig(out=str(tmp_path / "run"), results=str(tmp_path / "results"), base=str(base), dry_run=True,
+                      eval_seeds=[0, 1])
+    run = NamesRun(cfg)
+    run.execute()
+    train = [c for c in run.commands if "lerobot-train" in c]
+    assert len(train) == 2 and all(f"--policy.path={base}" in c and "mix_labeled" in c for c in train)
+    assert ["--policy.augment_names_file=" in c for c in train] == [False, True]
+    assert f"--policy.augment_names_file={DATA / 'object_names_train.tsv'}" in train[1]
+    # the same data and options but for the output folder
+    assert train[0].replace("train/plain", "train/names").split(" --job_name")[0] == train[1].split(" --job_name")[0]
+    dagger = [c for c in run.commands if " record " in c and "--policy " in c]
+    assert len(dagger) == 1 and f"--policy {base}" in dagger[0] and "--task all" in dagger[0]
+    language = [c for c in run.commands if "language.py" in c]
+    assert len(language) == 4 and all("--scale paper" in c for c in language)
+    errors = [c for c in run.commands if "modattn_data.eval.module_errors" in c]
+    assert len(errors) == 4 and sum("--synonyms" in c for c in errors) == 2
+    with pytest.raises(ConfigError, match="variants"):
+        NamesRun(NamesConfig(out=str(tmp_path / "x"), base=str(base), variants=["nope"]))
+    with pytest.raises(ConfigError, match="names-file"):
+        NamesRun(NamesConfig(out=str(tmp_path / "x"), base=str(base), names_file=str(tmp_path / "none.tsv")))
+
+    # the report from two policies' language runs: names wins episodes 0 and 1 alone, plain episode 2
+    cfg.dry_run, cfg.eval_seeds = False, [0]
+    run = NamesRun(cfg)
+    for v, wins in (("plain", {2, 3}), ("names", {0, 1, 3})):
+        out = run.language_dir(v, 0)
+        group = {"episodes": 4, "successes": len(wins), "success_rate": len(wins) / 4, "success_ci95": [0.1, 0.9],
+                 "LANG_acc": 1.0, "TAR3D_cm": 1.5, "tasks": {"pick": {"episodes": 4, "successes": len(wins)}}}
+        pair = {"all": {"only_first": 1, "only_second": 0, "both": 1, "neither": 2, "sign_test_p": 1.0}}
+        out.mkdir(parents=True)
+        (out / "language.json").write_text(json.dumps({"conditions": {c: group for c in CONDITIONS},
+                                                       "templates_vs_synonyms": pair}))
+        for c in CONDITIONS:
+            (out / c).mkdir()
+            eps = [{"index": i, "seed": 100 + i, "success": i in wins, "task": "pick", "target": "cube"} for i in range(4)]
+            (out / c / "results.json").write_text(json.dumps({"episodes": eps[::-1]}))
+    md, js = run.report()
+    data = json.loads(js.read_text())
+    assert data["names_vs_plain"]["synonyms"]["seed0"] == {"only_first": 1, "only_second": 2, "both": 1, "neither": 0,
+                                                           "sign_test_p": 1.0}
+    assert data["names_vs_plain"]["templates"]["pooled"]["only_second"] == 2
+    assert set(data["missing"]) == {f"heldout_module_errors_{v}{s}" for v in ("plain", "names") for s in ("", "_synonyms")}
+    text = md.read_text()
+    assert "| synonyms | seed0 | 1 | 1 | 2 | 0 | 1.000 |" in text and "Not run yet" in text
