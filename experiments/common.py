@@ -4,7 +4,8 @@
 * the options of compare.py and transfer.py that mean the same in both: `ScaledConfig`;
 * the pieces of their commands: `TRAIN_ENV` (the environment of every `lerobot-train`),
   `tracking_off()`, `json_list()`, `resume_train_cmd()` (`lerobot-train --resume` of an interrupted
-  training), `eval_cmd()` (`modattn-data eval`, resumed where an interrupted one left episodes);
+  training), `merge_cmd()` (`lerobot-edit-dataset`'s merge), `eval_cmd()` (`modattn-data eval`, resumed
+  where an interrupted one left episodes);
 * their steps and the record of what ran: `StepLog` runs each step (`modattn_data.runner.Step`) and
   keeps ``<out>/steps.json`` — per step its full command line, environment, wall time, end time and
   commit, a continued step's `--resume` command beside it;
@@ -12,8 +13,9 @@
   when it is of another evaluation), `task_table()` (its success per task), `paired()` (two
   evaluations episode by episode) and `sign_test()` (its discordant pairs), `module_errors_cm()`,
   `commands_section()` (the table of what ran), `shown_steps()`, `shown()`, `machine()`, `git_commit()`;
-* a script of steps (state_history.py, recipes.py): `StepsRun` (each command run and logged, or only
-  listed with ``--dry-run``; a recording resumed where it stopped) and `experiment_main()`.
+* a script of steps (state_history.py, recipes.py, name_augmentation.py): `StepsRun` (each command run
+  and logged, or only listed with ``--dry-run``; a recording resumed where it stopped; where its
+  trainings and their checkpoints are) and `experiment_main()`.
 """
 
 from __future__ import annotations
@@ -117,6 +119,16 @@ def resume_train_cmd(out_dir: Path, steps: int, lerobot_train: str) -> list[str]
         raise ConfigError(f"{out_dir} holds a training of {done} steps, not {steps}: pass the number of steps it "
                           f"was started with ({done}), or another --out")
     return [lerobot_train, f"--config_path={config}", "--resume=true"]
+
+
+def merge_cmd(repo_id: str, new_root: Path, roots: list[Path]) -> list[str]:
+    """``lerobot-edit-dataset --operation.type=merge`` of the datasets at `roots` (all of `repo_id`), in
+    that order, into `new_root`."""
+    from modattn_data.runner import bin_path
+
+    return [bin_path("lerobot-edit-dataset"), f"--new_repo_id={repo_id}", f"--new_root={new_root}",
+            "--operation.type=merge", f"--operation.repo_ids=[{', '.join([repo_id] * len(roots))}]",
+            f"--operation.roots=[{', '.join(map(str, roots))}]"]
 
 
 def eval_cmd(mdata: str, policy: Path, robot: str, *, episodes_per_task: int, seed: int, workers: int, device: str,
@@ -300,6 +312,15 @@ class StepsRun:
             self.commands.append(" ".join(full or cmd))
             return
         self.log.run(name, cmd, done, env, full)
+
+    def train_dir(self, name: str) -> Path:
+        return self.out / "train" / name
+
+    def policy_dir(self, name: str) -> Path:
+        """The last checkpoint of training `name`; ``base``: the script's ``--base`` checkpoint, where it has one."""
+        if name == "base" and getattr(self.cfg, "base", None):
+            return Path(self.cfg.base)
+        return self.train_dir(name) / "checkpoints" / "last" / "pretrained_model"
 
     def resumed_record(self, name: str, root: Path, cmd: list[str], done: Path | None) -> None:
         """Run the recording `cmd`, as `--resume` where an earlier run left shards or episodes in `root`."""

@@ -55,7 +55,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
 
-from experiments.common import TRAIN_ENV, StepLog, check_at_least, dataset_info, git_commit, machine, resume_train_cmd, shown, tracking_off  # noqa: E402
+from experiments.common import TRAIN_ENV, StepLog, check_at_least, dataset_info, git_commit, machine, merge_cmd, resume_train_cmd, shown, tracking_off  # noqa: E402
 from modattn_data.cli import echo, run_command  # noqa: E402
 from modattn_data.config import parse_config  # noqa: E402
 from modattn_data.contract import TASK_NAMES  # noqa: E402
@@ -289,11 +289,7 @@ class Experiment:
                 parts.append(fresh)
             if not (merged / "meta" / "info.json").exists():
                 parts = [self.current(part, k) for part in parts]
-            self.run(f"dagger_{k}_merge", [bin_path("lerobot-edit-dataset"), f"--new_repo_id={REPO_ID}",
-                                           f"--new_root={merged}", "--operation.type=merge",
-                                           f"--operation.repo_ids=[{', '.join([REPO_ID] * len(parts))}]",
-                                           f"--operation.roots=[{', '.join(map(str, parts))}]"],
-                     done=merged / "meta" / "info.json")
+            self.run(f"dagger_{k}_merge", merge_cmd(REPO_ID, merged, parts), done=merged / "meta" / "info.json")
             self.run(f"dagger_{k}_label", [self.mdata, "label", "--root", str(merged), "--out", str(lab)],
                      done=lab / "meta" / "info.json")
             out_dir = self.train_dir(f"dagger_{k}")

@@ -58,6 +58,7 @@ from experiments.common import (  # noqa: E402
     git_commit,
     experiment_main,
     machine,
+    merge_cmd,
     module_errors_cm,
     paired,
     resume_train_cmd,
@@ -175,12 +176,6 @@ class RecipesRun(StepsRun):
                      done=self.labeled[k] / "meta" / "info.json")
 
     # -- train -----------------------------------------------------------------------------------
-    def train_dir(self, name: str) -> Path:
-        return self.out / "train" / name
-
-    def policy_dir(self, name: str) -> Path:
-        return self.train_dir(name) / "checkpoints" / "last" / "pretrained_model"
-
     def train_cmd(self, name: str, data: Path, steps: int, episodes: list[int] | None = None,
                   start: Path | None = None) -> list[str]:
         """lerobot-train of `name`: from scratch (cpu_scale.py's base recipe), or on from `start`."""
@@ -229,10 +224,7 @@ class RecipesRun(StepsRun):
                                 self.record_cmd(self.dagger, c.dagger_episodes, c.dagger_seed, "--policy",
                                                 str(self.policy_dir("dart_dagger_1")), "--beta", str(c.dagger_beta)),
                                 self.dagger / "meta" / "info.json")
-            self.run("merge_dagger", [bin_path("lerobot-edit-dataset"), f"--new_repo_id={REPO_ID}",
-                                      f"--new_root={self.merged}", "--operation.type=merge",
-                                      f"--operation.repo_ids=[{REPO_ID}, {REPO_ID}]",
-                                      f"--operation.roots=[{self.data['dart']}, {self.dagger}]"],
+            self.run("merge_dagger", merge_cmd(REPO_ID, self.merged, [self.data["dart"], self.dagger]),
                      done=self.merged / "meta" / "info.json")
             self.run("label_dart_dagger", [self.mdata, "label", "--root", str(self.merged), "--out",
                                            str(self.merged_labeled)],

@@ -74,6 +74,7 @@ from experiments.common import (  # noqa: E402
     experiment_main,
     git_commit,
     machine,
+    merge_cmd,
     module_errors_cm,
     paired,
     resume_train_cmd,
@@ -200,20 +201,9 @@ class HistoryRun(StepsRun):
         self.run("label", [self.mdata, "label", "--root", str(self.data), "--out", str(self.labeled)],
                  done=self.labeled / "meta" / "info.json")
         if self.mixing:
-            self.run("merge", [bin_path("lerobot-edit-dataset"), f"--new_repo_id={REPO_ID}", f"--new_root={self.mix}",
-                               "--operation.type=merge", f"--operation.repo_ids=[{REPO_ID}, {REPO_ID}]",
-                               f"--operation.roots=[{self.data}, {self.dagger}]"],
-                     done=self.mix / "meta" / "info.json")
+            self.run("merge", merge_cmd(REPO_ID, self.mix, [self.data, self.dagger]), done=self.mix / "meta" / "info.json")
             self.run("label_mix", [self.mdata, "label", "--root", str(self.mix), "--out", str(self.mix_labeled)],
                      done=self.mix_labeled / "meta" / "info.json")
-
-    def train_dir(self, variant: str) -> Path:
-        return self.out / "train" / variant
-
-    def policy_dir(self, variant: str) -> Path:
-        if variant == "base":
-            return Path(self.cfg.base)
-        return self.train_dir(variant) / "checkpoints" / "last" / "pretrained_model"
 
     def train_cmd(self, variant: str) -> tuple[list[str], int]:
         c, out_dir = self.cfg, self.train_dir(variant)
