@@ -17,13 +17,16 @@ steps and the same seed, the two differing in one option:
   is swapped for another name of that object (`modattn_train.instruction_augment`). None of the file's
   new names shares a word outside the templates' with the synonym test or the free-form sentences, so
   both tests stay unseen;
-* ``base`` — with ``--variants base,...``, ``--base`` itself.
+* ``names_lang_frozen`` — ``names`` with LANG and the sentence token's projection frozen
+  (``--policy.freeze_modules=["LANG","LANGUAGE"]``): LANG stays what ``--base`` learnt on the
+  templates, while the modules after it see the swapped names;
+* ``base`` — ``--base`` itself (``--variants base plain ...``).
 
 Each variant plays experiments/language.py's three conditions (templates, free-form, synonyms; ``--scale
 paper``: 90 episodes each) on each of ``--eval-seeds``, and its offline module errors on
 ``--heldout-episodes`` held-out recorded episodes, as recorded and with the target named by a synonym
-(`modattn_data.eval.module_errors --synonyms`). The report pairs ``names`` with ``plain`` episode by
-episode in every condition (the same layouts and sentences; an exact sign test on the episodes one
+(`modattn_data.eval.module_errors --synonyms`). The report pairs each variant with ``plain`` episode
+by episode in every condition (the same layouts and sentences; an exact sign test on the episodes one
 of them won alone), per seed and pooled.
 
 Steps (``--step``: record, label, train, heldout, eval, report or all) are real commands, each logged
@@ -50,6 +53,7 @@ from experiments.common import (  # noqa: E402
     dataset_info,
     experiment_main,
     git_commit,
+    json_list,
     machine,
     merge_cmd,
     module_errors_cm,
@@ -66,7 +70,9 @@ from modattn_data.runner import bin_path  # noqa: E402
 
 REPO_ID = "modattn/panda_all"
 STEPS = ("record", "label", "train", "heldout", "eval", "report")
-VARIANTS = ("base", "plain", "names")
+VARIANTS = ("base", "plain", "names", "names_lang_frozen")
+# The modules a names_lang_frozen fine-tune keeps as --base has them: LANG and the sentence token's projection.
+FROZEN = ("LANG", "LANGUAGE")
 DATA = ROOT / "experiments" / "data"
 
 
@@ -164,8 +170,10 @@ class NamesRun(StepsRun):
                f"--num_workers={c.num_workers}", f"--save_freq={min(1000, steps)}",
                f"--log_freq={max(1, min(100, steps // 20))}", "--seed=0", f"--output_dir={self.train_dir(variant)}",
                f"--job_name=name_augmentation_{variant}"]
-        if variant == "names":
+        if variant.startswith("names"):
             cmd += [f"--policy.augment_names_file={c.names_file}", f"--policy.augment_names_prob={c.names_prob}"]
+        if variant == "names_lang_frozen":
+            cmd.append(f"--policy.freeze_modules={json_list(FROZEN)}")
         return cmd
 
     @property
@@ -227,24 +235,15 @@ class NamesRun(StepsRun):
                 for cond in CONDITIONS:
                     res = json.loads((self.language_dir(v, seed) / cond / "results.json").read_text())
                     episodes[(v, seed, cond)] = sorted(res["episodes"], key=lambda e: e["index"])
-        pairs = {}
-        if {"plain", "names"} <= set(c.variants):
-            for cond in CONDITIONS:
-                per_seed = {}
-                for seed in c.eval_seeds:
-                    if ("plain", seed, cond) in episodes and ("names", seed, cond) in episodes:
-                        per_seed[seed] = paired(episodes[("plain", seed, cond)], episodes[("names", seed, cond)])
-                if per_seed:
-                    pooled = {k: sum(p[k] for p in per_seed.values()) for k in next(iter(per_seed.values()))}
-                    pairs[cond] = {**{f"seed{s}": {**p, "sign_test_p": sign_test(p["only_first"], p["only_second"])}
-                                      for s, p in per_seed.items()},
-                                   "pooled": {**pooled, "sign_test_p": sign_test(pooled["only_first"], pooled["only_second"])}}
+        pairs = {v: against_plain(episodes, v, c.eval_seeds) for v in c.variants if v != "plain" and "plain" in c.variants}
         heldout = {}
         for v in c.variants:
-            for syn in (False, True):
+            for sentence, syn in (("recorded", False), ("synonyms", True)):
                 path = self.heldout_result(v, syn)
                 if path.exists():
-                    heldout[f"{v}{'_synonyms' if syn else ''}"] = module_errors_cm(path)
+                    m = json.loads(path.read_text())
+                    heldout.setdefault(v, {})[sentence] = {**module_errors_cm(path), "LANG_acc": m.get("LANG_acc"),
+                                                           "TAR2D_attn_peak_acc": m.get("TAR2D_attn_peak_acc")}
                 else:
                     missing.append(f"heldout_module_errors_{path.stem}")
         info = {k: dataset_info(p) for k, p in (("demos", self.demos), ("dagger", self.dagger))}
@@ -259,7 +258,7 @@ class NamesRun(StepsRun):
                                                  for cond, g in d["conditions"].items()},
                              "templates_vs_synonyms": d["templates_vs_synonyms"]}
                          for k, d in lang.items()},
-            "names_vs_plain": pairs, "heldout_module_errors": heldout, "missing": missing,
+            "against_plain": {v: p for v, p in pairs.items() if p}, "heldout_module_errors": heldout, "missing": missing,
             "steps": shown_steps(self.log.state, self.log.state.keys()),
         }
 
@@ -285,7 +284,24 @@ class NamesRun(StepsRun):
         return written
 
 
-LABELS = {"base": "the base checkpoint", "plain": "fine-tuned", "names": "fine-tuned, names swapped in training"}
+def against_plain(episodes: dict, variant: str, seeds: list[int]) -> dict:
+    """{condition: {"seed<S>": `paired()` of plain (first) and `variant` with the sign test's p, ...,
+    "pooled": the same over the seeds}} for the conditions both played; `episodes`: {(variant, seed,
+    condition): results.json episodes in index order}."""
+    out = {}
+    for cond in CONDITIONS:
+        per_seed = {s: paired(episodes[("plain", s, cond)], episodes[(variant, s, cond)]) for s in seeds
+                    if ("plain", s, cond) in episodes and (variant, s, cond) in episodes}
+        if per_seed:
+            pooled = {k: sum(p[k] for p in per_seed.values()) for k in next(iter(per_seed.values()))}
+            out[cond] = {**{f"seed{s}": p for s, p in per_seed.items()}, "pooled": pooled}
+            for p in out[cond].values():
+                p["sign_test_p"] = sign_test(p["only_first"], p["only_second"])
+    return out
+
+
+LABELS = {"base": "the base checkpoint", "plain": "fine-tuned", "names": "fine-tuned, names swapped in training",
+          "names_lang_frozen": "as names, LANG frozen"}
 
 
 def _pct(x: float | None) -> str:
@@ -324,24 +340,29 @@ def markdown(r: dict) -> str:
             variant, seed = key.rsplit("_seed", 1)
             a = d["templates_vs_synonyms"]["all"]
             lines.append(f"| {variant} | {seed} | {a['only_first']} | {a['only_second']} | {a['sign_test_p']:.3f} |")
-    if r["names_vs_plain"]:
-        lines += ["", "## names against plain, episode by episode", "",
-                  "The same episodes and sentences; sign test: two-sided exact, on the episodes one policy won alone.", "",
-                  "| condition | seeds | won by both | only plain | only names | by neither | sign test p |",
-                  "| --- | --- | --- | --- | --- | --- | --- |"]
-        for cond, per in r["names_vs_plain"].items():
-            for s, p in per.items():
-                lines.append(f"| {cond} | {s} | {p['both']} | {p['only_first']} | {p['only_second']} | {p['neither']} | "
-                             f"{p['sign_test_p']:.3f} |")
+    if r["against_plain"]:
+        lines += ["", "## Against plain, episode by episode", "",
+                  "Each policy against `plain` on the same episodes and sentences; sign test: two-sided exact, on the "
+                  "episodes one of the two won alone.", "",
+                  "| policy | condition | seeds | won by both | only plain | only the policy | by neither | sign test p |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for variant, conds in r["against_plain"].items():
+            for cond, per in conds.items():
+                for s, p in per.items():
+                    lines.append(f"| {variant} | {cond} | {s} | {p['both']} | {p['only_first']} | {p['only_second']} | "
+                                 f"{p['neither']} | {p['sign_test_p']:.3f} |")
     if r["heldout_module_errors"]:
         lines += ["", "## Offline module errors on held-out recorded episodes", "",
                   "`python -m modattn_data.eval.module_errors` on the same frames, the sentence as recorded and with the "
-                  "target named by a synonym (`--synonyms`).", "",
-                  "| policy | sentence | frames | TAR3D (cm) | EE3D (cm) | DISP (cm) |", "| --- | --- | --- | --- | --- | --- |"]
-        for key, m in r["heldout_module_errors"].items():
-            variant, _, syn = key.partition("_")
-            lines.append(f"| {variant} | {'synonym' if syn else 'as recorded'} | {m['frames']} | {_cm(m['TAR3D_cm'])} | "
-                         f"{_cm(m['EE3D_cm'])} | {_cm(m['DISP_cm'])} |")
+                  "target named by a synonym (`--synonyms`). LANG: the fraction of frames LANG names the target; TAR2D "
+                  "peak: of frames whose TAR2D attention peaks on the target's patch.", "",
+                  "| policy | sentence | frames | LANG | TAR2D peak | TAR3D (cm) | EE3D (cm) | DISP (cm) |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for variant, rows in r["heldout_module_errors"].items():
+            for sentence, m in rows.items():
+                lines.append(f"| {variant} | {sentence} | {m['frames']} | {_pct(m['LANG_acc'])} | "
+                             f"{_pct(m['TAR2D_attn_peak_acc'])} | {_cm(m['TAR3D_cm'])} | {_cm(m['EE3D_cm'])} | "
+                             f"{_cm(m['DISP_cm'])} |")
     return "\n".join(lines + commands_section(r["steps"], r["missing"]))
 
 

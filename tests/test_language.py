@@ -451,9 +451,13 @@ def test_the_name_augmentation_experiment_pairs_names_with_plain(tmp_path):
             (out / c / "results.json").write_text(json.dumps({"episodes": eps[::-1]}))
     md, js = run.report()
     data = json.loads(js.read_text())
-    assert data["names_vs_plain"]["synonyms"]["seed0"] == {"only_first": 1, "only_second": 2, "both": 1, "neither": 0,
-                                                           "sign_test_p": 1.0}
-    assert data["names_vs_plain"]["templates"]["pooled"]["only_second"] == 2
+    assert data["against_plain"]["names"]["synonyms"]["seed0"] == {"only_first": 1, "only_second": 2, "both": 1,
+                                                                   "neither": 0, "sign_test_p": 1.0}
+    assert data["against_plain"]["names"]["templates"]["pooled"]["only_second"] == 2
     assert set(data["missing"]) == {f"heldout_module_errors_{v}{s}" for v in ("plain", "names") for s in ("", "_synonyms")}
     text = md.read_text()
-    assert "| synonyms | seed0 | 1 | 1 | 2 | 0 | 1.000 |" in text and "Not run yet" in text
+    assert "| names | synonyms | seed0 | 1 | 1 | 2 | 0 | 1.000 |" in text and "Not run yet" in text
+    frozen = NamesRun(NamesConfig(out=str(tmp_path / "f"), base=str(base), dry_run=True, variants=["names_lang_frozen"]))
+    frozen.execute()
+    train = [c for c in frozen.commands if "lerobot-train" in c]
+    assert len(train) == 1 and '--policy.freeze_modules=["LANG","LANGUAGE"]' in train[0] and "augment_names_file" in train[0]
