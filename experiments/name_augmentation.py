@@ -9,9 +9,10 @@ still names the right object: the target is then placed worse (docs/results/lang
 experiment fine-tunes ``--base`` (default ``checkpoints/panda_small``) twice on the same data, the same
 steps and the same seed, the two differing in one option:
 
-* ``plain`` — the fine-tune as the shipped checkpoint was made (experiments/state_history.py's
-  ``mix_plain``): ``--episodes`` new demonstrations of all three tasks (``--noise dart``) merged with
-  ``--dagger-episodes`` episodes that ``--base`` drove while the reactive expert labelled every frame;
+* ``plain`` — the fine-tune that made the shipped checkpoint (experiments/state_history.py's
+  ``mix_plain``: the same steps, learning rate and DAgger share), here with demonstrations of all
+  three tasks where it had put-down only: ``--episodes`` new demonstrations (``--noise dart``) merged
+  with ``--dagger-episodes`` episodes that ``--base`` drove while the reactive expert labelled every frame;
 * ``names`` — the same with ``--policy.augment_names_file`` (default
   experiments/data/object_names_train.tsv, ``--names-prob``): in training each sentence's object name
   is swapped for another name of that object (`modattn_train.instruction_augment`). None of the file's
