@@ -7,6 +7,7 @@ and their checks. Not registered with LeRobot; `ModAttnConfig` and `BCZConfig` a
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import ClassVar
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -65,6 +66,7 @@ class ChunkPolicyConfig(PreTrainedConfig):
     # the same object. The names: a file of object<TAB>name lines (augment_names_file), read into
     # augment_names ({object: [names]}), which the saved config keeps, so that a checkpoint carries
     # them and a fine-tune from it swaps the same names (--policy.augment_names_prob=0 turns it off).
+    # Where the file exists it is read again, so a fine-tune may give another one.
     augment_names_file: str | None = None
     augment_names: dict[str, list[str]] | None = None
     augment_names_prob: float = 0.5
@@ -121,7 +123,8 @@ class ChunkPolicyConfig(PreTrainedConfig):
             raise ValueError(f"augment_colour must be in [0, 1); got {self.augment_colour}")
         if not 0.0 <= self.augment_names_prob <= 1.0:
             raise ValueError(f"augment_names_prob must be in [0, 1]; got {self.augment_names_prob}")
-        if self.augment_names_file and self.augment_names is None:
+        if self.augment_names_file and (self.augment_names is None or Path(self.augment_names_file).is_file()):
+            # the file when it is there (a fine-tune may name a new one), else the names a checkpoint saved
             from .instruction_augment import read_names_file
 
             self.augment_names = read_names_file(self.augment_names_file)

@@ -511,5 +511,9 @@ def test_name_augmentation_swaps_training_sentences_only(ds7, tmp_path):
                                            "bottle": ["green bottle", "olive vessel"]}
     assert loaded._name_swap is not None and loaded._name_swap.prob == 1.0
     assert _policy(ds7, augment_names=loaded.config.augment_names, augment_names_prob=0.0)[0]._name_swap is None
+    other = tmp_path / "other.tsv"
+    other.write_text("cube\tred cube\ncube\truby toy\n")
+    assert ModAttnConfig(augment_names=loaded.config.augment_names, augment_names_file=str(other)).augment_names == {
+        "cube": ["red cube", "ruby toy"]}  # a file given again (a fine-tune's option) wins over saved names
     with pytest.raises(ValueError, match="no such file"):
         ModAttnConfig(device="cpu", augment_names_file=str(names))
