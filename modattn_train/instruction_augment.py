@@ -29,7 +29,8 @@ LAYOUT = "object<TAB>name"
 
 def read_names_file(path: str, option: str = "--policy.augment_names_file") -> dict[str, list[str]]:
     """{object: its names in file order, duplicates dropped} of a names file (see the module doc);
-    ConfigError for a missing or malformed file, or an object with fewer than two names."""
+    ConfigError for a missing or malformed file, an object with fewer than two names, or a name
+    given to two objects."""
     groups: dict[str, list[str]] = {}
     for _, (obj, name) in tsv_rows(path, option, 2, LAYOUT):
         names = groups.setdefault(obj, [])
@@ -40,10 +41,11 @@ def read_names_file(path: str, option: str = "--policy.augment_names_file") -> d
 
 
 def check_names(groups: dict[str, list[str]], where: str) -> None:
-    """ConfigError when `groups` is empty, or gives an object fewer than two names, or one name to two objects."""
+    """ConfigError when `groups` is empty, or gives an object fewer than two names (case aside), or one
+    name to two objects."""
     if not groups:
         raise ConfigError(f"{where} has no names ({LAYOUT} lines); add at least two names of one object")
-    few = [obj for obj, names in groups.items() if len(set(names)) < 2]
+    few = [obj for obj, names in groups.items() if len({n.lower() for n in names}) < 2]
     if few:
         raise ConfigError(f"{where}: {', '.join(few)} {'has' if len(few) == 1 else 'have'} fewer than two names; "
                           "a name can only be swapped for another name of the same object")
@@ -70,8 +72,10 @@ class NameSwap:
     def swap(self, sentence: str, draw: float, pick: float) -> str:
         """`sentence` with its object's name replaced when `draw` < prob, by the other name at
         position ``floor(pick * count)`` of its group's other names (`draw`, `pick` in [0, 1))."""
+        if draw >= self.prob:
+            return sentence
         match = find_phrase(sentence, self._owner)
-        if match is None or draw >= self.prob:
+        if match is None:
             return sentence
         found = match.group(0).lower()
         others = [n for n in self.groups[self._owner[found]] if n.lower() != found]

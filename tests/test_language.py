@@ -395,8 +395,9 @@ def test_name_swap_keeps_the_object_and_the_casing(tmp_path):
     always = NameSwap({"coke": ["red can", "cherry can"]}, prob=1.0)
     assert always(["pick the red can", "pick the cherry can", "push it"]) == [
         "pick the cherry can", "pick the red can", "push it"]
-    with pytest.raises(ConfigError, match="fewer than two names"):
-        NameSwap({"coke": ["red can"]}, prob=0.5)
+    for one in (["red can"], ["red can", "Red Can"]):
+        with pytest.raises(ConfigError, match="fewer than two names"):
+            NameSwap({"coke": one}, prob=0.5)
     with pytest.raises(ConfigError, match="names both coke and pepsi"):
         read_names_file(str(_write(tmp_path / "twice.tsv", ["coke\tred can", "coke\tcan", "pepsi\tcan", "pepsi\tnavy can"])))
     with pytest.raises(ConfigError, match="expected 2 tab-separated columns object<TAB>name"):
