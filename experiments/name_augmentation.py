@@ -21,6 +21,10 @@ steps and the same seed, the two differing in one option:
 * ``names_lang_frozen`` — ``names`` with LANG and the sentence token's projection frozen
   (``--policy.freeze_modules=["LANG","LANGUAGE"]``): LANG stays what ``--base`` learnt on the
   templates, while the modules after it see the swapped names;
+* ``names_class_slots`` — ``names_lang_frozen`` with ``--policy.class_slots=true``: the modules after
+  LANG (TAR2D, CTRL) read an embedding of LANG's decoded class where they read its slot, so a name
+  that LANG decodes right reaches them as the class it names (`network.ClassEmbedding`); the report
+  also pairs it with ``names_lang_frozen``, the run it differs from in that option alone;
 * ``base`` — ``--base`` itself (``--variants base plain ...``).
 
 Each variant plays experiments/language.py's three conditions (templates, free-form, synonyms; ``--scale
@@ -71,7 +75,9 @@ from modattn_data.runner import bin_path  # noqa: E402
 
 REPO_ID = "modattn/panda_all"
 STEPS = ("record", "label", "train", "heldout", "eval", "report")
-VARIANTS = ("base", "plain", "names", "names_lang_frozen")
+VARIANTS = ("base", "plain", "names", "names_lang_frozen", "names_class_slots")
+# A variant paired, besides plain, with the variant it differs from in one option.
+NEAREST = {"names_class_slots": "names_lang_frozen"}
 # The modules a names_lang_frozen fine-tune keeps as --base has them: LANG and the sentence token's projection.
 FROZEN = ("LANG", "LANGUAGE")
 DATA = ROOT / "experiments" / "data"
@@ -173,8 +179,10 @@ class NamesRun(StepsRun):
                f"--job_name=name_augmentation_{variant}"]
         if variant.startswith("names"):
             cmd += [f"--policy.augment_names_file={c.names_file}", f"--policy.augment_names_prob={c.names_prob}"]
-        if variant == "names_lang_frozen":
+        if variant in ("names_lang_frozen", "names_class_slots"):
             cmd.append(f"--policy.freeze_modules={json_list(FROZEN)}")
+        if variant == "names_class_slots":
+            cmd.append("--policy.class_slots=true")
         return cmd
 
     @property
@@ -236,7 +244,9 @@ class NamesRun(StepsRun):
                 for cond in CONDITIONS:
                     res = json.loads((self.language_dir(v, seed) / cond / "results.json").read_text())
                     episodes[(v, seed, cond)] = sorted(res["episodes"], key=lambda e: e["index"])
-        pairs = {v: against_plain(episodes, v, c.eval_seeds) for v in c.variants if v != "plain" and "plain" in c.variants}
+        pairs = {v: against(episodes, "plain", v, c.eval_seeds) for v in c.variants if v != "plain" and "plain" in c.variants}
+        nearest = {v: {"reference": NEAREST[v], **against(episodes, NEAREST[v], v, c.eval_seeds)}
+                   for v in c.variants if NEAREST.get(v) in c.variants}
         heldout = {}
         for v in c.variants:
             for sentence, syn in (("recorded", False), ("synonyms", True)):
@@ -259,7 +269,8 @@ class NamesRun(StepsRun):
                                                  for cond, g in d["conditions"].items()},
                              "templates_vs_synonyms": d["templates_vs_synonyms"]}
                          for k, d in lang.items()},
-            "against_plain": {v: p for v, p in pairs.items() if p}, "heldout_module_errors": heldout, "missing": missing,
+            "against_plain": {v: p for v, p in pairs.items() if p},
+            "against_nearest": {v: p for v, p in nearest.items() if len(p) > 1}, "heldout_module_errors": heldout, "missing": missing,
             "steps": shown_steps(self.log.state, self.log.state.keys()),
         }
 
@@ -285,14 +296,14 @@ class NamesRun(StepsRun):
         return written
 
 
-def against_plain(episodes: dict, variant: str, seeds: list[int]) -> dict:
-    """{condition: {"seed<S>": `paired()` of plain (first) and `variant` with the sign test's p, ...,
-    "pooled": the same over the seeds}} for the conditions both played; `episodes`: {(variant, seed,
-    condition): results.json episodes in index order}."""
+def against(episodes: dict, reference: str, variant: str, seeds: list[int]) -> dict:
+    """{condition: {"seed<S>": `paired()` of `reference` (first) and `variant` with the sign test's p,
+    ..., "pooled": the same over the seeds}} for the conditions both played; `episodes`: {(variant,
+    seed, condition): results.json episodes in index order}."""
     out = {}
     for cond in CONDITIONS:
-        per_seed = {s: paired(episodes[("plain", s, cond)], episodes[(variant, s, cond)]) for s in seeds
-                    if ("plain", s, cond) in episodes and (variant, s, cond) in episodes}
+        per_seed = {s: paired(episodes[(reference, s, cond)], episodes[(variant, s, cond)]) for s in seeds
+                    if (reference, s, cond) in episodes and (variant, s, cond) in episodes}
         if per_seed:
             pooled = {k: sum(p[k] for p in per_seed.values()) for k in next(iter(per_seed.values()))}
             out[cond] = {**{f"seed{s}": p for s, p in per_seed.items()}, "pooled": pooled}
@@ -302,7 +313,8 @@ def against_plain(episodes: dict, variant: str, seeds: list[int]) -> dict:
 
 
 LABELS = {"base": "the base checkpoint", "plain": "fine-tuned", "names": "fine-tuned, names swapped in training",
-          "names_lang_frozen": "as names, LANG frozen"}
+          "names_lang_frozen": "as names, LANG frozen",
+          "names_class_slots": "as names, LANG frozen, later modules read LANG's decoded class"}
 
 
 def _pct(x: float | None) -> str:
@@ -352,6 +364,18 @@ def markdown(r: dict) -> str:
                 for s, p in per.items():
                     lines.append(f"| {variant} | {cond} | {s} | {p['both']} | {p['only_first']} | {p['only_second']} | "
                                  f"{p['neither']} | {p['sign_test_p']:.3f} |")
+    if r.get("against_nearest"):
+        lines += ["", "## Against the variant one option away, episode by episode", "",
+                  "| policy | against | condition | seeds | won by both | only the other | only the policy | by neither | "
+                  "sign test p |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for variant, conds in r["against_nearest"].items():
+            ref = conds["reference"]
+            for cond, per in conds.items():
+                if cond == "reference":
+                    continue
+                for s, p in per.items():
+                    lines.append(f"| {variant} | {ref} | {cond} | {s} | {p['both']} | {p['only_first']} | "
+                                 f"{p['only_second']} | {p['neither']} | {p['sign_test_p']:.3f} |")
     if r["heldout_module_errors"]:
         lines += ["", "## Offline module errors on held-out recorded episodes", "",
                   "`python -m modattn_data.eval.module_errors` on the same frames, the sentence as recorded and with the "

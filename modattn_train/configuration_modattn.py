@@ -116,6 +116,10 @@ class ModAttnConfig(ChunkPolicyConfig):
     curriculum_max_steps: int = 3000  # step budget of a stage: advance even without a plateau
     curriculum_window: int = 50  # steps per round when no held-out eval loss is available
 
+    # A classifier module (LANG) passes on its decoded class only: later modules read a learned
+    # embedding of its class probabilities in place of its slot (network.ClassEmbedding).
+    class_slots: bool = False
+
     # Proprioceptive history (modattn_train/state_history.py): frame offsets k (e.g. [5, 15, 30, 60]);
     # the proprioception token also encodes s_t - s_{t-k} for each. Empty: the current state only.
     state_history: list[int] = field(default_factory=list)

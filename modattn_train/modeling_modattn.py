@@ -111,7 +111,9 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
 
     config_class = ModAttnConfig
     name = "modattn"
-    optional_prefixes = ("net.history.",)  # its last layer starts at zero: the policy starts as the checkpoint
+    # parts a checkpoint may lack: the history's last layer starts at zero, so the policy starts as the
+    # checkpoint; class embeddings start from the first training frames' slots (network.ClassEmbedding)
+    optional_prefixes = ("net.history.", "net.class_embed.")
 
     def __init__(self, config: ModAttnConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
         super().__init__(config)
@@ -122,6 +124,12 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
         self.spec = HierarchySpec.from_dict(json.loads(config.hierarchy_json))
         self._check_modules(config.freeze_modules, "freeze_modules")
         self._check_modules(config.reinit_modules, "reinit_modules")
+        if config.class_slots and not any(m.target in (config.class_targets or []) for m in self.spec.modules):
+            raise ValueError(
+                "class_slots passes on a classifier module's decoded class, but no module of the hierarchy has an "
+                f"integer target (class targets: {config.class_targets}); drop --policy.class_slots or add such a "
+                "module (the paper's LANG -> label.target_index)"
+            )
 
         text = self._setup_inputs(config, dataset_stats)
         state_dim = config.robot_state_feature.shape[0]
@@ -234,7 +242,7 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
             return ["net.text_proj.", "text_encoder."]
         if name == "PROPRIO":
             return ["net.proprio.", "net.history."]
-        return [f"net.blocks.{name}.", f"net.decoders.{name}.", f"net.slots.{name}"]
+        return [f"net.blocks.{name}.", f"net.decoders.{name}.", f"net.slots.{name}", f"net.class_embed.{name}."]
 
     def _apply_freeze(self) -> None:
         prefixes = [p for n in self.config.freeze_modules for p in self._group_prefixes(n)]
@@ -369,13 +377,23 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
         return history_features(state, self._state_buffer.past().to(state.device, state.dtype))
 
     # -- forward ----------------------------------------------------------------------------------
-    def _encode(self, batch: dict, image: Tensor | None = None) -> dict:
+    def _encode(self, batch: dict, image: Tensor | None = None, labels: dict[str, Tensor] | None = None) -> dict:
         """Run the network on a preprocessed batch (its camera image, or `image` (B, 3, image_size,
         image_size) in its place). Returns ``slots`` {module: (B, D)}, ``attn`` {module: (B, heads, N)}
         (softmax over the N = G*G + 2 + M tokens: patches row-major, then language, proprio, the slots
-        in spec order) and ``outputs`` {module: decoded slot}."""
+        in spec order) and ``outputs`` {module: decoded slot}. `labels` (`_labels`, training): the
+        classifier labels that initialise ``class_slots`` embeddings not yet set."""
         img, lang, state = self._inputs(batch, image)
-        return self.net(img, lang, state, self._history(batch, state))
+        class_labels = None
+        if labels is not None and self.net.class_embeddings_incomplete:
+            class_labels = {}
+            for m in self.spec.modules:
+                if m.name in self.net.class_embed and m.target in labels:
+                    target = labels[m.target].reshape(-1).long()
+                    if VALID_KEY in labels:  # frames without labels carry no class
+                        target = torch.where(labels[VALID_KEY].reshape(-1) > 0.5, target, -1)
+                    class_labels[m.name] = target
+        return self.net(img, lang, state, self._history(batch, state), class_labels)
 
     def _labels(self, batch: dict, device) -> dict[str, Tensor]:
         """The ``label.*`` tensors the losses read, (B, dim) each: from the batch, else by the
@@ -485,7 +503,11 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
             img = self._image(batch)
             labels = self._labels(batch, img.device)
             img, labels = self.augment(img, labels)
-            out = self._encode(batch, image=img)
+            out = self._encode(batch, image=img, labels=labels)
+            losses, metrics = self.compute_losses(batch, out, labels)
+        elif self.training and self.net.class_embeddings_incomplete:
+            labels = self._labels(batch, batch[OBS_STATE].device)
+            out = self._encode(batch, labels=labels)
             losses, metrics = self.compute_losses(batch, out, labels)
         else:
             out = self._encode(batch)

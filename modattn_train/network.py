@@ -10,6 +10,10 @@ object LANG picked). A slot keeps its value after its layer, so it "stores the o
 (paper, App.). Each
 module owns its query/key/value projections, feed-forward and decoder, so a module can be frozen,
 re-initialised or transferred on its own.
+
+With ``class_slots``, a module with an integer target (LANG) passes on its decoded class only: the
+slot that later modules read, as a query input and as a key / value token, is `ClassEmbedding` of
+its class probabilities, while its own decoder reads the slot its block wrote.
 """
 
 from __future__ import annotations
@@ -139,6 +143,36 @@ class ModuleBlock(nn.Module):
         return slot, attn.squeeze(2)
 
 
+class ClassEmbedding(nn.Module):
+    """A classifier module's decoded class as the slot later modules read: probs (B, C) -> (B, D),
+    the probability-weighted mean of one learned vector per class (``weight`` (D, C)).
+
+    A column starts as the mean slot of its class over the first training frames that show the class
+    (`init_from`, like a codebook initialised from data), so a checkpoint fine-tuned with
+    ``class_slots`` starts near the vectors its later modules read before. ``ready`` (C,) marks the
+    initialised columns; it is saved with the checkpoint."""
+
+    def __init__(self, n_classes: int, dim: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(dim, n_classes) * 0.02)
+        self.register_buffer("ready", torch.zeros(n_classes, dtype=torch.bool))
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.ready.all())
+
+    @torch.no_grad()
+    def init_from(self, slot: Tensor, labels: Tensor) -> None:
+        """slot (B, D) the module's own slot; labels (B,) its class labels (< 0: unknown, skipped)."""
+        for k in labels[(labels >= 0) & (labels < self.ready.numel())].unique().tolist():
+            if not self.ready[k]:
+                self.weight[:, k] = slot[labels == k].mean(0).to(self.weight.dtype)
+                self.ready[k] = True
+
+    def forward(self, logits: Tensor) -> Tensor:
+        return logits.softmax(-1).to(self.weight.dtype) @ self.weight.t()
+
+
 class ModAttnNet(nn.Module):
     """Encoders, one `ModuleBlock` + register slot + decoder per module of the spec.
 
@@ -189,6 +223,11 @@ class ModAttnNet(nn.Module):
             else:
                 dec[m.name] = mlp(d, [cfg.decoder_hidden], label_dims[m.target])
         self.decoders = nn.ModuleDict(dec)
+        # class_slots: the slot later modules read from a classifier module (see ClassEmbedding)
+        self.class_embed = nn.ModuleDict(
+            {m.name: ClassEmbedding(n_classes, d) for m in spec.modules if m.target in class_targets}
+            if cfg.class_slots else {}
+        )
         self.layers = [
             [m for m in self.names if spec.layer_of(m) == layer] for layer in range(spec.num_layers)
         ]
@@ -207,13 +246,23 @@ class ModAttnNet(nn.Module):
         d = self.text_proj.out_features
         self.proprio = mlp(state_dim, hidden, d).to(self.text_proj.weight.device)
 
-    def forward(self, image: Tensor, lang: Tensor, state: Tensor, history: Tensor | None = None) -> dict:
+    @property
+    def class_embeddings_incomplete(self) -> bool:
+        """Whether some `ClassEmbedding` column still waits for its first training frames."""
+        return any(not e.complete for e in self.class_embed.values())
+
+    def forward(
+        self, image: Tensor, lang: Tensor, state: Tensor, history: Tensor | None = None,
+        class_labels: dict[str, Tensor] | None = None,
+    ) -> dict:
         """image (B, 3, S, S) normalised, S = image_size; lang (B, text_dim) the instruction's
         sentence embedding; state (B, state_dim) normalised joints; history (B, H * state_dim) the
         state's differences to its past (`state_history.history_features`), with ``state_history``
-        only. Returns
+        only; class_labels {module: (B,)} the class labels of ``class_slots`` modules, which
+        initialise their `ClassEmbedding` columns not yet set (training). Returns
 
-        * ``slots``: {module: (B, D)} each module's register slot after its layer;
+        * ``slots``: {module: (B, D)} each module's register slot after its layer, as the later
+          modules read it (with ``class_slots``, a classifier's `ClassEmbedding` of its decoded class);
         * ``attn``: {module: (B, heads, N)} its attention over the N = G*G + 2 + M key tokens
           ``[patches (row-major) | language | proprio | slots (spec order)]``;
         * ``outputs``: {module: (B, out)} its decoded slot (modules with a target only).
@@ -228,6 +277,7 @@ class ModAttnNet(nn.Module):
             prop_tok = prop_tok + self.history(history.to(prop_tok.dtype))[:, None]
         slots = {m: self.slots[m].expand(b, -1) for m in self.names}  # learned initial slots, (B, D) each
         attn: dict[str, Tensor] = {}
+        outputs: dict[str, Tensor] = {}
         named = {"language": lang_tok[:, 0], "proprio": prop_tok[:, 0]}
         for hosted in self.layers:
             # keys / values of this layer: (B, N, D); the slots as the earlier layers left them
@@ -243,6 +293,12 @@ class ModAttnNet(nn.Module):
                     if src is not None and inp not in (m,):
                         query = query + src
                 new[m], attn[m] = self.blocks[m](query, tokens)
+            for m in hosted:
+                if m in self.class_embed:  # decode the block's slot; pass on only the class
+                    outputs[m] = self.decoders[m](new[m])
+                    if class_labels is not None and m in class_labels:
+                        self.class_embed[m].init_from(new[m], class_labels[m].reshape(-1))
+                    new[m] = self.class_embed[m](outputs[m])
             slots.update(new)
-        outputs = {m: dec(slots[m]) for m, dec in self.decoders.items()}
+        outputs.update({m: dec(slots[m]) for m, dec in self.decoders.items() if m not in outputs})
         return {"slots": slots, "attn": attn, "outputs": outputs}

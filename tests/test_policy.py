@@ -517,3 +517,55 @@ def test_name_augmentation_swaps_training_sentences_only(ds7, tmp_path):
         "cube": ["red cube", "ruby toy"]}  # a file given again (a fine-tune's option) wins over saved names
     with pytest.raises(ValueError, match="no such file"):
         ModAttnConfig(device="cpu", augment_names_file=str(names))
+
+
+def test_class_slots_pass_on_only_the_decoded_class(ds7, tmp_path, caplog):
+    """--policy.class_slots: later modules read LANG's class embedding, not its slot; the embedding's
+    columns start as the first training frames' class means; a checkpoint without it fine-tunes with it."""
+    plain, pre, _ = _policy(ds7)
+    plain.save_pretrained(tmp_path / "plain")
+    cfg = ModAttnConfig.from_pretrained(tmp_path / "plain", cli_overrides=["--class_slots=true", '--freeze_modules=["LANG"]'])
+    cfg.device, cfg.pretrained_path = "cpu", tmp_path / "plain"
+    with caplog.at_level("WARNING"):
+        policy = make_policy(cfg, ds_meta=ds7.meta)  # lerobot-train --policy.path=plain --policy.class_slots=true
+    assert "missing" not in caplog.text
+    sd_plain = plain.state_dict()
+    for k, v in policy.state_dict().items():
+        assert k.startswith("net.class_embed.") or torch.equal(v, sd_plain[k]), k
+    embed = policy.net.class_embed["LANG"]
+    assert not embed.ready.any() and not embed.weight.requires_grad  # frozen with LANG
+    batch = pre(_batch(ds7, 24))
+    labels = policy._labels(batch, "cpu")["label.target_index"].reshape(-1)
+    written = []
+    hook = policy.net.blocks["LANG"].register_forward_hook(lambda mod, args, out: written.append(out[0].detach()))
+    policy.train()
+    loss, _ = policy.forward(batch)
+    hook.remove()
+    assert torch.isfinite(loss)
+    assert embed.ready.nonzero().flatten().tolist() == sorted(set(labels.tolist()))
+    for k in set(labels.tolist()):  # each column: the class's mean LANG slot in that first batch
+        assert torch.allclose(embed.weight[:, k], written[0][labels == k].mean(0), atol=1e-6)
+    policy.eval()
+    with torch.no_grad():
+        out = policy._encode(batch)
+    assert torch.allclose(out["slots"]["LANG"], embed(out["outputs"]["LANG"]))  # what the others read
+    # with LANG's logits fixed, LANG's own slot no longer reaches any other module
+    with torch.no_grad():
+        policy.net.decoders["LANG"][-1].weight.zero_()
+        before = policy._encode(batch)["outputs"]
+        policy.net.slots["LANG"].add_(1.0)
+        after = policy._encode(batch)["outputs"]
+    for m in before:
+        if m != "LANG":
+            assert torch.allclose(before[m], after[m], atol=1e-6), m
+    # the checkpoint keeps the embedding and which columns are set
+    policy.save_pretrained(tmp_path / "class")
+    loaded = ModAttnPolicy.from_pretrained(tmp_path / "class")
+    assert loaded.config.class_slots and torch.equal(loaded.net.class_embed["LANG"].ready, embed.ready)
+    assert torch.equal(loaded.net.class_embed["LANG"].weight, embed.weight)
+    no_classifier = {"modules": [
+        {"name": "EE2D", "inputs": ["image:ee", "proprio"], "target": "label.ee_uv"},
+        {"name": "EE3D", "inputs": ["EE2D"], "target": "label.ee_pos"},
+        {"name": "CTRL", "inputs": ["EE3D", "language"], "target": "action"}]}
+    with pytest.raises(ValueError, match="no module of the hierarchy has an integer target"):
+        _policy(ds7, class_slots=True, hierarchy_json=json.dumps(no_classifier))
