@@ -233,7 +233,7 @@ class NamesRun(StepsRun):
     # -- the report ------------------------------------------------------------------------------
     def collect(self) -> dict:
         c = self.cfg
-        lang, episodes, missing = {}, {}, []
+        lang, episodes, medians, missing = {}, {}, {}, []
         for seed in c.eval_seeds:
             for v in c.variants:
                 path = self.language_dir(v, seed) / "language.json"
@@ -244,6 +244,7 @@ class NamesRun(StepsRun):
                 for cond in CONDITIONS:
                     res = json.loads((self.language_dir(v, seed) / cond / "results.json").read_text())
                     episodes[(v, seed, cond)] = sorted(res["episodes"], key=lambda e: e["index"])
+                    medians[(f"{v}_seed{seed}", cond)] = median_tar3d(res["episodes"])
         pairs = {v: against(episodes, "plain", v, c.eval_seeds) for v in c.variants if v != "plain" and "plain" in c.variants}
         nearest = {v: {"reference": NEAREST[v], **against(episodes, NEAREST[v], v, c.eval_seeds)}
                    for v in c.variants if NEAREST.get(v) in c.variants}
@@ -264,9 +265,10 @@ class NamesRun(StepsRun):
             "names_prob": c.names_prob, "scale": c.scale, "eval_seeds": c.eval_seeds,
             "data": {k: {"episodes": i["total_episodes"], "frames": i["total_frames"]} if i else None
                      for k, i in info.items()},
-            "language": {k: {"conditions": {cond: {x: g[x] for x in ("episodes", "successes", "success_rate",
-                                                                      "success_ci95", "LANG_acc", "TAR3D_cm", "tasks")}
-                                                 for cond, g in d["conditions"].items()},
+            "language": {k: {"conditions": {cond: {**{x: g[x] for x in ("episodes", "successes", "success_rate",
+                                                                         "success_ci95", "LANG_acc", "TAR3D_cm", "tasks")},
+                                                   "TAR3D_cm_median": medians.get((k, cond))}
+                                            for cond, g in d["conditions"].items()},
                              "templates_vs_synonyms": d["templates_vs_synonyms"]}
                          for k, d in lang.items()},
             "against_plain": {v: p for v, p in pairs.items() if p},
@@ -294,6 +296,16 @@ class NamesRun(StepsRun):
                 {"record": self.record, "label": self.label, "train": self.train, "eval": self.evaluate,
                  "heldout": self.heldout_step}[name]()
         return written
+
+
+def median_tar3d(episodes: list[dict]) -> float | None:
+    """The median over episodes of each episode's closed-loop TAR3D (cm); None when none has one. A few
+    targets knocked far off dominate the mean, not the median."""
+    values = sorted(e["TAR3D_cm"] for e in episodes if e.get("TAR3D_cm") is not None)
+    if not values:
+        return None
+    mid = len(values) // 2
+    return values[mid] if len(values) % 2 else (values[mid - 1] + values[mid]) / 2
 
 
 def against(episodes: dict, reference: str, variant: str, seeds: list[int]) -> dict:
@@ -334,9 +346,10 @@ def markdown(r: dict) -> str:
              "## Closed loop", "",
              "Each policy plays experiments/language.py's conditions (the same episodes for every policy on a seed). "
              "Success with its Wilson 95% interval; LANG: the fraction of steps LANG names the target; TAR3D: closed-loop "
-             "mean (cm).", "",
-             "| policy | seed | condition | success | 95% interval | LANG | TAR3D (cm) | pick | push | putdown |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "mean and median over the episodes (cm).", "",
+             "| policy | seed | condition | success | 95% interval | LANG | TAR3D mean (cm) | TAR3D median (cm) | pick | "
+             "push | putdown |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for key, d in r["language"].items():
         variant, seed = key.rsplit("_seed", 1)
         for cond, g in d["conditions"].items():
@@ -345,7 +358,7 @@ def markdown(r: dict) -> str:
             lo, hi = g["success_ci95"]
             lines.append(f"| {variant} ({LABELS[variant]}) | {seed} | {cond} | {g['successes']}/{g['episodes']} "
                          f"({_pct(g['success_rate'])}) | {_pct(lo)}–{_pct(hi)} | {_pct(g['LANG_acc'])} | "
-                         f"{_cm(g['TAR3D_cm'])} | " + " | ".join(tasks) + " |")
+                         f"{_cm(g['TAR3D_cm'])} | {_cm(g.get('TAR3D_cm_median'))} | " + " | ".join(tasks) + " |")
     if r["language"]:
         lines += ["", "Synonyms against templates within each policy (paired episodes; sign test on the discordant ones):", "",
                   "| policy | seed | only with the template | only with the synonym | sign test p |", "| --- | --- | --- | --- | --- |"]

@@ -448,13 +448,15 @@ def test_the_name_augmentation_experiment_pairs_names_with_plain(tmp_path):
                                                        "templates_vs_synonyms": pair}))
         for c in CONDITIONS:
             (out / c).mkdir()
-            eps = [{"index": i, "seed": 100 + i, "success": i in wins, "task": "pick", "target": "cube"} for i in range(4)]
+            eps = [{"index": i, "seed": 100 + i, "success": i in wins, "task": "pick", "target": "cube",
+                    "TAR3D_cm": [1.0, 2.0, 30.0, None][i]} for i in range(4)]
             (out / c / "results.json").write_text(json.dumps({"episodes": eps[::-1]}))
     md, js = run.report()
     data = json.loads(js.read_text())
     assert data["against_plain"]["names"]["synonyms"]["seed0"] == {"only_first": 1, "only_second": 2, "both": 1,
                                                                    "neither": 0, "sign_test_p": 1.0}
     assert data["against_plain"]["names"]["templates"]["pooled"]["only_second"] == 2
+    assert data["language"]["names_seed0"]["conditions"]["synonyms"]["TAR3D_cm_median"] == 2.0  # of 1, 2 and 30
     assert set(data["missing"]) == {f"heldout_module_errors_{v}{s}" for v in ("plain", "names") for s in ("", "_synonyms")}
     text = md.read_text()
     assert "| names | synonyms | seed0 | 1 | 1 | 2 | 0 | 1.000 |" in text and "Not run yet" in text
