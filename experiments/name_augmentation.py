@@ -21,10 +21,11 @@ steps and the same seed, the two differing in one option:
 * ``names_lang_frozen`` — ``names`` with LANG and the sentence token's projection frozen
   (``--policy.freeze_modules=["LANG","LANGUAGE"]``): LANG stays what ``--base`` learnt on the
   templates, while the modules after it see the swapped names;
-* ``names_class_slots`` — ``names_lang_frozen`` with ``--policy.class_slots=true``: the modules after
-  LANG (TAR2D, CTRL) read an embedding of LANG's decoded class where they read its slot, so a name
-  that LANG decodes right reaches them as the class it names (`network.ClassEmbedding`); the report
-  also pairs it with ``names_lang_frozen``, the run it differs from in that option alone;
+* ``names_class_tar`` — ``names_lang_frozen`` with ``--policy.class_readers=["TAR2D","TAR3D"]``: the
+  target's modules read an embedding of LANG's decoded class where they read its slot, so a name
+  that LANG decodes right reaches them as the object it names (`network.ClassEmbedding`); CTRL still
+  reads LANG's slot, which also carries the task. The report also pairs it with
+  ``names_lang_frozen``, the run it differs from in that option alone;
 * ``base`` — ``--base`` itself (``--variants base plain ...``).
 
 Each variant plays experiments/language.py's three conditions (templates, free-form, synonyms; ``--scale
@@ -75,9 +76,11 @@ from modattn_data.runner import bin_path  # noqa: E402
 
 REPO_ID = "modattn/panda_all"
 STEPS = ("record", "label", "train", "heldout", "eval", "report")
-VARIANTS = ("base", "plain", "names", "names_lang_frozen", "names_class_slots")
+VARIANTS = ("base", "plain", "names", "names_lang_frozen", "names_class_tar")
 # A variant paired, besides plain, with the variant it differs from in one option.
-NEAREST = {"names_class_slots": "names_lang_frozen"}
+NEAREST = {"names_class_tar": "names_lang_frozen"}
+# The modules that names_class_tar lets read LANG as its decoded class.
+CLASS_READERS = ("TAR2D", "TAR3D")
 # The modules a names_lang_frozen fine-tune keeps as --base has them: LANG and the sentence token's projection.
 FROZEN = ("LANG", "LANGUAGE")
 DATA = ROOT / "experiments" / "data"
@@ -179,10 +182,10 @@ class NamesRun(StepsRun):
                f"--job_name=name_augmentation_{variant}"]
         if variant.startswith("names"):
             cmd += [f"--policy.augment_names_file={c.names_file}", f"--policy.augment_names_prob={c.names_prob}"]
-        if variant in ("names_lang_frozen", "names_class_slots"):
+        if variant in ("names_lang_frozen", "names_class_tar"):
             cmd.append(f"--policy.freeze_modules={json_list(FROZEN)}")
-        if variant == "names_class_slots":
-            cmd.append("--policy.class_slots=true")
+        if variant == "names_class_tar":
+            cmd.append(f"--policy.class_readers={json_list(CLASS_READERS)}")
         return cmd
 
     @property
@@ -326,7 +329,7 @@ def against(episodes: dict, reference: str, variant: str, seeds: list[int]) -> d
 
 LABELS = {"base": "the base checkpoint", "plain": "fine-tuned", "names": "fine-tuned, names swapped in training",
           "names_lang_frozen": "as names, LANG frozen",
-          "names_class_slots": "as names, LANG frozen, later modules read LANG's decoded class"}
+          "names_class_tar": "as names, LANG frozen, TAR2D and TAR3D read LANG's decoded class"}
 
 
 def _pct(x: float | None) -> str:

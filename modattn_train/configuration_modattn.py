@@ -116,9 +116,9 @@ class ModAttnConfig(ChunkPolicyConfig):
     curriculum_max_steps: int = 3000  # step budget of a stage: advance even without a plateau
     curriculum_window: int = 50  # steps per round when no held-out eval loss is available
 
-    # A classifier module (LANG) passes on its decoded class only: later modules read a learned
-    # embedding of its class probabilities in place of its slot (network.ClassEmbedding).
-    class_slots: bool = False
+    # Modules that read a classifier parent (LANG) as its decoded class only: a learned embedding of
+    # its class probabilities in place of its slot, in their query and keys (network.ClassEmbedding).
+    class_readers: list[str] = field(default_factory=list)
 
     # Proprioceptive history (modattn_train/state_history.py): frame offsets k (e.g. [5, 15, 30, 60]);
     # the proprioception token also encodes s_t - s_{t-k} for each. Empty: the current state only.

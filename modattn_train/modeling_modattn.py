@@ -124,12 +124,7 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
         self.spec = HierarchySpec.from_dict(json.loads(config.hierarchy_json))
         self._check_modules(config.freeze_modules, "freeze_modules")
         self._check_modules(config.reinit_modules, "reinit_modules")
-        if config.class_slots and not any(m.target in (config.class_targets or []) for m in self.spec.modules):
-            raise ValueError(
-                "class_slots passes on a classifier module's decoded class, but no module of the hierarchy has an "
-                f"integer target (class targets: {config.class_targets}); drop --policy.class_slots or add such a "
-                "module (the paper's LANG -> label.target_index)"
-            )
+        self._check_class_readers(config.class_readers)
 
         text = self._setup_inputs(config, dataset_stats)
         state_dim = config.robot_state_feature.shape[0]
@@ -234,6 +229,17 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
         bad = [n for n in names if n not in valid]
         if bad:
             raise ValueError(f"{option}: unknown module(s) {bad}; valid: {sorted(valid)}")
+
+    def _check_class_readers(self, readers: list[str]) -> None:
+        """Each reader must come after a classifier module (one with an integer target) in the hierarchy."""
+        layers = [self.spec.layer_of(m.name) for m in self.spec.modules if m.target in self.config.class_targets]
+        valid = [m for m in self.spec.module_names if layers and self.spec.layer_of(m) > min(layers)]
+        bad = [r for r in readers if r not in valid]
+        if bad:
+            raise ValueError(
+                f"class_readers: {bad} come after no classifier module (one with an integer target, e.g. LANG -> "
+                f"label.target_index); the modules that can read one as its class: {valid or 'none in this hierarchy'}"
+            )
 
     def _group_prefixes(self, name: str) -> list[str]:
         if name == "VISION":
@@ -382,7 +388,7 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
         image_size) in its place). Returns ``slots`` {module: (B, D)}, ``attn`` {module: (B, heads, N)}
         (softmax over the N = G*G + 2 + M tokens: patches row-major, then language, proprio, the slots
         in spec order) and ``outputs`` {module: decoded slot}. `labels` (`_labels`, training): the
-        classifier labels that initialise ``class_slots`` embeddings not yet set."""
+        classifier labels that initialise ``class_readers``' class embeddings not yet set."""
         img, lang, state = self._inputs(batch, image)
         class_labels = None
         if labels is not None and self.net.class_embeddings_incomplete:

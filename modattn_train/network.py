@@ -11,9 +11,11 @@ object LANG picked). A slot keeps its value after its layer, so it "stores the o
 module owns its query/key/value projections, feed-forward and decoder, so a module can be frozen,
 re-initialised or transferred on its own.
 
-With ``class_slots``, a module with an integer target (LANG) passes on its decoded class only: the
-slot that later modules read, as a query input and as a key / value token, is `ClassEmbedding` of
-its class probabilities, while its own decoder reads the slot its block wrote.
+A module named in ``class_readers`` sees the classifier modules of earlier layers (those with an
+integer target: LANG) through their decoded class only: in its query (where it declares them as
+inputs) and among its keys / values, a classifier's slot is replaced by `ClassEmbedding` of the
+classifier's class probabilities. Every other module, and the
+classifier's own decoder, read the slot the classifier's block wrote.
 """
 
 from __future__ import annotations
@@ -144,12 +146,12 @@ class ModuleBlock(nn.Module):
 
 
 class ClassEmbedding(nn.Module):
-    """A classifier module's decoded class as the slot later modules read: probs (B, C) -> (B, D),
-    the probability-weighted mean of one learned vector per class (``weight`` (D, C)).
+    """A classifier module's decoded class, as the ``class_readers`` read it: logits (B, C) -> (B, D),
+    the softmax-weighted mean of one learned vector per class (``weight`` (D, C)).
 
     A column starts as the mean slot of its class over the first training frames that show the class
     (`init_from`, like a codebook initialised from data), so a checkpoint fine-tuned with
-    ``class_slots`` starts near the vectors its later modules read before. ``ready`` (C,) marks the
+    ``class_readers`` starts near the vectors those modules read before. ``ready`` (C,) marks the
     initialised columns; it is saved with the checkpoint."""
 
     def __init__(self, n_classes: int, dim: int):
@@ -223,10 +225,12 @@ class ModAttnNet(nn.Module):
             else:
                 dec[m.name] = mlp(d, [cfg.decoder_hidden], label_dims[m.target])
         self.decoders = nn.ModuleDict(dec)
-        # class_slots: the slot later modules read from a classifier module (see ClassEmbedding)
+        # class_readers: {reader: the classifiers of earlier layers, which it reads as their decoded
+        # class} and one ClassEmbedding per classifier read so
+        classifiers = [m.name for m in spec.modules if m.target in class_targets]
+        self.class_reads = {r: [c for c in classifiers if spec.layer_of(c) < spec.layer_of(r)] for r in cfg.class_readers}
         self.class_embed = nn.ModuleDict(
-            {m.name: ClassEmbedding(n_classes, d) for m in spec.modules if m.target in class_targets}
-            if cfg.class_slots else {}
+            {c: ClassEmbedding(n_classes, d) for c in self.names if any(c in v for v in self.class_reads.values())}
         )
         self.layers = [
             [m for m in self.names if spec.layer_of(m) == layer] for layer in range(spec.num_layers)
@@ -258,11 +262,13 @@ class ModAttnNet(nn.Module):
         """image (B, 3, S, S) normalised, S = image_size; lang (B, text_dim) the instruction's
         sentence embedding; state (B, state_dim) normalised joints; history (B, H * state_dim) the
         state's differences to its past (`state_history.history_features`), with ``state_history``
-        only; class_labels {module: (B,)} the class labels of ``class_slots`` modules, which
-        initialise their `ClassEmbedding` columns not yet set (training). Returns
+        only; class_labels {classifier: (B,)} the class labels of the classifiers that
+        ``class_readers`` read, which initialise their `ClassEmbedding` columns not yet set
+        (training). Returns
 
-        * ``slots``: {module: (B, D)} each module's register slot after its layer, as the later
-          modules read it (with ``class_slots``, a classifier's `ClassEmbedding` of its decoded class);
+        * ``slots``: {module: (B, D)} each module's register slot after its layer;
+        * ``classes``: {classifier: (B, D)} the `ClassEmbedding` of the classifiers the
+          ``class_readers`` read (what those read in the classifier's place);
         * ``attn``: {module: (B, heads, N)} its attention over the N = G*G + 2 + M key tokens
           ``[patches (row-major) | language | proprio | slots (spec order)]``;
         * ``outputs``: {module: (B, out)} its decoded slot (modules with a target only).
@@ -279,6 +285,7 @@ class ModAttnNet(nn.Module):
         attn: dict[str, Tensor] = {}
         outputs: dict[str, Tensor] = {}
         named = {"language": lang_tok[:, 0], "proprio": prop_tok[:, 0]}
+        classes: dict[str, Tensor] = {}
         for hosted in self.layers:
             # keys / values of this layer: (B, N, D); the slots as the earlier layers left them
             tokens = torch.cat([img_tok, lang_tok, prop_tok, torch.stack([slots[m] for m in self.names], 1)], 1)
@@ -287,18 +294,23 @@ class ModAttnNet(nn.Module):
                 # the query is conditioned on the module's declared non-image inputs (its parents'
                 # slots, language, proprio): without this a slot's query is a constant and e.g. TAR2D
                 # could not look for the object that LANG picked
+                seen = {**slots, **{c: classes[c] for c in self.class_reads.get(m, [])}}
                 query = slots[m]
                 for inp in self.spec.module(m).inputs:
-                    src = named.get(inp, slots.get(inp))
+                    src = named.get(inp, seen.get(inp))
                     if src is not None and inp not in (m,):
                         query = query + src
-                new[m], attn[m] = self.blocks[m](query, tokens)
-            for m in hosted:
-                if m in self.class_embed:  # decode the block's slot; pass on only the class
-                    outputs[m] = self.decoders[m](new[m])
-                    if class_labels is not None and m in class_labels:
-                        self.class_embed[m].init_from(new[m], class_labels[m].reshape(-1))
-                    new[m] = self.class_embed[m](outputs[m])
+                keys = tokens
+                if m in self.class_reads:  # the classifiers' slots replaced by their decoded class
+                    keys = torch.cat([tokens[:, : self.token_index(self.names[0])],
+                                      torch.stack([seen[n] for n in self.names], 1)], 1)
+                new[m], attn[m] = self.blocks[m](query, keys)
             slots.update(new)
+            for c in hosted:
+                if c in self.class_embed:
+                    outputs[c] = self.decoders[c](slots[c])
+                    if class_labels is not None and c in class_labels:
+                        self.class_embed[c].init_from(slots[c], class_labels[c].reshape(-1))
+                    classes[c] = self.class_embed[c](outputs[c])
         outputs.update({m: dec(slots[m]) for m, dec in self.decoders.items() if m not in outputs})
-        return {"slots": slots, "attn": attn, "outputs": outputs}
+        return {"slots": slots, "classes": classes, "attn": attn, "outputs": outputs}

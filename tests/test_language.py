@@ -464,15 +464,15 @@ def test_the_name_augmentation_experiment_pairs_names_with_plain(tmp_path):
     frozen.execute()
     train = [c for c in frozen.commands if "lerobot-train" in c]
     assert len(train) == 1 and '--policy.freeze_modules=["LANG","LANGUAGE"]' in train[0] and "augment_names_file" in train[0]
-    slots = NamesRun(NamesConfig(out=str(tmp_path / "s"), base=str(base), dry_run=True, variants=["names_class_slots"]))
+    slots = NamesRun(NamesConfig(out=str(tmp_path / "s"), base=str(base), dry_run=True, variants=["names_class_tar"]))
     slots.execute()
     train = [c for c in slots.commands if "lerobot-train" in c]
-    assert len(train) == 1 and "--policy.class_slots=true" in train[0] and '["LANG","LANGUAGE"]' in train[0]
+    assert len(train) == 1 and '--policy.class_readers=["TAR2D","TAR3D"]' in train[0] and '["LANG","LANGUAGE"]' in train[0]
 
-    # names_class_slots is also paired with names_lang_frozen, the run one option away
-    cfg.variants = ["plain", "names_lang_frozen", "names_class_slots"]
+    # names_class_tar is also paired with names_lang_frozen, the run one option away
+    cfg.variants = ["plain", "names_lang_frozen", "names_class_tar"]
     run = NamesRun(cfg)
-    for v, wins in (("names_lang_frozen", {0}), ("names_class_slots", {1, 2})):
+    for v, wins in (("names_lang_frozen", {0}), ("names_class_tar", {1, 2})):
         out = run.language_dir(v, 0)
         out.mkdir(parents=True)
         (out / "language.json").write_text(run.language_dir("plain", 0).joinpath("language.json").read_text())
@@ -482,7 +482,7 @@ def test_the_name_augmentation_experiment_pairs_names_with_plain(tmp_path):
             (out / c / "results.json").write_text(json.dumps({"episodes": eps}))
     md, js = run.report()
     data = json.loads(js.read_text())
-    near = data["against_nearest"]["names_class_slots"]
-    assert near["reference"] == "names_lang_frozen" and list(data["against_nearest"]) == ["names_class_slots"]
+    near = data["against_nearest"]["names_class_tar"]
+    assert near["reference"] == "names_lang_frozen" and list(data["against_nearest"]) == ["names_class_tar"]
     assert near["synonyms"]["seed0"] == {"only_first": 1, "only_second": 2, "both": 0, "neither": 1, "sign_test_p": 1.0}
-    assert "| names_class_slots | names_lang_frozen | synonyms | seed0 | 0 | 1 | 2 | 1 | 1.000 |" in md.read_text()
+    assert "| names_class_tar | names_lang_frozen | synonyms | seed0 | 0 | 1 | 2 | 1 | 1.000 |" in md.read_text()

@@ -519,15 +519,17 @@ def test_name_augmentation_swaps_training_sentences_only(ds7, tmp_path):
         ModAttnConfig(device="cpu", augment_names_file=str(names))
 
 
-def test_class_slots_pass_on_only_the_decoded_class(ds7, tmp_path, caplog):
-    """--policy.class_slots: later modules read LANG's class embedding, not its slot; the embedding's
-    columns start as the first training frames' class means; a checkpoint without it fine-tunes with it."""
+def test_class_readers_see_only_the_decoded_class(ds7, tmp_path, caplog):
+    """--policy.class_readers: the named modules read LANG's class embedding, not its slot; the
+    embedding's columns start as the first training frames' class means; a checkpoint without it
+    fine-tunes with it."""
     plain, pre, _ = _policy(ds7)
     plain.save_pretrained(tmp_path / "plain")
-    cfg = ModAttnConfig.from_pretrained(tmp_path / "plain", cli_overrides=["--class_slots=true", '--freeze_modules=["LANG"]'])
+    cfg = ModAttnConfig.from_pretrained(tmp_path / "plain", cli_overrides=['--class_readers=["TAR2D","TAR3D"]',
+                                                                             '--freeze_modules=["LANG"]'])
     cfg.device, cfg.pretrained_path = "cpu", tmp_path / "plain"
     with caplog.at_level("WARNING"):
-        policy = make_policy(cfg, ds_meta=ds7.meta)  # lerobot-train --policy.path=plain --policy.class_slots=true
+        policy = make_policy(cfg, ds_meta=ds7.meta)  # lerobot-train --policy.path=plain --policy.class_readers=[...]
     assert "missing" not in caplog.text
     sd_plain = plain.state_dict()
     for k, v in policy.state_dict().items():
@@ -548,24 +550,28 @@ def test_class_slots_pass_on_only_the_decoded_class(ds7, tmp_path, caplog):
     policy.eval()
     with torch.no_grad():
         out = policy._encode(batch)
-    assert torch.allclose(out["slots"]["LANG"], embed(out["outputs"]["LANG"]))  # what the others read
-    # with LANG's logits fixed, LANG's own slot no longer reaches any other module
+    assert torch.allclose(out["classes"]["LANG"], embed(out["outputs"]["LANG"]))  # what the readers read
+    # with LANG's logits fixed, LANG's own slot no longer reaches the readers (nor the modules before
+    # them), but still reaches the modules that read it as a slot
     with torch.no_grad():
         policy.net.decoders["LANG"][-1].weight.zero_()
         before = policy._encode(batch)["outputs"]
         policy.net.slots["LANG"].add_(1.0)
         after = policy._encode(batch)["outputs"]
-    for m in before:
-        if m != "LANG":
-            assert torch.allclose(before[m], after[m], atol=1e-6), m
+    for m in ("EE2D", "TAR2D", "EE3D", "TAR3D"):
+        assert torch.allclose(before[m], after[m], atol=1e-6), m
+    assert not torch.allclose(before["CTRL"], after["CTRL"], atol=1e-4)
     # the checkpoint keeps the embedding and which columns are set
     policy.save_pretrained(tmp_path / "class")
     loaded = ModAttnPolicy.from_pretrained(tmp_path / "class")
-    assert loaded.config.class_slots and torch.equal(loaded.net.class_embed["LANG"].ready, embed.ready)
+    assert loaded.config.class_readers == ["TAR2D", "TAR3D"]
+    assert torch.equal(loaded.net.class_embed["LANG"].ready, embed.ready)
     assert torch.equal(loaded.net.class_embed["LANG"].weight, embed.weight)
     no_classifier = {"modules": [
         {"name": "EE2D", "inputs": ["image:ee", "proprio"], "target": "label.ee_uv"},
         {"name": "EE3D", "inputs": ["EE2D"], "target": "label.ee_pos"},
         {"name": "CTRL", "inputs": ["EE3D", "language"], "target": "action"}]}
-    with pytest.raises(ValueError, match="no module of the hierarchy has an integer target"):
-        _policy(ds7, class_slots=True, hierarchy_json=json.dumps(no_classifier))
+    with pytest.raises(ValueError, match="none in this hierarchy"):
+        _policy(ds7, class_readers=["EE3D"], hierarchy_json=json.dumps(no_classifier))
+    with pytest.raises(ValueError, match=r"\['LANG'\] come after no classifier.*'TAR2D'"):
+        _policy(ds7, class_readers=["LANG"])
