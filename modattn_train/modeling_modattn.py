@@ -399,7 +399,7 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
                     if VALID_KEY in labels:  # frames without labels carry no class
                         target = torch.where(labels[VALID_KEY].reshape(-1) > 0.5, target, -1)
                     class_labels[m.name] = target
-        return self.net(img, lang, state, self._history(batch, state), class_labels)
+        return self.net(img, lang, state, self._history(batch, state), class_labels=class_labels)
 
     def _labels(self, batch: dict, device) -> dict[str, Tensor]:
         """The ``label.*`` tensors the losses read, (B, dim) each: from the batch, else by the

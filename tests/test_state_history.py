@@ -40,9 +40,9 @@ class Spy:
     def __init__(self, net):
         self.net, self.histories = net, []
 
-    def __call__(self, img, lang, state, history=None):
+    def __call__(self, img, lang, state, history=None, **kwargs):
         self.histories.append(None if history is None else history.clone())
-        return self.net.__class__.forward(self.net, img, lang, state, history)
+        return self.net.__class__.forward(self.net, img, lang, state, history, **kwargs)
 
 
 def _frames(ds, episode):
