@@ -340,6 +340,13 @@ def _cm(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.2f}"
 
 
+def _pair_rows(first: list[str], conds: dict) -> list[str]:
+    """Table rows of `against()`'s result: the `first` cells, then condition, seeds and the counts."""
+    return ["| " + " | ".join([*first, cond, s, *(str(p[k]) for k in ("both", "only_first", "only_second", "neither")),
+                               f"{p['sign_test_p']:.3f}"]) + " |"
+            for cond, per in conds.items() for s, p in per.items()]
+
+
 def markdown(r: dict) -> str:
     lines = ["# Object names: fine-tuning with and without name augmentation", "",
              f"Written by `{r['written_by'].strip()}` (commit {r['commit']}, {r['machine']}). Base: `{r['base']}`; "
@@ -376,22 +383,13 @@ def markdown(r: dict) -> str:
                   "| policy | condition | seeds | won by both | only plain | only the policy | by neither | sign test p |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for variant, conds in r["against_plain"].items():
-            for cond, per in conds.items():
-                for s, p in per.items():
-                    lines.append(f"| {variant} | {cond} | {s} | {p['both']} | {p['only_first']} | {p['only_second']} | "
-                                 f"{p['neither']} | {p['sign_test_p']:.3f} |")
+            lines += _pair_rows([variant], conds)
     if r.get("against_nearest"):
         lines += ["", "## Against the variant one option away, episode by episode", "",
                   "| policy | against | condition | seeds | won by both | only the other | only the policy | by neither | "
                   "sign test p |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for variant, conds in r["against_nearest"].items():
-            ref = conds["reference"]
-            for cond, per in conds.items():
-                if cond == "reference":
-                    continue
-                for s, p in per.items():
-                    lines.append(f"| {variant} | {ref} | {cond} | {s} | {p['both']} | {p['only_first']} | "
-                                 f"{p['only_second']} | {p['neither']} | {p['sign_test_p']:.3f} |")
+            lines += _pair_rows([variant, conds["reference"]], {c: v for c, v in conds.items() if c != "reference"})
     if r["heldout_module_errors"]:
         lines += ["", "## Offline module errors on held-out recorded episodes", "",
                   "`python -m modattn_data.eval.module_errors` on the same frames, the sentence as recorded and with the "

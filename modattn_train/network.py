@@ -14,8 +14,8 @@ re-initialised or transferred on its own.
 A module named in ``class_readers`` sees the classifier modules of earlier layers (those with an
 integer target: LANG) through their decoded class only: in its query (where it declares them as
 inputs) and among its keys / values, a classifier's slot is replaced by `ClassEmbedding` of the
-classifier's class probabilities. Every other module, and the
-classifier's own decoder, read the slot the classifier's block wrote.
+classifier's class probabilities. Every other module, and the classifier's own decoder, read the
+slot the classifier's block wrote.
 """
 
 from __future__ import annotations
@@ -294,7 +294,7 @@ class ModAttnNet(nn.Module):
                 # the query is conditioned on the module's declared non-image inputs (its parents'
                 # slots, language, proprio): without this a slot's query is a constant and e.g. TAR2D
                 # could not look for the object that LANG picked
-                seen = {**slots, **{c: classes[c] for c in self.class_reads.get(m, [])}}
+                seen = {**slots, **{c: classes[c] for c in self.class_reads[m]}} if m in self.class_reads else slots
                 query = slots[m]
                 for inp in self.spec.module(m).inputs:
                     src = named.get(inp, seen.get(inp))
