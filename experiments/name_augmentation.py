@@ -94,6 +94,14 @@ class NamesConfig:
     results: str = str(ROOT / "docs" / "results" / "name_augmentation")
     step: str = "all"
     dry_run: bool = False
+    # The recordings (demos, dagger, mix, heldout); empty: <out>/data. Another run's data with another
+    # --train-seed gives a second training seed on the same episodes.
+    data: str = ""
+    # lerobot-train's --seed for every fine-tune (batch order, name swaps).
+    train_seed: int = 0
+    # name_augmentation.json files of runs on the same data and evaluation seeds with other
+    # --train-seed values: the report pools the episode-by-episode pairings over them.
+    pool_with: list[str] = field(default_factory=list)
     base: str = str(ROOT / "checkpoints" / "panda_small")
     variants: list[str] = field(default_factory=lambda: ["plain", "names"])
     names_file: str = str(DATA / "object_names_train.tsv")
@@ -145,7 +153,7 @@ class NamesRun(StepsRun):
     def __init__(self, cfg: NamesConfig):
         cfg.validate()
         super().__init__(cfg)
-        data = self.out / "data"
+        data = Path(cfg.data) if cfg.data else self.out / "data"
         self.demos, self.dagger = data / "demos", data / "dagger"
         self.mix, self.mix_labeled = data / "mix", data / "mix_labeled"
         self.heldout, self.heldout_labeled = data / "heldout", data / "heldout_labeled"
@@ -178,7 +186,7 @@ class NamesRun(StepsRun):
                "--policy.push_to_hub=false", tracking_off(), "--policy.scheduler=cosine",
                f"--policy.optimizer_lr={c.lr}", f"--steps={steps}", f"--batch_size={c.batch_size}",
                f"--num_workers={c.num_workers}", f"--save_freq={min(1000, steps)}",
-               f"--log_freq={max(1, min(100, steps // 20))}", "--seed=0", f"--output_dir={self.train_dir(variant)}",
+               f"--log_freq={max(1, min(100, steps // 20))}", f"--seed={c.train_seed}", f"--output_dir={self.train_dir(variant)}",
                f"--job_name=name_augmentation_{variant}"]
         if variant.startswith("names"):
             cmd += [f"--policy.augment_names_file={c.names_file}", f"--policy.augment_names_prob={c.names_prob}"]
