@@ -40,6 +40,12 @@ to ``<out>/logs/<name>.log`` with its command line, wall time and commit in ``<o
 step whose result exists is skipped, an interrupted one continues (``record --resume``,
 ``lerobot-train --resume``, ``modattn-data eval --resume``). The report writes
 ``name_augmentation.md`` and ``.json`` in ``--results``.
+
+A second training seed trains on the first run's recordings and pools its report with the first's:
+
+    python experiments/name_augmentation.py --out runs/names_seed1 --data runs/names/data --train-seed 1 \
+        --variants plain names_class_tar names_lang_frozen --results docs/results/name_augmentation_seed1 \
+        --pool-with docs/results/name_augmentation/name_augmentation.json
 """
 
 from __future__ import annotations
@@ -142,6 +148,10 @@ class NamesConfig:
             raise ConfigError(f"--dagger-beta must be in [0, 1], got {self.dagger_beta}")
         if not self.eval_seeds:
             raise ConfigError("--eval-seeds needs at least one seed, e.g. [0,1]")
+        for path in self.pool_with:
+            if not Path(path).is_file():
+                raise ConfigError(f"--pool-with {path}: no such file; pass the name_augmentation.json of a run with "
+                                  "another --train-seed")
         if not (Path(self.base) / "config.json").exists():
             raise ConfigError(f"--base {self.base} is not a saved policy (no config.json); pass a pretrained_model folder")
         for option, path in (("--names-file", self.names_file), ("--synonyms", self.synonyms)):
@@ -273,7 +283,7 @@ class NamesRun(StepsRun):
         return {
             "written_by": "python experiments/name_augmentation.py " + " ".join(sys.argv[1:]),
             "commit": git_commit(), "machine": machine(), "base": c.base, "names_file": c.names_file,
-            "names_prob": c.names_prob, "scale": c.scale, "eval_seeds": c.eval_seeds,
+            "names_prob": c.names_prob, "scale": c.scale, "eval_seeds": c.eval_seeds, "train_seed": c.train_seed,
             "data": {k: {"episodes": i["total_episodes"], "frames": i["total_frames"]} if i else None
                      for k, i in info.items()},
             "language": {k: {"conditions": {cond: {**{x: g[x] for x in ("episodes", "successes", "success_rate",
@@ -289,6 +299,9 @@ class NamesRun(StepsRun):
 
     def report(self) -> list[Path]:
         data = self.collect()
+        if self.cfg.pool_with:
+            data["training_seeds"] = pool_training_seeds(
+                data, {p: json.loads(Path(p).read_text()) for p in self.cfg.pool_with})
         results = Path(self.cfg.results)
         results.mkdir(parents=True, exist_ok=True)
         js, md = results / "name_augmentation.json", results / "name_augmentation.md"
@@ -335,6 +348,48 @@ def against(episodes: dict, reference: str, variant: str, seeds: list[int]) -> d
     return out
 
 
+def pool_training_seeds(report: dict, others: dict[str, dict]) -> dict:
+    """`report` (this run's `collect()`) pooled with `others` ({path: name_augmentation.json} of runs with
+    other ``--train-seed`` values on the same data and evaluation seeds): per variant and condition the
+    successes summed, and the ``pooled`` pairings of ``against_plain`` and ``against_nearest`` summed
+    with a sign test on the sums. Only variants and conditions that every run has are pooled."""
+    runs = [report, *others.values()]
+    for path, other in others.items():
+        for key in ("eval_seeds", "data", "scale", "base"):
+            if other.get(key) != report[key]:
+                raise ConfigError(f"--pool-with {path} has {key} {other.get(key)!r} where this run has {report[key]!r}: "
+                                  "pool only runs on the same data and evaluation seeds")
+    seeds = [r.get("train_seed", 0) for r in runs]
+    if len(set(seeds)) < len(seeds):
+        raise ConfigError(f"--pool-with: the runs' --train-seed values repeat ({seeds}); pool runs of distinct seeds")
+
+    def common(key: str) -> dict:
+        out = {}
+        for variant, conds in report[key].items():
+            if not all(variant in r.get(key, {}) for r in runs):
+                continue
+            names = [c for c in conds if c != "reference" and all(c in r[key][variant] for r in runs)]
+            summed = {}
+            for cond in names:
+                p = {k: sum(r[key][variant][cond]["pooled"][k] for r in runs)
+                     for k in ("both", "only_first", "only_second", "neither")}
+                summed[cond] = {"pooled": {**p, "sign_test_p": sign_test(p["only_first"], p["only_second"])}}
+            out[variant] = {**({"reference": conds["reference"]} if "reference" in conds else {}), **summed}
+        return out
+
+    success = {}
+    for key, lang in report["language"].items():
+        variant, seed = key.rsplit("_seed", 1)
+        for cond, g in lang["conditions"].items():
+            if all(key in r["language"] and cond in r["language"][key]["conditions"] for r in runs):
+                cell = success.setdefault(variant, {}).setdefault(cond, {"successes": 0, "episodes": 0})
+                for r in runs:
+                    cell["successes"] += r["language"][key]["conditions"][cond]["successes"]
+                    cell["episodes"] += r["language"][key]["conditions"][cond]["episodes"]
+    return {"train_seeds": seeds, "pooled_with": list(others), "success": success,
+            "against_plain": common("against_plain"), "against_nearest": common("against_nearest")}
+
+
 LABELS = {"base": "the base checkpoint", "plain": "fine-tuned", "names": "fine-tuned, names swapped in training",
           "names_lang_frozen": "as names, LANG frozen",
           "names_class_tar": "as names, LANG frozen, TAR2D and TAR3D read LANG's decoded class"}
@@ -358,7 +413,7 @@ def _pair_rows(first: list[str], conds: dict) -> list[str]:
 def markdown(r: dict) -> str:
     lines = ["# Object names: fine-tuning with and without name augmentation", "",
              f"Written by `{r['written_by'].strip()}` (commit {r['commit']}, {r['machine']}). Base: `{r['base']}`; "
-             f"names file `{r['names_file']}` (swap probability {r['names_prob']}). Fine-tune data: "
+             f"training seed {r.get('train_seed', 0)}; names file `{r['names_file']}` (swap probability {r['names_prob']}). Fine-tune data: "
              + ", ".join(f"{k} {d['episodes']} episodes ({d['frames']} frames)" for k, d in r["data"].items() if d)
              + ".", "",
              "## Closed loop", "",
@@ -398,6 +453,28 @@ def markdown(r: dict) -> str:
                   "sign test p |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for variant, conds in r["against_nearest"].items():
             lines += _pair_rows([variant, conds["reference"]], {c: v for c, v in conds.items() if c != "reference"})
+    if r.get("training_seeds"):
+        t = r["training_seeds"]
+        seeds = " and ".join(str(s) for s in t["train_seeds"])
+        lines += ["", f"## Pooled over training seeds {seeds}", "",
+                  f"This run (`--train-seed {t['train_seeds'][0]}`) with " + ", ".join(f"`{p}`" for p in t["pooled_with"])
+                  + f": the same data and evaluation seeds ({', '.join(map(str, r['eval_seeds']))}); successes and the "
+                  "episode-by-episode counts summed over the runs, the sign test on the sums.", "",
+                  "| policy | condition | successes |", "| --- | --- | --- |"]
+        for variant, conds in t["success"].items():
+            for cond, g in conds.items():
+                lines.append(f"| {variant} | {cond} | {g['successes']}/{g['episodes']} "
+                             f"({_pct(g['successes'] / g['episodes'] if g['episodes'] else None)}) |")
+        if t["against_plain"]:
+            lines += ["", "| policy | condition | seeds | won by both | only plain | only the policy | by neither | "
+                      "sign test p |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+            for variant, conds in t["against_plain"].items():
+                lines += _pair_rows([variant], conds)
+        if t["against_nearest"]:
+            lines += ["", "| policy | against | condition | seeds | won by both | only the other | only the policy | "
+                      "by neither | sign test p |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+            for variant, conds in t["against_nearest"].items():
+                lines += _pair_rows([variant, conds["reference"]], {c: v for c, v in conds.items() if c != "reference"})
     if r["heldout_module_errors"]:
         lines += ["", "## Offline module errors on held-out recorded episodes", "",
                   "`python -m modattn_data.eval.module_errors` on the same frames, the sentence as recorded and with the "

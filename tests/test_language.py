@@ -409,6 +409,7 @@ def test_name_swap_keeps_the_object_and_the_casing(tmp_path):
 def test_the_name_augmentation_experiment_pairs_names_with_plain(tmp_path):
     sys.path.insert(0, str(ROOT))
     from experiments.language import CONDITIONS
+    from experiments.common import sign_test
     from experiments.name_augmentation import NamesConfig, NamesRun
 
     base = tmp_path / "base"
@@ -486,3 +487,29 @@ def test_the_name_augmentation_experiment_pairs_names_with_plain(tmp_path):
     assert near["reference"] == "names_lang_frozen" and list(data["against_nearest"]) == ["names_class_tar"]
     assert near["synonyms"]["seed0"] == {"only_first": 1, "only_second": 2, "both": 0, "neither": 1, "sign_test_p": 1.0}
     assert "| names_class_tar | names_lang_frozen | synonyms | seed0 | 0 | 1 | 2 | 1 | 1.000 |" in md.read_text()
+
+    # a second training seed on the same data pools with the first: counts summed, the sign test on the sums
+    first = tmp_path / "seed0.json"
+    first.write_text(js.read_text())
+    with pytest.raises(ConfigError, match="--pool-with"):
+        NamesRun(NamesConfig(out=str(tmp_path / "x"), base=str(base), pool_with=[str(tmp_path / "none.json")]))
+    cfg.pool_with = [str(first)]
+    with pytest.raises(ConfigError, match="repeat"):
+        NamesRun(cfg).report()
+    cfg.train_seed = 1
+    md, js = NamesRun(cfg).report()
+    pooled = json.loads(js.read_text())["training_seeds"]
+    assert pooled["train_seeds"] == [1, 0] and pooled["pooled_with"] == [str(first)]
+    assert pooled["success"]["names_class_tar"]["synonyms"] == {"successes": 4, "episodes": 8}
+    assert pooled["against_nearest"]["names_class_tar"]["reference"] == "names_lang_frozen"
+    assert pooled["against_nearest"]["names_class_tar"]["synonyms"]["pooled"] == {
+        "only_first": 2, "only_second": 4, "both": 0, "neither": 2, "sign_test_p": sign_test(2, 4)}
+    assert pooled["against_plain"]["names_lang_frozen"]["templates"]["pooled"]["only_first"] == 4
+    text = md.read_text()
+    assert "training seed 1;" in text and "## Pooled over training seeds 1 and 0" in text
+    assert "| names_class_tar | names_lang_frozen | synonyms | pooled | 0 | 2 | 4 | 2 |" in text
+    other = json.loads(first.read_text())
+    other["eval_seeds"] = [0, 1]
+    first.write_text(json.dumps(other))
+    with pytest.raises(ConfigError, match="eval_seeds"):
+        NamesRun(cfg).report()
