@@ -403,10 +403,15 @@ def _cm(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.2f}"
 
 
+def _p(p: float) -> str:
+    """A sign test's p for a table: three decimals, or "<0.001"."""
+    return "<0.001" if p < 0.0005 else f"{p:.3f}"
+
+
 def _pair_rows(first: list[str], conds: dict) -> list[str]:
     """Table rows of `against()`'s result: the `first` cells, then condition, seeds and the counts."""
     return ["| " + " | ".join([*first, cond, s, *(str(p[k]) for k in ("both", "only_first", "only_second", "neither")),
-                               f"{p['sign_test_p']:.3f}"]) + " |"
+                               _p(p["sign_test_p"])]) + " |"
             for cond, per in conds.items() for s, p in per.items()]
 
 
@@ -438,7 +443,7 @@ def markdown(r: dict) -> str:
         for key, d in r["language"].items():
             variant, seed = key.rsplit("_seed", 1)
             a = d["templates_vs_synonyms"]["all"]
-            lines.append(f"| {variant} | {seed} | {a['only_first']} | {a['only_second']} | {a['sign_test_p']:.3f} |")
+            lines.append(f"| {variant} | {seed} | {a['only_first']} | {a['only_second']} | {_p(a['sign_test_p'])} |")
     if r["against_plain"]:
         lines += ["", "## Against plain, episode by episode", "",
                   "Each policy against `plain` on the same episodes and sentences; sign test: two-sided exact, on the "

@@ -410,7 +410,7 @@ def test_the_name_augmentation_experiment_pairs_names_with_plain(tmp_path):
     sys.path.insert(0, str(ROOT))
     from experiments.language import CONDITIONS
     from experiments.common import sign_test
-    from experiments.name_augmentation import NamesConfig, NamesRun
+    from experiments.name_augmentation import NamesConfig, NamesRun, _p
 
     base = tmp_path / "base"
     base.mkdir()
@@ -508,6 +508,7 @@ def test_the_name_augmentation_experiment_pairs_names_with_plain(tmp_path):
     text = md.read_text()
     assert "training seed 1;" in text and "## Pooled over training seeds 1 and 0" in text
     assert "| names_class_tar | names_lang_frozen | synonyms | pooled | 0 | 2 | 4 | 2 |" in text
+    assert (_p(0.0001), _p(0.0123)) == ("<0.001", "0.012")
     other = json.loads(first.read_text())
     other["eval_seeds"] = [0, 1]
     first.write_text(json.dumps(other))
