@@ -359,6 +359,11 @@ def pool_training_seeds(report: dict, others: dict[str, dict]) -> dict:
             if other.get(key) != report[key]:
                 raise ConfigError(f"--pool-with {path} has {key} {other.get(key)!r} where this run has {report[key]!r}: "
                                   "pool only runs on the same data and evaluation seeds")
+    for path, r in (("this run", report), *others.items()):
+        unplayed = [m for m in r["missing"] if m.startswith("language_")]
+        if unplayed:
+            raise ConfigError(f"--pool-with: {path} has not run {', '.join(unplayed)}; pool only runs whose "
+                              "evaluations all ran, so that the sums cover the same episodes")
     seeds = [r.get("train_seed", 0) for r in runs]
     if len(set(seeds)) < len(seeds):
         raise ConfigError(f"--pool-with: the runs' --train-seed values repeat ({seeds}); pool runs of distinct seeds")

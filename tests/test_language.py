@@ -510,6 +510,9 @@ def test_the_name_augmentation_experiment_pairs_names_with_plain(tmp_path):
     assert "| names_class_tar | names_lang_frozen | synonyms | pooled | 0 | 2 | 4 | 2 |" in text
     assert (_p(0.0001), _p(0.0123)) == ("<0.001", "0.012")
     other = json.loads(first.read_text())
+    first.write_text(json.dumps({**other, "missing": ["language_plain_seed1"]}))
+    with pytest.raises(ConfigError, match="language_plain_seed1"):
+        NamesRun(cfg).report()
     other["eval_seeds"] = [0, 1]
     first.write_text(json.dumps(other))
     with pytest.raises(ConfigError, match="eval_seeds"):
