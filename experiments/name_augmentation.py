@@ -420,6 +420,21 @@ def _pair_rows(first: list[str], conds: dict) -> list[str]:
             for cond, per in conds.items() for s, p in per.items()]
 
 
+def _plain_table(against_plain: dict) -> list[str]:
+    """The table of `against()`'s results with ``plain``: {variant: {condition: {seeds: counts}}}."""
+    return ["| policy | condition | seeds | won by both | only plain | only the policy | by neither | sign test p |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+            *(row for variant, conds in against_plain.items() for row in _pair_rows([variant], conds))]
+
+
+def _nearest_table(against_nearest: dict) -> list[str]:
+    """The table of `against()`'s results with each variant's ``reference``, the variant one option away."""
+    return ["| policy | against | condition | seeds | won by both | only the other | only the policy | by neither | "
+            "sign test p |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+            *(row for variant, conds in against_nearest.items()
+              for row in _pair_rows([variant, conds["reference"]], {c: v for c, v in conds.items() if c != "reference"}))]
+
+
 def markdown(r: dict) -> str:
     lines = ["# Object names: fine-tuning with and without name augmentation", "",
              f"Written by `{r['written_by'].strip()}` (commit {r['commit']}, {r['machine']}). Base: `{r['base']}`; "
@@ -452,17 +467,10 @@ def markdown(r: dict) -> str:
     if r["against_plain"]:
         lines += ["", "## Against plain, episode by episode", "",
                   "Each policy against `plain` on the same episodes and sentences; sign test: two-sided exact, on the "
-                  "episodes one of the two won alone.", "",
-                  "| policy | condition | seeds | won by both | only plain | only the policy | by neither | sign test p |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-        for variant, conds in r["against_plain"].items():
-            lines += _pair_rows([variant], conds)
+                  "episodes one of the two won alone.", "", *_plain_table(r["against_plain"])]
     if r.get("against_nearest"):
         lines += ["", "## Against the variant one option away, episode by episode", "",
-                  "| policy | against | condition | seeds | won by both | only the other | only the policy | by neither | "
-                  "sign test p |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-        for variant, conds in r["against_nearest"].items():
-            lines += _pair_rows([variant, conds["reference"]], {c: v for c, v in conds.items() if c != "reference"})
+                  *_nearest_table(r["against_nearest"])]
     if r.get("training_seeds"):
         t = r["training_seeds"]
         seeds = " and ".join(str(s) for s in t["train_seeds"])
@@ -476,15 +484,9 @@ def markdown(r: dict) -> str:
                 lines.append(f"| {variant} | {cond} | {g['successes']}/{g['episodes']} "
                              f"({_pct(g['successes'] / g['episodes'] if g['episodes'] else None)}) |")
         if t["against_plain"]:
-            lines += ["", "| policy | condition | seeds | won by both | only plain | only the policy | by neither | "
-                      "sign test p |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-            for variant, conds in t["against_plain"].items():
-                lines += _pair_rows([variant], conds)
+            lines += ["", *_plain_table(t["against_plain"])]
         if t["against_nearest"]:
-            lines += ["", "| policy | against | condition | seeds | won by both | only the other | only the policy | "
-                      "by neither | sign test p |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-            for variant, conds in t["against_nearest"].items():
-                lines += _pair_rows([variant, conds["reference"]], {c: v for c, v in conds.items() if c != "reference"})
+            lines += ["", *_nearest_table(t["against_nearest"])]
     if r["heldout_module_errors"]:
         lines += ["", "## Offline module errors on held-out recorded episodes", "",
                   "`python -m modattn_data.eval.module_errors` on the same frames, the sentence as recorded and with the "
