@@ -26,6 +26,9 @@ steps and the same seed, the two differing in one option:
   that LANG decodes right reaches them as the object it names (`network.ClassEmbedding`); CTRL still
   reads LANG's slot, which also carries the task. The report also pairs it with
   ``names_lang_frozen``, the run it differs from in that option alone;
+* ``names_class_tar_blind`` — ``names_class_tar`` with ``--policy.class_readers_see_language=false``:
+  TAR2D and TAR3D no longer attend to the sentence's token nor to the slots they do not read, so
+  they see the instruction only through LANG's decoded class; paired also with ``names_class_tar``;
 * ``base`` — ``--base`` itself (``--variants base plain ...``).
 
 Each variant plays experiments/language.py's three conditions (templates, free-form, synonyms; ``--scale
@@ -82,9 +85,9 @@ from modattn_data.runner import bin_path  # noqa: E402
 
 REPO_ID = "modattn/panda_all"
 STEPS = ("record", "label", "train", "heldout", "eval", "report")
-VARIANTS = ("base", "plain", "names", "names_lang_frozen", "names_class_tar")
+VARIANTS = ("base", "plain", "names", "names_lang_frozen", "names_class_tar", "names_class_tar_blind")
 # A variant paired, besides plain, with the variant it differs from in one option.
-NEAREST = {"names_class_tar": "names_lang_frozen"}
+NEAREST = {"names_class_tar": "names_lang_frozen", "names_class_tar_blind": "names_class_tar"}
 # The modules that names_class_tar lets read LANG as its decoded class.
 CLASS_READERS = ("TAR2D", "TAR3D")
 # The modules a names_lang_frozen fine-tune keeps as --base has them: LANG and the sentence token's projection.
@@ -200,10 +203,12 @@ class NamesRun(StepsRun):
                f"--job_name=name_augmentation_{variant}"]
         if variant.startswith("names"):
             cmd += [f"--policy.augment_names_file={c.names_file}", f"--policy.augment_names_prob={c.names_prob}"]
-        if variant in ("names_lang_frozen", "names_class_tar"):
+        if variant in ("names_lang_frozen", "names_class_tar", "names_class_tar_blind"):
             cmd.append(f"--policy.freeze_modules={json_list(FROZEN)}")
-        if variant == "names_class_tar":
+        if variant in ("names_class_tar", "names_class_tar_blind"):
             cmd.append(f"--policy.class_readers={json_list(CLASS_READERS)}")
+        if variant == "names_class_tar_blind":
+            cmd.append("--policy.class_readers_see_language=false")
         return cmd
 
     @property
@@ -397,7 +402,8 @@ def pool_training_seeds(report: dict, others: dict[str, dict]) -> dict:
 
 LABELS = {"base": "the base checkpoint", "plain": "fine-tuned", "names": "fine-tuned, names swapped in training",
           "names_lang_frozen": "as names, LANG frozen",
-          "names_class_tar": "as names, LANG frozen, TAR2D and TAR3D read LANG's decoded class"}
+          "names_class_tar": "as names, LANG frozen, TAR2D and TAR3D read LANG's decoded class",
+          "names_class_tar_blind": "as names_class_tar, TAR2D and TAR3D blind to the sentence's token"}
 
 
 def _pct(x: float | None) -> str:

@@ -119,6 +119,11 @@ class ModAttnConfig(ChunkPolicyConfig):
     # Modules that read a classifier parent (LANG) as its decoded class only: a learned embedding of
     # its class probabilities in place of its slot, in their query and keys (network.ClassEmbedding).
     class_readers: list[str] = field(default_factory=list)
+    # Whether the class_readers also attend to the sentence's token and to the slots of modules they
+    # do not declare as inputs. False masks those keys out: readers whose inputs are classifiers or
+    # readers (TAR2D, TAR3D) then see the instruction only through the decoded class, so two
+    # sentences naming the same object give them the same inputs.
+    class_readers_see_language: bool = True
 
     # Proprioceptive history (modattn_train/state_history.py): frame offsets k (e.g. [5, 15, 30, 60]);
     # the proprioception token also encodes s_t - s_{t-k} for each. Empty: the current state only.
@@ -156,6 +161,9 @@ class ModAttnConfig(ChunkPolicyConfig):
             raise ValueError("attention_patch_neighbors must be >= 0")
         if self.curriculum_patience < 1 or self.curriculum_window < 1:
             raise ValueError("curriculum_patience and curriculum_window must be >= 1")
+        if not self.class_readers_see_language and not self.class_readers:
+            raise ValueError("class_readers_see_language=false masks the sentence out of the class_readers' keys: "
+                             "name the modules in class_readers (e.g. [\"TAR2D\",\"TAR3D\"]) or leave it out")
         if self.hierarchy_json is not None:
             json.loads(self.hierarchy_json)  # fail early on a malformed spec
         self.state_history = list(self.state_history)

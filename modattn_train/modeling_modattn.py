@@ -240,6 +240,12 @@ class ModAttnPolicy(ChunkPolicy, PreTrainedPolicy):
                 f"class_readers: {bad} come after no classifier module (one with an integer target, e.g. LANG -> "
                 f"label.target_index); the modules that can read one as its class: {valid or 'none in this hierarchy'}"
             )
+        if not self.config.class_readers_see_language:
+            hearing = [r for r in readers if "language" in self.spec.module(r).inputs]
+            if hearing:
+                raise ValueError(f"class_readers_see_language=false masks the sentence out of {hearing}'s keys, but "
+                                 "they declare 'language' as an input (their attention on it is supervised): take "
+                                 "them out of class_readers or keep class_readers_see_language=true")
 
     def _group_prefixes(self, name: str) -> list[str]:
         if name == "VISION":

@@ -15,7 +15,11 @@ A module named in ``class_readers`` sees the classifier modules of earlier layer
 integer target: LANG) through their decoded class only: in its query (where it declares them as
 inputs) and among its keys / values, a classifier's slot is replaced by `ClassEmbedding` of the
 classifier's class probabilities. Every other module, and the classifier's own decoder, read the
-slot the classifier's block wrote.
+slot the classifier's block wrote. With ``class_readers_see_language`` false a reader attends only to
+the image patches, proprioception, its own slot and the slots of its declared inputs: the language
+token and the other slots (which may carry the sentence) are masked out, so where its inputs are
+classifiers or other readers (TAR2D reads LANG, TAR3D reads TAR2D) it sees the instruction only
+through the decoded class.
 """
 
 from __future__ import annotations
@@ -130,15 +134,19 @@ class ModuleBlock(nn.Module):
         self.ff = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, ff), nn.GELU(), nn.Linear(ff, dim))
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, slot: Tensor, tokens: Tensor) -> tuple[Tensor, Tensor]:
-        """slot (B, D), tokens (B, N, D) -> new slot (B, D), attention map (B, H, N) (softmax over N)."""
+    def forward(self, slot: Tensor, tokens: Tensor, hidden: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """slot (B, D), tokens (B, N, D) -> new slot (B, D), attention map (B, H, N) (softmax over N);
+        hidden (N,) bool, optional: keys the slot may not attend to (their attention is 0)."""
         b, n, d = tokens.shape
         h, dh = self.heads, d // self.heads
         q = self.q(self.norm_q(slot)).view(b, h, 1, dh)
         kv = self.norm_kv(tokens)
         k = self.k(kv).view(b, n, h, dh).transpose(1, 2)  # (B, H, N, dh)
         v = self.v(kv).view(b, n, h, dh).transpose(1, 2)
-        attn = torch.softmax((q @ k.transpose(-1, -2)) / math.sqrt(dh), dim=-1)  # (B, H, 1, N)
+        logits = (q @ k.transpose(-1, -2)) / math.sqrt(dh)  # (B, H, 1, N)
+        if hidden is not None:
+            logits = logits.masked_fill(hidden, float("-inf"))
+        attn = torch.softmax(logits, dim=-1)
         out = (attn @ v).reshape(b, d)
         slot = slot + self.drop(self.o(out))
         slot = slot + self.drop(self.ff(slot))
@@ -236,6 +244,19 @@ class ModAttnNet(nn.Module):
             [m for m in self.names if spec.layer_of(m) == layer] for layer in range(spec.num_layers)
         ]
         self.num_image_tokens = cfg.grid_size**2
+        # class_readers_see_language=false: (M, N) the keys each reader may not attend to (row: module in
+        # spec order; all False for the other modules) — the sentence's token and the slots of the
+        # modules it does not declare as inputs, which may carry the sentence
+        hidden = None
+        if not cfg.class_readers_see_language:
+            hidden = torch.zeros(len(self.names), self.num_image_tokens + 2 + len(self.names), dtype=torch.bool)
+            for r in self.class_reads:
+                row = hidden[self.names.index(r)]
+                row[self.token_index("language")] = True
+                for n in self.names:
+                    if n != r and n not in spec.module(r).inputs:
+                        row[self.token_index(n)] = True
+        self.register_buffer("reader_hidden", hidden, persistent=False)
 
     def token_index(self, name: str) -> int:
         """Index of a non-image key token: 'language', 'proprio' or a module's register slot."""
@@ -300,11 +321,12 @@ class ModAttnNet(nn.Module):
                     src = named.get(inp, seen.get(inp))
                     if src is not None and inp not in (m,):
                         query = query + src
-                keys = tokens
+                keys, hidden = tokens, None
                 if m in self.class_reads:  # the classifiers' slots replaced by their decoded class
                     keys = torch.cat([tokens[:, : self.token_index(self.names[0])],
                                       torch.stack([seen[n] for n in self.names], 1)], 1)
-                new[m], attn[m] = self.blocks[m](query, keys)
+                    hidden = None if self.reader_hidden is None else self.reader_hidden[self.names.index(m)]
+                new[m], attn[m] = self.blocks[m](query, keys, hidden)
             slots.update(new)
             for c in hosted:
                 if c in self.class_embed:

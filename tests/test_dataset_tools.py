@@ -215,6 +215,7 @@ def test_training_and_module_errors_on_edited_datasets(edited, name, tmp_path):
     assert res["frames"] == 2 * FRAMES
     for key in ("TAR3D_err_m", "EE3D_err_m", "LANG_acc", "CTRL_goal_err_m"):
         assert math.isfinite(res[key]), (key, res[key])
+    assert 0.0 < res["LANG_p"] <= 1.0  # LANG's softmax probability of the labelled object
 
 
 @pytest.mark.slow

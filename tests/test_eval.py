@@ -54,6 +54,9 @@ def test_eval_rolls_out_and_reports(checkpoint, tmp_path, capsys):
         # Module errors are real distances to the simulator's truth, in cm: positive and finite.
         assert 0 < e["TAR3D_cm"] < 500 and 0 < e["EE3D_cm"] < 500 and 0 < e["DISP_cm"] < 500
         assert e["LANG_acc"] is None or 0.0 <= e["LANG_acc"] <= 1.0
+        # LANG's probability of the target: a softmax value, present exactly where LANG's accuracy is
+        assert (e["LANG_p"] is None) == (e["LANG_acc"] is None)
+        assert e["LANG_p"] is None or 0.0 < e["LANG_p"] <= 1.0
     s = res["summary"]
     assert 0.0 <= s["success_rate"] <= 1.0 and s["episodes"] == 2
     lo, hi = s["success_ci95"]

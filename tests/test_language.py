@@ -469,6 +469,12 @@ def test_the_name_augmentation_experiment_pairs_names_with_plain(tmp_path):
     slots.execute()
     train = [c for c in slots.commands if "lerobot-train" in c]
     assert len(train) == 1 and '--policy.class_readers=["TAR2D","TAR3D"]' in train[0] and '["LANG","LANGUAGE"]' in train[0]
+    assert "class_readers_see_language" not in train[0]
+    blind = NamesRun(NamesConfig(out=str(tmp_path / "b"), base=str(base), dry_run=True, variants=["names_class_tar_blind"]))
+    blind.execute()
+    train = [c for c in blind.commands if "lerobot-train" in c]
+    assert len(train) == 1 and '--policy.class_readers=["TAR2D","TAR3D"]' in train[0] and '["LANG","LANGUAGE"]' in train[0]
+    assert train[0].endswith("--policy.class_readers_see_language=false")
 
     # names_class_tar is also paired with names_lang_frozen, the run one option away
     cfg.variants = ["plain", "names_lang_frozen", "names_class_tar"]

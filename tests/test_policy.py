@@ -575,3 +575,38 @@ def test_class_readers_see_only_the_decoded_class(ds7, tmp_path, caplog):
         _policy(ds7, class_readers=["EE3D"], hierarchy_json=json.dumps(no_classifier))
     with pytest.raises(ValueError, match=r"\['LANG'\] come after no classifier.*'TAR2D'"):
         _policy(ds7, class_readers=["LANG"])
+
+
+@pytest.mark.parametrize("see_language", [True, False])
+def test_class_readers_see_language(ds7, see_language):
+    """--policy.class_readers_see_language=false: the readers' attention on the sentence's token and on
+    the slots they do not read is 0, so with LANG's class fixed another sentence embedding leaves them
+    unchanged; with true it reaches them."""
+    policy, pre, _ = _policy(ds7, class_readers=["TAR2D", "TAR3D"], class_readers_see_language=see_language)
+    policy.eval()
+    img, lang, state = policy._inputs(pre(_batch(ds7, 4)))
+    net = policy.net
+    with torch.no_grad():
+        net.decoders["LANG"][-1].weight.zero_()  # LANG's logits (its decoded class) no longer depend on the sentence
+        out = net(img, lang, state)
+        other = net(img, lang + torch.randn_like(lang), state)
+    assert torch.equal(out["outputs"]["LANG"], other["outputs"]["LANG"])
+    on_language = net.token_index("language")
+    for m in ("TAR2D", "TAR3D"):
+        assert torch.all(out["attn"][m][..., on_language] == 0) != see_language, m
+        unread = [net.token_index(n) for n in net.names if n != m and n not in policy.spec.module(m).inputs]
+        assert torch.all(out["attn"][m][..., unread] == 0) != see_language, m
+        assert torch.allclose(out["outputs"][m], other["outputs"][m], atol=1e-6) != see_language, m
+    assert torch.all(out["attn"]["EE3D"][..., on_language] > 0)  # not a reader: sees the sentence
+    assert not torch.allclose(out["outputs"]["CTRL"], other["outputs"]["CTRL"], atol=1e-4)
+
+
+def test_class_readers_see_language_refusals(ds7):
+    with pytest.raises(ValueError, match="name the modules in class_readers"):
+        ModAttnConfig(device="cpu", class_readers_see_language=False)
+    hears = {"modules": [
+        {"name": "LANG", "inputs": ["language"], "target": "label.target_index"},
+        {"name": "TAR2D", "inputs": ["LANG", "language", "image:target"], "target": "label.target_uv"},
+        {"name": "CTRL", "inputs": ["TAR2D"], "target": "action"}]}
+    with pytest.raises(ValueError, match=r"\['TAR2D'\]'s keys, but they declare 'language'"):
+        _policy(ds7, class_readers=["TAR2D"], class_readers_see_language=False, hierarchy_json=json.dumps(hears))

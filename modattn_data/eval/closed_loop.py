@@ -25,10 +25,11 @@ Reported: success per task and overall with its 95% Wilson score interval
 (`modattn_data.eval.stats`); for every failed episode one failure category computed from the
 simulator state (`modattn_data.eval.failures`); for policies that expose their modules (ModAttn's
 `select_action_with_modules`), the paper's module errors in cm — TAR3D, EE3D and DISP against the
-simulator's truth — averaged over all steps, and LANG's accuracy (the fraction of steps it names
-the target). ``--video`` writes an mp4 per episode with the `modattn-data render` overlay drawn live
-(TAR2D's attention, LANG's object, TAR3D / EE3D projected with the scene camera's calibration,
-|DISP|); a policy without modules gets the plain frames.
+simulator's truth — averaged over all steps, LANG's accuracy (the fraction of steps it names the
+target) and LANG's mean softmax probability of the target (``LANG_p``: how sure it is; a
+``class_readers`` module reads that softmax). ``--video`` writes an mp4 per episode with the
+`modattn-data render` overlay drawn live (TAR2D's attention, LANG's object, TAR3D / EE3D projected
+with the scene camera's calibration, |DISP|); a policy without modules gets the plain frames.
 
 Output folder (``--out``, default ``<policy>/eval/<robot>``):
 
@@ -36,15 +37,15 @@ Output folder (``--out``, default ``<policy>/eval/<robot>``):
   ``target``, ``instruction``, ``seed`` (layout seed), ``success``, ``failure`` (a category of
   `FAILURE_CATEGORIES`, None on success), ``steps``, ``end_state`` (the task predicate's terms at
   the last step, `Rollout.end_state`: which one failed), ``TAR3D_cm`` / ``EE3D_cm`` / ``DISP_cm`` /
-  ``LANG_acc`` (None for a policy without that module); ``line`` (the instructions file's line
+  ``LANG_acc`` / ``LANG_p`` (None for a policy without that module); ``line`` (the instructions file's line
   number) with ``--instructions-file``, ``synonym`` (the target's name in the instruction, None for
   an object without synonyms) with ``--synonyms``. The summary::
 
       episodes, successes, success_rate, success_ci95: [lo, hi]      all episodes
       failures: {category: count}                                    every category, zeros included
-      TAR3D_cm, EE3D_cm, DISP_cm, LANG_acc                           mean over episodes (or None)
+      TAR3D_cm, EE3D_cm, DISP_cm, LANG_acc, LANG_p                   mean over episodes (or None)
       tasks: {task: {episodes, successes, success_rate, success_ci95, failures,
-                     TAR3D_cm, EE3D_cm, DISP_cm, LANG_acc}}          each task evaluated
+                     TAR3D_cm, EE3D_cm, DISP_cm, LANG_acc, LANG_p}}  each task evaluated
       policy, robot, seed, instructions, episodes_per_task (both None when not used), max_steps,
       render_samples, camera_view, device, action_execution: {n_action_steps, temporal_ensemble_coeff}, seconds
       run: {argv, git_commit, git_dirty, machine: {platform, python, cpu_count}}
@@ -87,7 +88,7 @@ from modattn_data.sim.tasks import TASK_NAMES
 
 logger = logging.getLogger(__name__)
 
-MODULE_METRICS = ("TAR3D_cm", "EE3D_cm", "DISP_cm", "LANG_acc")
+MODULE_METRICS = ("TAR3D_cm", "EE3D_cm", "DISP_cm", "LANG_acc", "LANG_p")
 ATTENTION_MODULE = "TAR2D"  # whose image attention the --video overlay draws
 DEFAULT_EPISODES_PER_TASK = 30
 
@@ -315,6 +316,8 @@ def run_episode(rollout: Rollout, episode: EvalEpisode, policy, pre, post, cams:
     policy.reset()
     errs = {"TAR3D": [], "EE3D": [], "DISP": []}
     lang: list[bool] = []
+    lang_p: list[float] = []  # LANG's softmax probability of the episode's target, per step
+    target_names = list(getattr(policy.config, "target_names", None) or [])
     with_modules = hasattr(policy, "select_action_with_modules")
     while not rollout.done:
         goal, modules = policy_goal(rollout, policy, pre, post, cams, episode.instruction, with_modules)
@@ -329,6 +332,8 @@ def run_episode(rollout: Rollout, episode: EvalEpisode, policy, pre, post, cams:
         names = modules.get("LANG", {}).get("names") if isinstance(modules.get("LANG"), dict) else None
         if names:
             lang.append(names[0] == episode.target)
+            if episode.target in target_names:
+                lang_p.append(float(modules["LANG"]["probs"][0, target_names.index(episode.target)]))
         if frames is not None:
             image = rollout.images()[cams[0]]
             frames.append(draw(image, modules) if draw is not None else image.copy())
@@ -344,6 +349,7 @@ def run_episode(rollout: Rollout, episode: EvalEpisode, policy, pre, post, cams:
         "end_state": rollout.end_state,
         **{f"{k}_cm": (100 * float(np.mean(v)) if v else None) for k, v in errs.items()},
         "LANG_acc": float(np.mean(lang)) if lang else None,
+        "LANG_p": float(np.mean(lang_p)) if lang_p else None,
     }
 
 
@@ -704,7 +710,8 @@ def format_summary(s: dict) -> str:
                      f"  failures: {_failure_text(g['failures'])}")
     errs = [f"{k[:-3]} {s[k]:.2f} cm" for k in MODULE_METRICS[:3] if s.get(k) is not None]
     if s.get("LANG_acc") is not None:
-        errs.append(f"LANG {_pct(s['LANG_acc'])}% correct")
+        errs.append(f"LANG {_pct(s['LANG_acc'])}% correct"
+                    + (f" (target probability {s['LANG_p']:.3f})" if s.get("LANG_p") is not None else ""))
     if errs:
         lines.append("module errors: " + ", ".join(errs))
     if s.get("instructions_file"):

@@ -4,9 +4,9 @@
         [--last-fraction 0.1] [--batch-size 32] [--repo-id ID] [--synonyms FILE] [--json OUT]
 
 Per frame (frames with ``label.valid``; 2-D metrics only where the point is visible):
-TAR3D / EE3D / DISP error (Euclidean, metres), LANG accuracy (only frames whose
-``label.target_index`` names an object: -1, no known target, is left out as the LANG loss leaves
-it out), TAR2D / EE2D attention peak on the labelled patch (argmax of the head-averaged image
+TAR3D / EE3D / DISP error (Euclidean, metres), LANG accuracy and LANG's mean softmax probability
+of the labelled object (``LANG_p``; both only on frames whose ``label.target_index`` names an
+object: -1, no known target, is left out as the LANG loss leaves it out), TAR2D / EE2D attention peak on the labelled patch (argmax of the head-averaged image
 attention == the label's patch), and the controller's error of the first goal position of the
 chunk (metres). The target modules' figures are
 also given per target object (``per_target``).
@@ -197,7 +197,10 @@ def evaluate(policy, pre, post, dataset, batch_size: int = 32, rename=None) -> d
         for m in policy.spec.modules:
             if m.target in cfg.class_targets:
                 tgt = labels[m.target].reshape(b)
-                add(f"{m.name}_acc", (mods[m.name]["index"] == tgt).float(), class_target_mask(valid, tgt))
+                scored = class_target_mask(valid, tgt)
+                add(f"{m.name}_acc", (mods[m.name]["index"] == tgt).float(), scored)
+                prob = mods[m.name]["probs"].gather(1, tgt.long().clamp(min=0).reshape(b, 1)).reshape(b)
+                add(f"{m.name}_p", prob, scored)
             elif m.target and m.target != "action":
                 err = (mods[m.name]["value"] - labels[m.target].reshape(b, -1)).norm(dim=-1)
                 pt = m.target[len("label."):-len("_uv")] if m.target.endswith("_uv") else None
