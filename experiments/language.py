@@ -134,7 +134,7 @@ def collect(cfg: LanguageConfig, cmds: dict[str, list[str]], out: Path) -> dict:
         conditions[c] = {
             "command": shlex.join(cmds[c]),
             **{k: s[k] for k in ("episodes", "successes", "success_rate", "success_ci95", "failures", "seconds")},
-            "LANG_acc": s.get("LANG_acc"), "TAR3D_cm": s.get("TAR3D_cm"),
+            "LANG_acc": s.get("LANG_acc"), "LANG_p": s.get("LANG_p"), "TAR3D_cm": s.get("TAR3D_cm"),
             "tasks": {t: {k: g[k] for k in ("episodes", "successes", "success_rate", "success_ci95")}
                       for t, g in s["tasks"].items()},
             **{k: s[k] for k in ("instructions_file", "per_instruction", "synonyms") if k in s},
@@ -191,6 +191,10 @@ def _cm(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.2f}"
 
 
+def _prob(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.4f}"
+
+
 def write_report(data: dict, results_dir: Path) -> tuple[Path, Path]:
     results_dir.mkdir(parents=True, exist_ok=True)
     js = results_dir / "language.json"
@@ -204,14 +208,17 @@ def write_report(data: dict, results_dir: Path) -> tuple[Path, Path]:
         f"Written by `python experiments/language.py --scale {data['scale']}` (commit {data['commit']}, {data['machine']}); "
         f"policy `{data['policy']}`, robot {data['robot']}, seed {data['seed']}.",
         "",
-        "| condition | instructions | success | 95% interval | LANG accuracy | TAR3D (cm) | " + " | ".join(TASKS) + " |",
-        "| --- | --- | --- | --- | --- | --- | " + " | ".join("---" for _ in TASKS) + " |",
+        "| condition | instructions | success | 95% interval | LANG accuracy | LANG p(target) | TAR3D (cm) | "
+        + " | ".join(TASKS) + " |",
+        "| --- | --- | --- | --- | --- | --- | --- | " + " | ".join("---" for _ in TASKS) + " |",
     ]
     for c, g in conds.items():
         per_task = [f"{g['tasks'][t]['successes']}/{g['tasks'][t]['episodes']}" if t in g["tasks"] else "–" for t in TASKS]
         lines.append(f"| {c} | {titles[c]} | {g['successes']}/{g['episodes']} ({_pct(g['success_rate'])}) | {_ci(g)} | "
-                     f"{_pct(g.get('LANG_acc'))} | {_cm(g.get('TAR3D_cm'))} | " + " | ".join(per_task) + " |")
-    lines += ["", "Intervals: Wilson score, 95%. LANG accuracy: the fraction of steps the LANG module names the target. "
+                     f"{_pct(g.get('LANG_acc'))} | {_prob(g.get('LANG_p'))} | {_cm(g.get('TAR3D_cm'))} | "
+                     + " | ".join(per_task) + " |")
+    lines += ["", "Intervals: Wilson score, 95%. LANG accuracy: the fraction of steps the LANG module names the target; "
+              "LANG p(target): its mean softmax probability of the target over the steps. "
               "TAR3D: the target's 3-D position estimate against the simulator in closed loop, mean over the episodes."]
     pair = data.get("templates_vs_synonyms")
     if pair:

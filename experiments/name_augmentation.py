@@ -293,7 +293,7 @@ class NamesRun(StepsRun):
                      for k, i in info.items()},
             "language": {k: {"conditions": {cond: {**{x: g[x] for x in ("episodes", "successes", "success_rate",
                                                                          "success_ci95", "LANG_acc", "TAR3D_cm", "tasks")},
-                                                   "TAR3D_cm_median": medians.get((k, cond))}
+                                                   "LANG_p": g.get("LANG_p"), "TAR3D_cm_median": medians.get((k, cond))}
                                             for cond, g in d["conditions"].items()},
                              "templates_vs_synonyms": d["templates_vs_synonyms"]}
                          for k, d in lang.items()},
@@ -449,11 +449,12 @@ def markdown(r: dict) -> str:
              + ".", "",
              "## Closed loop", "",
              "Each policy plays experiments/language.py's conditions (the same episodes for every policy on a seed). "
-             "Success with its Wilson 95% interval; LANG: the fraction of steps LANG names the target; TAR3D: closed-loop "
-             "mean and median over the episodes (cm).", "",
-             "| policy | seed | condition | success | 95% interval | LANG | TAR3D mean (cm) | TAR3D median (cm) | pick | "
-             "push | putdown |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "Success with its Wilson 95% interval; LANG: the fraction of steps LANG names the target; LANG p: its mean "
+             "softmax probability of the target (n/a: evaluated before it was recorded); TAR3D: closed-loop mean and "
+             "median over the episodes (cm).", "",
+             "| policy | seed | condition | success | 95% interval | LANG | LANG p | TAR3D mean (cm) | TAR3D median (cm) | "
+             "pick | push | putdown |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for key, d in r["language"].items():
         variant, seed = key.rsplit("_seed", 1)
         for cond, g in d["conditions"].items():
@@ -462,7 +463,7 @@ def markdown(r: dict) -> str:
             lo, hi = g["success_ci95"]
             lines.append(f"| {variant} ({LABELS[variant]}) | {seed} | {cond} | {g['successes']}/{g['episodes']} "
                          f"({_pct(g['success_rate'])}) | {_pct(lo)}–{_pct(hi)} | {_pct(g['LANG_acc'])} | "
-                         f"{_cm(g['TAR3D_cm'])} | {_cm(g.get('TAR3D_cm_median'))} | " + " | ".join(tasks) + " |")
+                         f"{'n/a' if g.get('LANG_p') is None else format(g['LANG_p'], '.4f')} | {_cm(g['TAR3D_cm'])} | {_cm(g.get('TAR3D_cm_median'))} | " + " | ".join(tasks) + " |")
     if r["language"]:
         lines += ["", "Synonyms against templates within each policy (paired episodes; sign test on the discordant ones):", "",
                   "| policy | seed | only with the template | only with the synonym | sign test p |", "| --- | --- | --- | --- | --- |"]

@@ -121,11 +121,12 @@ def test_eval_episode_counts():
 def test_eval_summary_tables():
     from modattn_data.eval.closed_loop import format_summary, results_markdown, summarise
 
-    def ep(task, success, failure=None, tar=None):
+    def ep(task, success, failure=None, tar=None, lang=(None, None)):
         return {"task": task, "success": success, "failure": failure, "TAR3D_cm": tar, "EE3D_cm": None,
-                "DISP_cm": None, "LANG_acc": None}
+                "DISP_cm": None, "LANG_acc": lang[0], "LANG_p": lang[1]}
 
-    results = [ep("pick", True, tar=2.0)] * 3 + [ep("pick", False, "dropped", 4.0)] * 9 + [ep("push", False, "timeout")]
+    results = ([ep("pick", True, tar=2.0, lang=(1.0, 0.98))] * 3 + [ep("pick", False, "dropped", 4.0, (0.5, 0.4))] * 9
+               + [ep("push", False, "timeout")])
     s = summarise(results)
     pick = s["tasks"]["pick"]
     assert (pick["episodes"], pick["successes"]) == (12, 3)
@@ -136,7 +137,9 @@ def test_eval_summary_tables():
     text = format_summary(s)
     assert "pick     3/12 25.0% [8.9-53.2%]  failures: dropped 9" in text and "push     0/1" in text
     md = results_markdown(s)
-    assert "| pick | 12 | 3 | 25.0 [8.9, 53.2] | 0 | 0 | 0 | 9 | 0 | 0 | 0 | 3.50 | n/a | n/a |" in md
+    assert "| pick | 12 | 3 | 25.0 [8.9, 53.2] | 0 | 0 | 0 | 9 | 0 | 0 | 0 | 3.50 | n/a | n/a | 62.5 | 0.5450 |" in md
+    assert "| push | 1 | 0 | 0.0 [0.0, 79.3] | 0 | 0 | 0 | 0 | 0 | 0 | 1 | n/a | n/a | n/a | n/a | n/a |" in md
+    assert "LANG 62.5% correct (target probability 0.545)" in text  # the 12 episodes with LANG
 
 
 def test_eval_overrides_the_checkpoints_action_execution(checkpoint, tmp_path, capsys):

@@ -341,6 +341,8 @@ def test_language_experiment_tiny_run(checkpoint, tmp_path):  # noqa: F811
     assert sum(pair[k] for k in ("both", "only_first", "only_second", "neither")) == 3
     assert "## Templates against synonyms, episode by episode" in md and "| all |" in md
     assert data["machine"] and "--synonyms" in conds["synonyms"]["command"]
+    assert all(0.0 < conds[c]["LANG_p"] <= 1.0 for c in conds)  # LANG's probability of the target, from eval
+    assert f"| {conds['free_form']['LANG_p']:.4f} |" in md
 
 
 # -- training-time name augmentation -----------------------------------------------------------------

@@ -57,7 +57,8 @@ Output folder (``--out``, default ``<policy>/eval/<robot>``):
 
   ``run.argv`` is the command as given; ``git_commit`` / ``git_dirty`` describe the checkout the
   package was run from (None outside a git checkout).
-* ``results.md`` — the same per task as a markdown table (and per sentence with ``--instructions-file``).
+* ``results.md`` — the same per task as a markdown table, LANG's accuracy and probability of the target
+  included (and per sentence with ``--instructions-file``).
 * ``episode_NNN.mp4`` — with ``--video``.
 """
 
@@ -639,13 +640,16 @@ def _pct(rate: float) -> str:
 
 def results_markdown(s: dict) -> str:
     """results.md: a table with a row per task and one for all episodes."""
-    cols = ["task", "episodes", "successes", "success % [95% CI]", *FAILURE_CATEGORIES, "TAR3D cm", "EE3D cm", "DISP cm"]
+    cols = ["task", "episodes", "successes", "success % [95% CI]", *FAILURE_CATEGORIES, "TAR3D cm", "EE3D cm", "DISP cm",
+            "LANG correct %", "LANG p(target)"]
     fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
 
     def row(name: str, g: dict) -> str:
         lo, hi = g["success_ci95"]
+        lang = [("n/a" if g.get("LANG_acc") is None else _pct(g["LANG_acc"])),
+                ("n/a" if g.get("LANG_p") is None else f"{g['LANG_p']:.4f}")]
         cells = [name, str(g["episodes"]), str(g["successes"]), f"{_pct(g['success_rate'])} [{_pct(lo)}, {_pct(hi)}]",
-                 *(str(g["failures"][c]) for c in FAILURE_CATEGORIES), *(fmt(g[m]) for m in MODULE_METRICS[:3])]
+                 *(str(g["failures"][c]) for c in FAILURE_CATEGORIES), *(fmt(g[m]) for m in MODULE_METRICS[:3]), *lang]
         return "| " + " | ".join(cells) + " |"
 
     run = s.get("run", {})
