@@ -6,10 +6,10 @@
 Per frame (frames with ``label.valid``; 2-D metrics only where the point is visible):
 TAR3D / EE3D / DISP error (Euclidean, metres), LANG accuracy and LANG's mean softmax probability
 of the labelled object (``LANG_p``; both only on frames whose ``label.target_index`` names an
-object: -1, no known target, is left out as the LANG loss leaves it out), TAR2D / EE2D attention peak on the labelled patch (argmax of the head-averaged image
-attention == the label's patch), and the controller's error of the first goal position of the
-chunk (metres). The target modules' figures are
-also given per target object (``per_target``).
+object: -1, no known target, is left out as the LANG loss leaves it out), TAR2D / EE2D attention
+peak on the labelled patch (argmax of the head-averaged image attention == the label's patch), and
+the controller's error of the first goal position of the chunk (metres). The target modules'
+figures are also given per target object (``per_target``).
 
 ``--synonyms FILE`` (``object<TAB>synonym`` lines, as `modattn-data eval --synonyms`) evaluates the
 same frames with each instruction naming its target by a synonym in place of the template's object
