@@ -410,6 +410,10 @@ def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{100 * x:.1f}%"
 
 
+def _prob(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.4f}"
+
+
 def _cm(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.2f}"
 
@@ -463,7 +467,8 @@ def markdown(r: dict) -> str:
             lo, hi = g["success_ci95"]
             lines.append(f"| {variant} ({LABELS[variant]}) | {seed} | {cond} | {g['successes']}/{g['episodes']} "
                          f"({_pct(g['success_rate'])}) | {_pct(lo)}–{_pct(hi)} | {_pct(g['LANG_acc'])} | "
-                         f"{'n/a' if g.get('LANG_p') is None else format(g['LANG_p'], '.4f')} | {_cm(g['TAR3D_cm'])} | {_cm(g.get('TAR3D_cm_median'))} | " + " | ".join(tasks) + " |")
+                         f"{_prob(g.get('LANG_p'))} | {_cm(g['TAR3D_cm'])} | {_cm(g.get('TAR3D_cm_median'))} | "
+                         + " | ".join(tasks) + " |")
     if r["language"]:
         lines += ["", "Synonyms against templates within each policy (paired episodes; sign test on the discordant ones):", "",
                   "| policy | seed | only with the template | only with the synonym | sign test p |", "| --- | --- | --- | --- | --- |"]
