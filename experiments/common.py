@@ -240,6 +240,11 @@ def shown(cmd: str) -> str:
     return re.sub(r"--dataset\.episodes=\[([0-9, ]+)\]", short, cmd)
 
 
+def prob_cell(x: float | None) -> str:
+    """A probability for a report's table (e.g. LANG's of the target): four decimals, or n/a."""
+    return "n/a" if x is None else f"{x:.4f}"
+
+
 def machine() -> str:
     return f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}"
 

@@ -191,11 +191,9 @@ def _cm(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.2f}"
 
 
-def _prob(x: float | None) -> str:
-    return "n/a" if x is None else f"{x:.4f}"
-
-
 def write_report(data: dict, results_dir: Path) -> tuple[Path, Path]:
+    from experiments.common import prob_cell
+
     results_dir.mkdir(parents=True, exist_ok=True)
     js = results_dir / "language.json"
     js.write_text(json.dumps(data, indent=2) + "\n")
@@ -215,7 +213,7 @@ def write_report(data: dict, results_dir: Path) -> tuple[Path, Path]:
     for c, g in conds.items():
         per_task = [f"{g['tasks'][t]['successes']}/{g['tasks'][t]['episodes']}" if t in g["tasks"] else "–" for t in TASKS]
         lines.append(f"| {c} | {titles[c]} | {g['successes']}/{g['episodes']} ({_pct(g['success_rate'])}) | {_ci(g)} | "
-                     f"{_pct(g.get('LANG_acc'))} | {_prob(g.get('LANG_p'))} | {_cm(g.get('TAR3D_cm'))} | "
+                     f"{_pct(g.get('LANG_acc'))} | {prob_cell(g.get('LANG_p'))} | {_cm(g.get('TAR3D_cm'))} | "
                      + " | ".join(per_task) + " |")
     lines += ["", "Intervals: Wilson score, 95%. LANG accuracy: the fraction of steps the LANG module names the target; "
               "LANG p(target): its mean softmax probability of the target over the steps. "

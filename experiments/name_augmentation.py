@@ -73,6 +73,7 @@ from experiments.common import (  # noqa: E402
     merge_cmd,
     module_errors_cm,
     paired,
+    prob_cell,
     resume_train_cmd,
     shown_steps,
     sign_test,
@@ -410,10 +411,6 @@ def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{100 * x:.1f}%"
 
 
-def _prob(x: float | None) -> str:
-    return "n/a" if x is None else f"{x:.4f}"
-
-
 def _cm(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.2f}"
 
@@ -467,7 +464,7 @@ def markdown(r: dict) -> str:
             lo, hi = g["success_ci95"]
             lines.append(f"| {variant} ({LABELS[variant]}) | {seed} | {cond} | {g['successes']}/{g['episodes']} "
                          f"({_pct(g['success_rate'])}) | {_pct(lo)}–{_pct(hi)} | {_pct(g['LANG_acc'])} | "
-                         f"{_prob(g.get('LANG_p'))} | {_cm(g['TAR3D_cm'])} | {_cm(g.get('TAR3D_cm_median'))} | "
+                         f"{prob_cell(g.get('LANG_p'))} | {_cm(g['TAR3D_cm'])} | {_cm(g.get('TAR3D_cm_median'))} | "
                          + " | ".join(tasks) + " |")
     if r["language"]:
         lines += ["", "Synonyms against templates within each policy (paired episodes; sign test on the discordant ones):", "",
